@@ -1,0 +1,36 @@
+"""lgssm-ppl: robust generative latent dynamics from images (Limoyo et al., RA-L 2020).
+
+The public API is re-exported here; modules load on first use so that ``import lgssm_ppl``
+and ``lgssm --help`` stay fast.
+"""
+from __future__ import annotations
+
+import importlib
+
+__version__ = "0.1.0"
+
+# public name -> module that defines it
+_EXPORTS = {
+    "Registry": "lgssm_ppl.plugins",
+    "UnknownPluginError": "lgssm_ppl.plugins",
+    "GUIDES": "lgssm_ppl.plugins",
+    "LIKELIHOODS": "lgssm_ppl.plugins",
+    "DYNAMICS": "lgssm_ppl.plugins",
+    "NOVELTY": "lgssm_ppl.plugins",
+    "TASKS": "lgssm_ppl.plugins",
+}
+
+__all__ = ["__version__", *_EXPORTS]
+
+
+def __getattr__(name: str):
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'lgssm_ppl' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(__all__)

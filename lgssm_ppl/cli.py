@@ -1,0 +1,56 @@
+"""The ``lgssm`` command line.
+
+Each subcommand lives in the module that does its work; that module defines
+``add_cli(subparsers)``, which adds its parser and sets ``func`` to the function run with the
+parsed arguments. Modules are listed here once.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import sys
+
+from lgssm_ppl import __version__
+from lgssm_ppl.plugins import UnknownPluginError
+
+# Modules contributing subcommands, in the order `lgssm --help` lists them.
+COMMAND_MODULES = (
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="lgssm",
+        description="Robust generative latent dynamics from images: collect, train, control, replay.",
+    )
+    parser.add_argument("--version", action="version", version=f"lgssm-ppl {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for module in COMMAND_MODULES:
+        importlib.import_module(module).add_cli(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "func", None) is None:
+        parser.print_help()
+        return 0
+    try:
+        result = args.func(args)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    except (ValueError, FileNotFoundError, UnknownPluginError) as err:
+        # User-facing errors: one clear line, no traceback from deep inside torch.
+        if os.environ.get("LGSSM_TRACEBACK"):
+            raise
+        print(f"lgssm {args.command}: error: {err}", file=sys.stderr)
+        print("(set LGSSM_TRACEBACK=1 for the full traceback)", file=sys.stderr)
+        return 2
+    return int(result or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

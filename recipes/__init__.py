@@ -1,0 +1,1 @@
+"""SVI training recipes, one per experiment; installed as ``lgssm_ppl.recipes``."""
