@@ -1,0 +1,180 @@
+"""The task interface shared by data collection and closed-loop control.
+
+A task is a MuJoCo simulation seen through one fixed camera as a 64x64 grayscale image. Step
+semantics: frame ``x_k`` is observed, then ``u_k`` is applied for ``control_period`` seconds,
+giving ``x_{k+1}``; an episode of ``T`` frames has ``T - 1`` actions. The ground-truth state is
+for evaluation only; the model never sees it.
+
+Implementations register themselves with ``@TASKS.register("name")`` (``lgssm_ppl.plugins``)
+and are created with ``TASKS.create("pendulum")``.
+"""
+from __future__ import annotations
+
+import abc
+import warnings
+from typing import Callable
+
+import numpy as np
+
+__all__ = ["Task", "ActionClipWarning", "check_action", "gaussian_exploration"]
+
+
+class ActionClipWarning(UserWarning):
+    """A control outside the task's bounds was clipped to them."""
+
+
+class Task(abc.ABC):
+    """A simulated system with image observations.
+
+    Attributes:
+        name: registry name ("pendulum").
+        image_shape: ``(C, H, W)`` of :meth:`observe`; ``C = 1`` (grayscale).
+        action_dim: ``Du``.
+        state_names: names of the ground-truth entries of :meth:`state`.
+        control_period: seconds of simulated time per :meth:`step`.
+        episode_length: default number of frames per collected episode.
+    """
+
+    name: str
+    image_shape: tuple[int, int, int] = (1, 64, 64)
+    action_dim: int
+    state_names: tuple[str, ...]
+    control_period: float
+    episode_length: int
+
+    def __init__(self, image_size: int = 64, **options):
+        """Build the simulation and one reused renderer with cheap settings.
+
+        Args:
+            image_size: side ``H = W`` of the rendered square image in pixels.
+            **options: task-specific options; an unknown one is a ``ValueError``.
+        """
+        if not isinstance(image_size, (int, np.integer)) or image_size < 8:
+            raise ValueError(f"image_size must be an integer >= 8, got {image_size!r}")
+        if options:
+            raise ValueError(
+                f"unknown option(s) for task {getattr(self, 'name', type(self).__name__)!r}: "
+                f"{', '.join(sorted(options))}"
+            )
+        self.image_shape = (1, int(image_size), int(image_size))
+
+    @abc.abstractmethod
+    def reset(self, seed: int | None = None, state: np.ndarray | None = None) -> None:
+        """Start an episode: a random start drawn from ``seed``, or the given ground-truth state.
+
+        Args:
+            seed: seed of the random initial configuration (ignored when ``state`` is given).
+            state: float ``(len(state_names),)`` configuration to start from (e.g. a goal).
+        """
+
+    @abc.abstractmethod
+    def step(self, u: np.ndarray) -> None:
+        """Apply control ``u`` (``(Du,)`` float) for ``control_period`` seconds.
+
+        A control outside ``[action_low, action_high]`` is clipped with an
+        :class:`ActionClipWarning` (see :func:`check_action`).
+        """
+
+    @abc.abstractmethod
+    def render(self) -> np.ndarray:
+        """The current camera image, uint8 ``(H, W)`` grayscale (``mono8``)."""
+
+    def observe(self) -> np.ndarray:
+        """The current image as the model sees it: float32 ``(1, H, W)`` in [0, 1]."""
+        return (self.render().astype(np.float32) / 255.0)[None]
+
+    @abc.abstractmethod
+    def state(self) -> np.ndarray:
+        """Ground truth, float64 ``(len(state_names),)``; for evaluation only."""
+
+    @property
+    @abc.abstractmethod
+    def action_low(self) -> np.ndarray:
+        """Lower control bound, float64 ``(Du,)``."""
+
+    @property
+    @abc.abstractmethod
+    def action_high(self) -> np.ndarray:
+        """Upper control bound, float64 ``(Du,)``."""
+
+    @abc.abstractmethod
+    def exploration_policy(self, rng: np.random.Generator) -> Callable[[int], np.ndarray]:
+        """The paper's exploration: zero-mean Gaussian controls held for 3 steps (section IV).
+
+        Returns:
+            ``f(k) -> u_k``, float64 ``(Du,)`` within the bounds, for steps ``k = 0, 1, ...``
+            called in increasing order.
+        """
+
+    @abc.abstractmethod
+    def goal_state(self) -> np.ndarray:
+        """A default goal configuration for control, accepted by ``reset(state=...)``."""
+
+    def close(self) -> None:
+        """Release the renderer (the task is unusable afterwards)."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def check_action(task: Task, u) -> np.ndarray:
+    """``u`` as float64 ``(Du,)`` clipped to the task's bounds, warning when it was clipped.
+
+    Raises:
+        ValueError: ``u`` has the wrong shape or is not finite.
+    """
+    u = np.asarray(u, dtype=np.float64)
+    if u.shape != (task.action_dim,):
+        raise ValueError(
+            f"task {task.name!r} expects a control of shape ({task.action_dim},), got {u.shape}"
+        )
+    if not np.all(np.isfinite(u)):
+        raise ValueError(f"task {task.name!r} got a non-finite control {u.tolist()}")
+    clipped = np.clip(u, task.action_low, task.action_high)
+    if not np.array_equal(clipped, u):
+        warnings.warn(
+            f"task {task.name!r}: control {u.tolist()} clipped to "
+            f"[{task.action_low.tolist()}, {task.action_high.tolist()}]",
+            ActionClipWarning,
+            stacklevel=3,
+        )
+    return clipped
+
+
+def gaussian_exploration(
+    rng: np.random.Generator,
+    std: np.ndarray,
+    low: np.ndarray,
+    high: np.ndarray,
+    repeat: int = 3,
+) -> Callable[[int], np.ndarray]:
+    """Zero-mean Gaussian controls ``u ~ N(0, diag(std²))``, each held for ``repeat`` steps.
+
+    Draws are clipped to ``[low, high]`` (the clip is the policy's choice, not an error).
+
+    Args:
+        rng: source of the draws; the sequence is a function of its state only.
+        std, low, high: float ``(Du,)``.
+        repeat: steps each draw is held (the paper's action repeat, 3).
+
+    Returns:
+        ``f(k) -> u_k`` float64 ``(Du,)``; ``k`` must not decrease between calls.
+    """
+    std, low, high = (np.asarray(v, dtype=np.float64) for v in (std, low, high))
+    if repeat < 1:
+        raise ValueError(f"action repeat must be >= 1, got {repeat}")
+    held = {"block": -1, "u": np.zeros_like(std)}
+
+    def policy(k: int) -> np.ndarray:
+        block = k // repeat
+        if block < held["block"]:
+            raise ValueError(f"exploration steps must not go back: got k={k} after block {held['block']}")
+        while held["block"] < block:  # draw skipped blocks too, so u_k depends only on k
+            held["u"] = np.clip(rng.normal(0.0, std), low, high)
+            held["block"] += 1
+        return held["u"].copy()
+
+    return policy
