@@ -1,0 +1,159 @@
+"""The dm-control pendulum seen by a side camera as a 64x64 grayscale image (section IV-A).
+
+The physics is ``dm_control.suite.load("pendulum", "swingup")``: a 0.5 m pole with a 1 kg bob on
+a damped hinge, torque limited to the actuator's ctrlrange [-1, 1] N m, 0.02 s physics step. The
+hinge angle is 0 with the pole upright; gravity alone needs ~4.9 N m to hold it level, so the
+torque can only pump energy in and the pendulum swings rather than being driven anywhere.
+
+One ``mujoco.Renderer`` is built once and reused, with shadows, reflections, skybox and
+multi-sampling off: a frame then costs well under a millisecond (a fresh ``physics.render()``
+per frame with default settings costs ~20 ms).
+"""
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+from lgssm_ppl.plugins import TASKS  # noqa: E402
+from lgssm_ppl.tasks.base import Task, check_action, gaussian_exploration  # noqa: E402
+
+__all__ = ["PendulumTask"]
+
+# 3 physics steps of 0.02 s: 32 frames span 1.9 s, a bit more than one small-swing period
+# (2π·sqrt(l/g) = 1.4 s), so an episode shows the whole oscillation.
+_SUBSTEPS = 3
+# Paper: zero-mean Gaussian exploration with an action repeat of 3 (section IV).
+_ACTION_REPEAT = 3
+# Exploration std as a fraction of the torque half-range. The torque is weak next to gravity, so
+# the control's visible effect is small; a std of the full half-range makes it as large as it can
+# be while most draws (68 %) stay inside the bounds rather than piling up at the clip.
+_EXPLORATION_STD_FRACTION = 1.0
+# Random start: any angle (as dm-control's swingup), plus an initial speed so that episodes also
+# cover fast swings; 3 rad/s at the bottom lifts the bob ~0.2 m.
+_MAX_INITIAL_SPEED = 3.0
+# Free camera on the hinge's side, looking along the hinge axis; at 1.4 m with MuJoCo's 45° fovy
+# the view spans 1.16 m, framing the full 1.1 m swing (pole 0.5 m + bob radius 0.05 m each way)
+# The floor is hidden (moved to a geom group the camera does not draw): edge-on it would only
+# add a band of grid texture that carries no state.
+_CAMERA = dict(lookat=(0.0, 0.0, 0.6), distance=1.4, azimuth=90.0, elevation=0.0)
+_HIDDEN_GROUP = 5
+# ITU-R BT.601 luma weights: RGB -> grayscale.
+_LUMA = np.array([0.299, 0.587, 0.114], dtype=np.float32)
+
+
+def _wrap(angle: float) -> float:
+    """``angle`` wrapped to [-π, π)."""
+    return float((angle + np.pi) % (2.0 * np.pi) - np.pi)
+
+
+@TASKS.register("pendulum")
+class PendulumTask(Task):
+    """Image-observed pendulum; ground truth ``(angle, angular_velocity)``, angle wrapped to [-π, π).
+
+    Args:
+        image_size: image side in pixels (64 in the paper).
+        exploration_std: std of the exploration torque in N m (default: the torque half-range).
+    """
+
+    name = "pendulum"
+    action_dim = 1
+    state_names = ("angle", "angular_velocity")
+    control_period = _SUBSTEPS * 0.02
+    episode_length = 32
+
+    def __init__(self, image_size: int = 64, exploration_std: float | None = None, **options):
+        super().__init__(image_size, **options)
+        from dm_control import suite
+
+        self._env = suite.load("pendulum", "swingup")
+        self._physics = self._env.physics
+        model, data = self._physics.model.ptr, self._physics.data.ptr
+        if abs(model.opt.timestep * _SUBSTEPS - self.control_period) > 1e-12:
+            raise ValueError(f"dm-control pendulum timestep changed to {model.opt.timestep} s")
+        self._model, self._data = model, data
+        self._low = model.actuator_ctrlrange[:, 0].astype(np.float64).copy()
+        self._high = model.actuator_ctrlrange[:, 1].astype(np.float64).copy()
+        half_range = 0.5 * (self._high - self._low)
+        self._exploration_std = (
+            _EXPLORATION_STD_FRACTION * half_range
+            if exploration_std is None
+            else np.full(1, float(exploration_std))
+        )
+        if not np.all(self._exploration_std > 0):
+            raise ValueError(f"exploration_std must be > 0, got {exploration_std!r}")
+        # Multi-sampling is read when the renderer's framebuffer is made: set it first.
+        model.vis.quality.offsamples = 0
+        size = self.image_shape[-1]
+        self._renderer = mujoco.Renderer(model, size, size)
+        for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION,
+                     mujoco.mjtRndFlag.mjRND_SKYBOX):
+            self._renderer.scene.flags[flag] = 0
+        self._camera = mujoco.MjvCamera()
+        self._camera.type = mujoco.mjtCamera.mjCAMERA_FREE
+        self._camera.lookat[:] = _CAMERA["lookat"]
+        self._camera.distance = _CAMERA["distance"]
+        self._camera.azimuth = _CAMERA["azimuth"]
+        self._camera.elevation = _CAMERA["elevation"]
+        self._option = mujoco.MjvOption()
+        model.geom_group[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "floor")] = _HIDDEN_GROUP
+        self._option.geomgroup[_HIDDEN_GROUP] = 0
+        self.reset(seed=0)
+
+    def reset(self, seed: int | None = None, state: np.ndarray | None = None) -> None:
+        if state is None:
+            rng = np.random.default_rng(seed)
+            state = np.array([rng.uniform(-np.pi, np.pi),
+                              rng.uniform(-_MAX_INITIAL_SPEED, _MAX_INITIAL_SPEED)])
+        state = np.asarray(state, dtype=np.float64)
+        if state.shape != (2,) or not np.all(np.isfinite(state)):
+            raise ValueError(
+                f"pendulum state must be finite (angle, angular_velocity) of shape (2,), "
+                f"got {state.shape} {state.tolist()}"
+            )
+        mujoco.mj_resetData(self._model, self._data)
+        self._data.qpos[0] = state[0]
+        self._data.qvel[0] = state[1]
+        self._data.ctrl[:] = 0.0
+        mujoco.mj_forward(self._model, self._data)
+
+    def step(self, u: np.ndarray) -> None:
+        self._data.ctrl[:] = check_action(self, u)
+        mujoco.mj_step(self._model, self._data, nstep=_SUBSTEPS)
+
+    def render(self) -> np.ndarray:
+        self._renderer.update_scene(self._data, self._camera, self._option)
+        rgb = self._renderer.render()
+        return np.rint(rgb @ _LUMA).astype(np.uint8)
+
+    def state(self) -> np.ndarray:
+        return np.array([_wrap(self._data.qpos[0]), float(self._data.qvel[0])])
+
+    @property
+    def action_low(self) -> np.ndarray:
+        return self._low.copy()
+
+    @property
+    def action_high(self) -> np.ndarray:
+        return self._high.copy()
+
+    def exploration_policy(self, rng: np.random.Generator):
+        return gaussian_exploration(rng, self._exploration_std, self._low, self._high,
+                                    repeat=_ACTION_REPEAT)
+
+    def goal_state(self) -> np.ndarray:
+        """Upright and at rest (the swing-up goal)."""
+        return np.zeros(2)
+
+    def warnings(self) -> dict[str, int]:
+        """MuJoCo warnings raised since the last reset, by name (empty when none)."""
+        return {mujoco.mjtWarning(i).name: int(w.number)
+                for i, w in enumerate(self._data.warning) if w.number}
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
