@@ -18,6 +18,8 @@ _EXPORTS = {
     "DYNAMICS": "lgssm_ppl.plugins",
     "NOVELTY": "lgssm_ppl.plugins",
     "TASKS": "lgssm_ppl.plugins",
+    "LatentMPC": "lgssm_ppl.mpc",
+    "MPCConfig": "lgssm_ppl.mpc",
 }
 
 __all__ = ["__version__", *_EXPORTS]

@@ -1,0 +1,647 @@
+"""Latent model predictive control: the QP of eq. 14 and its re-linearisation loop (section III-C).
+
+Given the initial latent ``z_1 = z0``, the goal latent ``z_g`` and the locally linear dynamics
+``A_{1:T}, B_{1:T}`` along a guessed plan, eq. 14 is the bounded QP
+
+    u* = argmin_u  Σ_{k=1}^{T} (z_{k+1} - z_g)ᵀ Q (z_{k+1} - z_g) + u_kᵀ R u_k
+         s.t.      z_{k+1} = A_k z_k + B_k u_k,   z_1 = z0,   u_min <= u_k <= u_max.
+
+Eliminating the states ("condensing") leaves ``T * Du`` variables: stacking
+``Z = (z_2, ..., z_{T+1})`` gives ``Z = Φ z0 + Γ U`` with ``Φ_k = A_k ⋯ A_1`` and the block
+lower-triangular ``Γ_{kj} = A_k ⋯ A_{j+1} B_j`` (j <= k), so the cost is
+``Uᵀ (Γᵀ Q̄ Γ + R̄) U + 2 (Φ z0 - Z_g)ᵀ Q̄ Γ U + const`` with block-diagonal ``Q̄, R̄``.
+
+Two backends solve it behind :meth:`LatentMPC.solve`:
+
+- ``"osqp"``: OSQP on the condensed QP, set up once; a re-solve only refreshes the values of the
+  (dense, upper-triangular, fixed-pattern) ``P`` and of ``q`` and warm-starts from the last plan.
+- ``"cvxpy"``: a cvxpy problem built once with the condensed prediction matrices as
+  ``Parameter``\\ s (DPP, so re-solves skip canonicalisation), solved by OSQP through cvxpy.
+
+:meth:`LatentMPC.plan` re-linearises the learned dynamics around the latest plan and re-solves
+until the plan moves by less than ``tol`` or ``max_iters`` is hit, as the paper describes.
+
+Solver status is checked on every solve. "solved" is accepted; "solved inaccurate" is accepted,
+logged as a warning and reported in ``QPSolution.status``; anything else (infeasible, iteration
+or time limit, non-convex, solver error) raises :class:`MPCSolveError`. Controls are clipped to
+the bounds only when they violate them by less than the solver tolerance; a larger violation
+raises :class:`MPCSolveError` as well. A controller never receives a silent garbage control.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+from typing import Callable, NamedTuple, Sequence
+
+import numpy as np
+import scipy.sparse as sp
+
+__all__ = [
+    "MPCConfig",
+    "MPCSolveError",
+    "QPSolution",
+    "Plan",
+    "LatentMPC",
+    "compose_action_repeat",
+    "lqr_finite_horizon",
+    "naive_cvxpy_solve",
+]
+
+_log = logging.getLogger(__name__)
+
+_BACKENDS = ("osqp", "cvxpy")
+# Multiple of the solver's primal tolerance within which a bound violation is rounding, not error.
+_BOUND_SLACK = 10.0
+
+Linearize = Callable[[np.ndarray, np.ndarray], "tuple[np.ndarray, np.ndarray]"]
+
+
+class MPCSolveError(RuntimeError):
+    """The QP solver did not return a usable solution (status other than solved / inaccurate)."""
+
+
+def _freeze(value):
+    """Nested tuples for array-valued settings, so the config stays hashable and comparable."""
+    if np.ndim(value) == 0:
+        return float(value)
+    return tuple(_freeze(v) for v in np.asarray(value, dtype=float))
+
+
+@dataclass(frozen=True)
+class MPCConfig:
+    """Settings of the latent MPC (eq. 14). Defaults follow paper/reference-settings.md.
+
+    Attributes:
+        horizon: number of plan steps ``T`` (decision variables ``u_1..u_T``).
+        Q_mpc: state weight: a scalar (``q I``), a diagonal ``(Dz,)`` or a PSD matrix ``(Dz, Dz)``.
+        R_mpc: control weight: a scalar, ``(Du,)`` or a positive definite ``(Du, Du)``.
+        u_min, u_max: control bounds, scalars or ``(Du,)``; ``±inf`` leaves a side unbounded.
+        max_iters: cap on re-linearise-and-solve rounds in :meth:`LatentMPC.plan`.
+        tol: the plan has converged when ``max |u_new - u_old| < tol``.
+        backend: ``"osqp"`` (direct, condensed) or ``"cvxpy"`` (Parameters, OSQP through cvxpy).
+        action_repeat: environment steps one plan step is held for (the released controller uses
+            3 plan steps of 3 environment steps); :meth:`LatentMPC.plan` asks ``linearize`` for
+            ``horizon * action_repeat`` per-step matrices and composes them
+            (:func:`compose_action_repeat`).
+        eps_abs, eps_rel: OSQP absolute / relative tolerances (both backends).
+        polish: OSQP solution polishing (an exact solve on the identified active set).
+        solver_max_iter: OSQP's own iteration cap for one QP.
+    """
+
+    horizon: int = 9
+    Q_mpc: float | Sequence = 1.0
+    R_mpc: float | Sequence = 1.0
+    u_min: float | Sequence = -np.inf
+    u_max: float | Sequence = np.inf
+    max_iters: int = 10
+    tol: float = 1e-4
+    backend: str = "osqp"
+    action_repeat: int = 1
+    eps_abs: float = 1e-6
+    eps_rel: float = 1e-6
+    polish: bool = True
+    solver_max_iter: int = 4000
+
+    def __post_init__(self):
+        for name in ("Q_mpc", "R_mpc", "u_min", "u_max"):
+            object.__setattr__(self, name, _freeze(getattr(self, name)))
+        for name in ("horizon", "max_iters", "action_repeat", "solver_max_iter"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"MPCConfig.{name} must be an integer >= 1, got {value!r}")
+        for name in ("tol", "eps_abs", "eps_rel"):
+            value = getattr(self, name)
+            if not np.isfinite(value) or value <= 0:
+                raise ValueError(f"MPCConfig.{name} must be a positive number, got {value!r}")
+        if self.backend not in _BACKENDS:
+            raise ValueError(
+                f"MPCConfig.backend must be one of {_BACKENDS}, got {self.backend!r}"
+            )
+
+
+class QPSolution(NamedTuple):
+    """One solve of eq. 14.
+
+    Attributes:
+        u: ``(T, Du)`` optimal controls, within the bounds.
+        z: ``(T+1, Dz)`` latents predicted by the linear model the QP used, ``z[0] = z0``.
+        cost: value of eq. 14 at ``u`` (with the constant term, so comparable across backends).
+        status: ``"solved"`` or ``"solved_inaccurate"`` (the latter is logged as a warning).
+        solve_time_s: wall time of the whole solve (condensing, solver, checks).
+        solver_iters: iterations the QP solver took.
+    """
+
+    u: np.ndarray
+    z: np.ndarray
+    cost: float
+    status: str
+    solve_time_s: float
+    solver_iters: int
+
+
+class Plan(NamedTuple):
+    """The outcome of :meth:`LatentMPC.plan`: the final QP solution and how it was reached.
+
+    Attributes:
+        u: ``(T, Du)`` planned controls; ``u[0]`` is applied (for ``action_repeat`` env steps).
+        z: ``(T+1, Dz)`` predicted latents at plan-step resolution, ``z[0] = z0``.
+        cost: eq. 14 at ``u`` under the last linearisation.
+        converged: ``max |Δu| < tol`` was reached.
+        iterations: number of QP solves (= calls of ``linearize``).
+        reason: ``"converged"`` or ``"max_iters"``.
+        delta_u: ``max |Δu|`` after each solve (against the plan it was linearised around).
+        statuses: solver status of each solve.
+        solve_times_s: wall time of each solve.
+        solver_iters: QP-solver iterations of each solve.
+        linearize_time_s: total time spent in ``linearize`` (the model).
+        total_time_s: wall time of the whole call.
+    """
+
+    u: np.ndarray
+    z: np.ndarray
+    cost: float
+    converged: bool
+    iterations: int
+    reason: str
+    delta_u: tuple
+    statuses: tuple
+    solve_times_s: tuple
+    solver_iters: tuple
+    linearize_time_s: float
+    total_time_s: float
+
+
+# --------------------------------------------------------------------------- input checking
+
+
+def _as_array(x, shape: tuple, name: str, hint: str = "") -> np.ndarray:
+    arr = np.asarray(x, dtype=np.float64)
+    if arr.shape != shape:
+        raise ValueError(
+            f"{name} must have shape {shape}, got {arr.shape}{'; ' + hint if hint else ''}"
+        )
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} contains NaN or inf; expected finite values")
+    return arr
+
+
+def _weight(value, d: int, name: str, definite: bool) -> np.ndarray:
+    """``(d, d)`` symmetric weight from a scalar, a diagonal ``(d,)`` or a full ``(d, d)``."""
+    w = np.asarray(value, dtype=np.float64)
+    if w.ndim == 0:
+        w = np.full(d, float(w))
+    if w.shape == (d,):
+        w = np.diag(w)
+    if w.shape != (d, d):
+        raise ValueError(f"{name} must be a scalar, ({d},) or ({d}, {d}), got shape {w.shape}")
+    if not np.all(np.isfinite(w)) or not np.allclose(w, w.T, atol=1e-12, rtol=1e-10):
+        raise ValueError(f"{name} must be a finite symmetric matrix")
+    eig_min = np.linalg.eigvalsh(w)[0]
+    scale = max(1.0, float(np.abs(w).max()))
+    if (definite and eig_min <= 1e-12 * scale) or eig_min < -1e-12 * scale:
+        kind = "positive definite" if definite else "positive semidefinite"
+        raise ValueError(f"{name} must be {kind} (eq. 14); smallest eigenvalue {eig_min:.3g}")
+    return 0.5 * (w + w.T)
+
+
+def _psd_factor(w: np.ndarray) -> np.ndarray:
+    """``L`` with ``Lᵀ L = w`` for a PSD ``w`` (eigen-decomposition: Cholesky fails on PSD)."""
+    vals, vecs = np.linalg.eigh(w)
+    return np.sqrt(np.clip(vals, 0.0, None))[:, None] * vecs.T
+
+
+def _bounds(config: MPCConfig, m: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(Du,)`` lower and upper control bounds from scalars or ``(Du,)`` settings."""
+    out = []
+    for name in ("u_min", "u_max"):
+        b = np.asarray(getattr(config, name), dtype=np.float64)
+        if b.shape not in ((), (m,)):
+            raise ValueError(f"{name} must be a scalar or ({m},), got shape {b.shape}")
+        out.append(np.broadcast_to(b, (m,)).copy())
+    lo, hi = out
+    if np.any(np.isnan(lo)) or np.any(np.isnan(hi)) or np.any(lo > hi):
+        raise ValueError(f"control bounds need u_min <= u_max, got u_min={lo}, u_max={hi}")
+    return lo, hi
+
+
+def _check_dynamics(A, B, T: int, n: int, m: int, source: str) -> tuple[np.ndarray, np.ndarray]:
+    A = _as_array(A, (T, n, n), f"{source} A", "one (Dz, Dz) transition matrix per step")
+    B = _as_array(B, (T, n, m), f"{source} B", "one (Dz, Du) control matrix per step")
+    return A, B
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def compose_action_repeat(A: np.ndarray, B: np.ndarray, r: int) -> tuple[np.ndarray, np.ndarray]:
+    """Dynamics of plan steps that each hold one control for ``r`` environment steps.
+
+    For one group of steps ``A_0..A_{r-1}``, ``B_0..B_{r-1}`` with the control held,
+    ``z_r = Ã z_0 + B̃ u`` with ``Ã = A_{r-1} ⋯ A_0`` and
+    ``B̃ = A_{r-1} ⋯ A_1 B_0 + … + A_{r-1} B_{r-2} + B_{r-1}``.
+
+    Args:
+        A: ``(T * r, Dz, Dz)``; B: ``(T * r, Dz, Du)``; r: steps per plan step (>= 1).
+    Returns:
+        ``Ã (T, Dz, Dz)``, ``B̃ (T, Dz, Du)``.
+    """
+    if not isinstance(r, (int, np.integer)) or isinstance(r, bool) or r < 1:
+        raise ValueError(f"action repeat r must be an integer >= 1, got {r!r}")
+    A = np.asarray(A, dtype=np.float64)
+    B = np.asarray(B, dtype=np.float64)
+    if A.ndim != 3 or A.shape[1] != A.shape[2] or B.ndim != 3 or B.shape[:2] != A.shape[:2]:
+        raise ValueError(
+            f"expected A (T*r, Dz, Dz) and B (T*r, Dz, Du), got {A.shape} and {B.shape}"
+        )
+    if A.shape[0] % r:
+        raise ValueError(f"the number of steps {A.shape[0]} is not a multiple of r={r}")
+    T, n, m = A.shape[0] // r, A.shape[1], B.shape[2]
+    A = A.reshape(T, r, n, n)
+    B = B.reshape(T, r, n, m)
+    At = np.broadcast_to(np.eye(n), (T, n, n)).copy()
+    Bt = np.zeros((T, n, m))
+    for j in range(r):
+        # Ã ← A_j Ã,  B̃ ← A_j B̃ + B_j  (one more step with the same control)
+        At = A[:, j] @ At
+        Bt = A[:, j] @ Bt + B[:, j]
+    return At, Bt
+
+
+def lqr_finite_horizon(A, B, Q, R, T: int | None = None, z_goal=None):
+    """Finite-horizon LQR for eq. 14 without bounds, by the backward Riccati recursion.
+
+    Cost ``Σ_{k=1}^{T} (z_{k+1} - g)ᵀ Q (z_{k+1} - g) + u_kᵀ R u_k``, ``z_{k+1} = A_k z_k + B_k u_k``.
+    The goal need not be an equilibrium, so the value function keeps an affine term:
+    ``V_k(z) = zᵀ P_k z + 2 p_kᵀ z + c``, ``V_{T+1}(z) = (z - g)ᵀ Q (z - g)``, and
+    ``u_k = -K_k z_k - k_k`` with ``S = R + Bᵀ P B``, ``K = S⁻¹ Bᵀ P A``, ``k = S⁻¹ Bᵀ p``.
+    There is no state cost on ``z_1`` (it is given).
+
+    Args:
+        A: ``(T, Dz, Dz)`` or constant ``(Dz, Dz)`` (then ``T`` is required); B likewise.
+        Q: ``(Dz, Dz)`` PSD; R: ``(Du, Du)`` PD; z_goal: ``(Dz,)`` (default 0).
+    Returns:
+        ``K (T, Du, Dz)``, ``k (T, Du)``.
+    """
+    A = np.asarray(A, dtype=np.float64)
+    B = np.asarray(B, dtype=np.float64)
+    if A.ndim == 2:
+        if T is None:
+            raise ValueError("a constant A needs the horizon T")
+        A = np.broadcast_to(A, (T, *A.shape))
+        B = np.broadcast_to(B, (T, *B.shape))
+    T, n, m = B.shape
+    Q = _weight(Q, n, "Q", definite=False)
+    R = _weight(R, m, "R", definite=True)
+    g = np.zeros(n) if z_goal is None else _as_array(z_goal, (n,), "z_goal")
+    K = np.empty((T, m, n))
+    k = np.empty((T, m))
+    # V_{T+1}(z) = (z - g)ᵀ Q (z - g)
+    P, p = Q.copy(), -Q @ g
+    for t in reversed(range(T)):
+        At, Bt = A[t], B[t]
+        S = R + Bt.T @ P @ Bt
+        K[t] = np.linalg.solve(S, Bt.T @ P @ At)
+        k[t] = np.linalg.solve(S, Bt.T @ p)
+        # V_t(z) = min_u uᵀRu + V_{t+1}(A z + B u) (+ the stage cost on z_t, except at t = 1)
+        Acl = At - Bt @ K[t]
+        P = At.T @ P @ Acl
+        p = Acl.T @ p
+        if t > 0:
+            P = P + Q
+            p = p - Q @ g
+        P = 0.5 * (P + P.T)
+    return K, k
+
+
+def _rollout(z0: np.ndarray, A: np.ndarray, B: np.ndarray, u: np.ndarray) -> np.ndarray:
+    z = np.empty((A.shape[0] + 1, z0.shape[0]))
+    z[0] = z0
+    for k in range(A.shape[0]):
+        # z_{k+1} = A_k z_k + B_k u_k  (eq. 14 constraint)
+        z[k + 1] = A[k] @ z[k] + B[k] @ u[k]
+    return z
+
+
+def _cost(z: np.ndarray, u: np.ndarray, z_goal: np.ndarray, Q: np.ndarray, R: np.ndarray) -> float:
+    # eq. 14: Σ_k (z_{k+1} - z_g)ᵀ Q (z_{k+1} - z_g) + u_kᵀ R u_k
+    e = z[1:] - z_goal
+    return float(np.einsum("ti,ij,tj->", e, Q, e) + np.einsum("ti,ij,tj->", u, R, u))
+
+
+class _Problem(NamedTuple):
+    """Validated, resolved data of one eq.-14 instance."""
+
+    z0: np.ndarray
+    z_goal: np.ndarray
+    A: np.ndarray
+    B: np.ndarray
+    Q: np.ndarray
+    R: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+
+
+def _finish(prob: _Problem, u: np.ndarray, status: str, iters: int, t0: float,
+            tol: float) -> QPSolution:
+    """Bound check (violations beyond ``tol`` are errors, not clipped), rollout and cost."""
+    violation = float(np.max(np.maximum(prob.lo - u, u - prob.hi), initial=0.0))
+    if violation > tol:
+        raise MPCSolveError(
+            f"solver returned controls violating the bounds by {violation:.3g} "
+            f"(allowed {tol:.3g}, status {status!r})"
+        )
+    u = np.clip(u, prob.lo, prob.hi)
+    if status != "solved":
+        _log.warning("MPC QP status %r: solution accepted with reduced accuracy", status)
+    z = _rollout(prob.z0, prob.A, prob.B, u)
+    return QPSolution(u, z, _cost(z, u, prob.z_goal, prob.Q, prob.R), status,
+                      time.perf_counter() - t0, int(iters))
+
+
+def _bound_tol(config: MPCConfig, lo: np.ndarray, hi: np.ndarray) -> float:
+    finite = np.abs(np.concatenate([lo, hi]))
+    scale = max(1.0, float(finite[np.isfinite(finite)].max(initial=0.0)))
+    # OSQP's primal criterion is ||Ax - z|| <= eps_abs + eps_rel * max(||Ax||, ||z||).
+    return _BOUND_SLACK * (config.eps_abs + config.eps_rel * scale)
+
+
+def naive_cvxpy_solve(z0, z_goal, A, B, config: MPCConfig, solver: str | None = None) -> QPSolution:
+    """Eq. 14 built from scratch in cvxpy and solved once, as the authors' controller does.
+
+    States and controls are both variables, with one equality constraint per step; nothing is
+    cached, so every call pays for canonicalisation. It serves as the benchmark baseline and as
+    an independent reference in the tests (e.g. ``solver="CLARABEL"``).
+
+    Args:
+        z0, z_goal: ``(Dz,)``; A: ``(T, Dz, Dz)``; B: ``(T, Dz, Du)``; config: weights and bounds
+        (its ``horizon`` must equal ``T``); solver: a cvxpy solver name, default cvxpy's choice.
+    """
+    import cvxpy as cp
+
+    t0 = time.perf_counter()
+    B_arr = np.asarray(B, dtype=np.float64)
+    if B_arr.ndim != 3:
+        raise ValueError(f"B must have shape (T, Dz, Du), got {B_arr.shape}")
+    T, n, m = B_arr.shape
+    if T != config.horizon:
+        raise ValueError(f"dynamics cover {T} steps but config.horizon is {config.horizon}")
+    A, B = _check_dynamics(A, B_arr, T, n, m, "naive_cvxpy_solve")
+    z0 = _as_array(z0, (n,), "z0")
+    zg = _as_array(z_goal, (n,), "z_goal")
+    Q = _weight(config.Q_mpc, n, "Q_mpc", definite=False)
+    R = _weight(config.R_mpc, m, "R_mpc", definite=True)
+    lo, hi = _bounds(config, m)
+
+    z = cp.Variable((T + 1, n))
+    u = cp.Variable((T, m))
+    cost = 0
+    constraints = [z[0] == z0]
+    for k in range(T):
+        cost += cp.quad_form(z[k + 1] - zg, Q) + cp.quad_form(u[k], R)
+        constraints.append(z[k + 1] == A[k] @ z[k] + B[k] @ u[k])
+    for j in range(m):
+        if np.isfinite(lo[j]):
+            constraints.append(u[:, j] >= lo[j])
+        if np.isfinite(hi[j]):
+            constraints.append(u[:, j] <= hi[j])
+    problem = cp.Problem(cp.Minimize(cost), constraints)
+    problem.solve(solver=solver)
+    status = _cvxpy_status(problem)
+    prob = _Problem(z0, zg, A, B, Q, R, lo, hi)
+    iters = problem.solver_stats.num_iters or 0
+    return _finish(prob, np.asarray(u.value), status, iters, t0, _bound_tol(config, lo, hi))
+
+
+def _cvxpy_status(problem) -> str:
+    import cvxpy as cp
+
+    if problem.status == cp.OPTIMAL:
+        return "solved"
+    if problem.status == cp.OPTIMAL_INACCURATE:
+        return "solved_inaccurate"
+    raise MPCSolveError(f"cvxpy ({problem.solver_stats.solver_name}) status {problem.status!r}")
+
+
+# --------------------------------------------------------------------------- the controller
+
+
+class LatentMPC:
+    """Receding-horizon controller in latent space (eq. 14), one QP structure set up once.
+
+    Args:
+        n: latent dimension ``Dz``; m: control dimension ``Du``; config: :class:`MPCConfig`.
+
+    ``solve`` handles one QP for given dynamics; ``plan`` re-linearises the model around the plan
+    until it settles and remembers the result, so that the next ``plan`` call (the next control
+    step) starts from it shifted by one step. Call :meth:`reset` between episodes.
+    """
+
+    def __init__(self, n: int, m: int, config: MPCConfig | None = None):
+        for name, value in (("n", n), ("m", m)):
+            if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        self.n, self.m = int(n), int(m)
+        self.config = config = MPCConfig() if config is None else config
+        if not isinstance(config, MPCConfig):
+            raise ValueError(f"config must be an MPCConfig, got {type(config).__name__}")
+        self.Q = _weight(config.Q_mpc, n, "Q_mpc", definite=False)
+        self.R = _weight(config.R_mpc, m, "R_mpc", definite=True)
+        self.lo, self.hi = _bounds(config, m)
+        self._bound_tol = _bound_tol(config, self.lo, self.hi)
+        T = config.horizon
+        self._nu = T * m
+        self._lo_bar = np.tile(self.lo, T)
+        self._hi_bar = np.tile(self.hi, T)
+        # Preallocated condensing buffers: Γ as (T, Dz, T*Du); the columns right of step k's block
+        # are never written, so they stay zero across solves.
+        self._Gam = np.zeros((T, n, self._nu))
+        self._free = np.empty((T, n))
+        self._Rbar = np.kron(np.eye(T), self.R)
+        self._last_u: np.ndarray | None = None
+        if config.backend == "osqp":
+            self._setup_osqp()
+        else:
+            self._setup_cvxpy()
+
+    # ------------------------------------------------------------------ backends
+
+    def _setup_osqp(self):
+        import osqp
+
+        if int(osqp.__version__.split(".")[0]) < 1:
+            raise ValueError(f"the osqp backend needs osqp >= 1.0, found {osqp.__version__}")
+        nu = self._nu
+        # P is dense: fix its upper-triangular CSC pattern once (explicit entries, even zeros).
+        cols = np.repeat(np.arange(nu), np.arange(1, nu + 1))
+        rows = np.concatenate([np.arange(j + 1) for j in range(nu)])
+        indptr = np.concatenate([[0], np.cumsum(np.arange(1, nu + 1))])
+        self._P_rows, self._P_cols = rows, cols
+        P0 = sp.csc_matrix((self._Rbar[rows, cols], rows, indptr), shape=(nu, nu))
+        self._solver = osqp.OSQP()
+        self._solver.setup(
+            P0, np.zeros(nu), sp.identity(nu, format="csc"), self._lo_bar, self._hi_bar,
+            eps_abs=self.config.eps_abs, eps_rel=self.config.eps_rel,
+            polishing=self.config.polish, max_iter=self.config.solver_max_iter,
+            warm_starting=True, verbose=False,
+        )
+        self._osqp_status = {
+            osqp.SolverStatus.OSQP_SOLVED: "solved",
+            osqp.SolverStatus.OSQP_SOLVED_INACCURATE: "solved_inaccurate",
+        }
+
+    def _setup_cvxpy(self):
+        import cvxpy as cp
+
+        T, n, nu = self.config.horizon, self.n, self._nu
+        self._U = cp.Variable(nu)
+        # Q̄^{1/2} Γ and Q̄^{1/2} (Φ z0 - Z_g) as Parameters: objective and constraints are then
+        # DPP, so cvxpy canonicalises once and a re-solve only maps new parameter values.
+        self._G = cp.Parameter((T * n, nu))
+        self._h = cp.Parameter(T * n)
+        self._Lq = _psd_factor(self.Q)
+        Lr_bar = np.kron(np.eye(T), np.linalg.cholesky(self.R).T)
+        objective = cp.sum_squares(self._G @ self._U + self._h) + cp.sum_squares(Lr_bar @ self._U)
+        constraints = []
+        lo_idx = np.flatnonzero(np.isfinite(self._lo_bar))
+        hi_idx = np.flatnonzero(np.isfinite(self._hi_bar))
+        if lo_idx.size:
+            constraints.append(self._U[lo_idx] >= self._lo_bar[lo_idx])
+        if hi_idx.size:
+            constraints.append(self._U[hi_idx] <= self._hi_bar[hi_idx])
+        self.cvxpy_problem = cp.Problem(cp.Minimize(objective), constraints)
+
+    # ------------------------------------------------------------------ condensing
+
+    def _condense(self, z0: np.ndarray, A: np.ndarray, B: np.ndarray):
+        """Fill Γ ``(T, Dz, T*Du)`` and the free response ``Φ z0`` ``(T, Dz)`` in place."""
+        m, Gam, free = self.m, self._Gam, self._free
+        prev_z = z0
+        for k in range(A.shape[0]):
+            # Γ_{kj} = A_k Γ_{k-1,j} (j < k), Γ_{kk} = B_k;  (Φ z0)_k = A_k (Φ z0)_{k-1}
+            if k:
+                np.matmul(A[k], Gam[k - 1, :, : k * m], out=Gam[k, :, : k * m])
+            Gam[k, :, k * m:(k + 1) * m] = B[k]
+            free[k] = A[k] @ prev_z
+            prev_z = free[k]
+        return Gam, free
+
+    # ------------------------------------------------------------------ public
+
+    def _problem(self, z0, z_goal, A, B, source: str) -> _Problem:
+        T, n, m = self.config.horizon, self.n, self.m
+        A, B = _check_dynamics(A, B, T, n, m, source)
+        z0 = _as_array(z0, (n,), "z0", "the initial latent (Dz,)")
+        zg = _as_array(z_goal, (n,), "z_goal", "the goal latent (Dz,)")
+        return _Problem(z0, zg, A, B, self.Q, self.R, self.lo, self.hi)
+
+    def solve(self, z0, z_goal, A, B, warm_u=None) -> QPSolution:
+        """Solve eq. 14 once for the given dynamics.
+
+        Args:
+            z0: ``(Dz,)`` initial latent ``z_1``; z_goal: ``(Dz,)``.
+            A: ``(T, Dz, Dz)``, B: ``(T, Dz, Du)`` with ``T = config.horizon`` (plan steps).
+            warm_u: ``(T, Du)`` initial guess for the solver (the osqp backend warm-starts from
+                it; the cvxpy backend always warm-starts from its previous solution).
+        Returns:
+            :class:`QPSolution`. Raises :class:`MPCSolveError` when the solver fails.
+        """
+        t0 = time.perf_counter()
+        prob = self._problem(z0, z_goal, A, B, "solve():")
+        if warm_u is not None:
+            warm_u = _as_array(warm_u, (self.config.horizon, self.m), "warm_u")
+        Gam, free = self._condense(prob.z0, prob.A, prob.B)
+        T, n, nu = self.config.horizon, self.n, self._nu
+        c = free - prob.z_goal  # (T, Dz): Φ z0 - Z_g
+        if self.config.backend == "osqp":
+            QG = np.matmul(self.Q, Gam).reshape(T * n, nu)
+            G = Gam.reshape(T * n, nu)
+            # condensed eq. 14 (halved, as OSQP minimises ½ xᵀPx + qᵀx):
+            # P = Γᵀ Q̄ Γ + R̄,  q = Γᵀ Q̄ (Φ z0 - Z_g)
+            P = G.T @ QG + self._Rbar
+            q = QG.T @ c.reshape(T * n)
+            self._solver.update(Px=P[self._P_rows, self._P_cols], q=q)
+            if warm_u is not None:
+                self._solver.warm_start(x=warm_u.reshape(nu))
+            res = self._solver.solve(raise_error=False)
+            status = self._osqp_status.get(res.info.status_val)
+            if status is None:
+                raise MPCSolveError(
+                    f"OSQP status {res.info.status!r} after {res.info.iter} iterations"
+                )
+            u, iters = res.x, res.info.iter
+        else:
+            import cvxpy as cp
+
+            # G = Q̄^{1/2} Γ, h = Q̄^{1/2} (Φ z0 - Z_g), so ||G U + h||² = (Z - Z_g)ᵀ Q̄ (Z - Z_g)
+            self._G.value = np.matmul(self._Lq, Gam).reshape(T * n, nu)
+            self._h.value = (c @ self._Lq.T).reshape(T * n)
+            self.cvxpy_problem.solve(
+                solver=cp.OSQP, warm_start=True, eps_abs=self.config.eps_abs,
+                eps_rel=self.config.eps_rel, polishing=self.config.polish,
+                max_iter=self.config.solver_max_iter,
+            )
+            status = _cvxpy_status(self.cvxpy_problem)
+            u, iters = self._U.value, self.cvxpy_problem.solver_stats.num_iters or 0
+        return _finish(prob, np.asarray(u).reshape(T, self.m), status, iters, t0, self._bound_tol)
+
+    def reset(self) -> None:
+        """Forget the previous plan (start of a new episode)."""
+        self._last_u = None
+
+    def plan(self, z0, z_goal, linearize: Linearize, u_init=None) -> Plan:
+        """Re-linearise and re-solve eq. 14 until the plan settles (section III-C).
+
+        Round i: ``A, B = linearize(z0, u_i)``; ``u_{i+1} = solve(z0, z_goal, A, B, warm_u=u_i)``;
+        stop when ``max |u_{i+1} - u_i| < tol`` ("converged") or after ``max_iters`` rounds
+        ("max_iters"; the last QP solution is returned).
+
+        Args:
+            z0, z_goal: ``(Dz,)``.
+            linearize: ``(z0 (Dz,), u (T*r, Du)) -> (A (T*r, Dz, Dz), B (T*r, Dz, Du))``, the
+                model's matrices along the controls (``r = action_repeat``; the plan's controls
+                are passed repeated ``r`` times and the matrices composed per plan step).
+            u_init: ``(T, Du)`` first guess; default: the previous plan shifted by one step (its
+                last control repeated), or zeros after :meth:`reset`.
+        Returns:
+            :class:`Plan`.
+        """
+        t0 = time.perf_counter()
+        cfg = self.config
+        T, m, r = cfg.horizon, self.m, cfg.action_repeat
+        z0 = _as_array(z0, (self.n,), "z0", "the initial latent (Dz,)")
+        z_goal = _as_array(z_goal, (self.n,), "z_goal", "the goal latent (Dz,)")
+        if u_init is not None:
+            u = _as_array(u_init, (T, m), "u_init")
+        elif self._last_u is not None:
+            u = np.concatenate([self._last_u[1:], self._last_u[-1:]])
+        else:
+            u = np.zeros((T, m))
+        u = np.clip(u, self.lo, self.hi)
+        deltas, statuses, times, iters = [], [], [], []
+        lin_time = 0.0
+        converged = False
+        for _ in range(cfg.max_iters):
+            t_lin = time.perf_counter()
+            A, B = linearize(z0.copy(), np.repeat(u, r, axis=0))
+            lin_time += time.perf_counter() - t_lin
+            A, B = _check_dynamics(A, B, T * r, self.n, m, "linearize() returned")
+            if r > 1:
+                A, B = compose_action_repeat(A, B, r)
+            sol = self.solve(z0, z_goal, A, B, warm_u=u)
+            delta = float(np.max(np.abs(sol.u - u)))
+            u = sol.u
+            deltas.append(delta)
+            statuses.append(sol.status)
+            times.append(sol.solve_time_s)
+            iters.append(sol.solver_iters)
+            if delta < cfg.tol:
+                converged = True
+                break
+        self._last_u = u
+        return Plan(
+            u=u, z=sol.z, cost=sol.cost, converged=converged, iterations=len(deltas),
+            reason="converged" if converged else "max_iters", delta_u=tuple(deltas),
+            statuses=tuple(statuses), solve_times_s=tuple(times), solver_iters=tuple(iters),
+            linearize_time_s=lin_time, total_time_s=time.perf_counter() - t0,
+        )
