@@ -36,11 +36,11 @@ _EXPLORATION_STD_FRACTION = 1.0
 # cover fast swings; 3 rad/s at the bottom lifts the bob ~0.2 m.
 _MAX_INITIAL_SPEED = 3.0
 # Free camera on the hinge's side, looking along the hinge axis; at 1.4 m with MuJoCo's 45° fovy
-# the view spans 1.16 m, framing the full 1.1 m swing (pole 0.5 m + bob radius 0.05 m each way)
+# the view spans 1.16 m, framing the full 1.1 m swing (pole 0.5 m + bob radius 0.05 m each way).
 # The floor is hidden (moved to a geom group the camera does not draw): edge-on it would only
 # add a band of grid texture that carries no state.
 _CAMERA = dict(lookat=(0.0, 0.0, 0.6), distance=1.4, azimuth=90.0, elevation=0.0)
-_HIDDEN_GROUP = 5
+_HIDDEN_GROUP = 5  # MuJoCo draws geom groups 0-5; 5 is unused by the model
 # ITU-R BT.601 luma weights: RGB -> grayscale.
 _LUMA = np.array([0.299, 0.587, 0.114], dtype=np.float32)
 

@@ -1,0 +1,458 @@
+"""MCAP episode logs: schemas, a recoverable writer and a validating reader.
+
+One file per episode. Every message is JSON (``message_encoding="json"``) with a ``jsonschema``
+schema, which Foxglove and any MCAP reader open without generated code:
+
+- ``/camera/image``: ``foxglove.RawImage``, ``mono8``, ``data`` base64 — what the model saw.
+- ``/camera/image_clean``: the same frame before corruption (only when a corruption was applied).
+- ``/camera/corruption``: per-frame corruption label (kind, occurrence, rectangle).
+- ``/state``: ground truth ``{"step", "value": [...]}`` (names in the metadata), evaluation only.
+- ``/action``: ``{"step", "value": [...]}``, ``u_k`` logged halfway between ``x_k`` and ``x_{k+1}``.
+- any other topic (``/latent``, ``/alpha``, ``/mpc/plan``) through :meth:`EpisodeWriter.log`,
+  its schema inferred from the first payload.
+
+The episode's metadata record (name ``"episode"``) holds the task, seed, policy, corruption and
+any extra keys, each value JSON-encoded (MCAP metadata values are strings).
+
+Recovery: the writer writes ``NAME.mcap.part`` and closes each control step as its own CRC'd
+chunk, so a killed process leaves every finished step on disk; :meth:`EpisodeWriter.close`
+finishes the summary and renames the file to ``NAME.mcap`` (``os.replace``, atomic). The reader
+streams records without seeking, so it reads such a ``.part`` file, keeps every complete frame
+and reports how many were lost. A CRC mismatch inside the file is corruption, not truncation,
+and is an error naming the file and byte offset: skipping the chunk would silently splice two
+pieces of a trajectory together.
+"""
+from __future__ import annotations
+
+import base64
+import dataclasses
+import io
+import json
+import os
+import struct
+import warnings
+from typing import Any
+
+import numpy as np
+from mcap.records import Channel, Chunk, Footer, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap.writer import Writer
+
+__all__ = [
+    "EpisodeWriter",
+    "Episode",
+    "read_episode",
+    "CorruptLogError",
+    "TruncatedLogWarning",
+    "IMAGE_TOPIC",
+    "CLEAN_IMAGE_TOPIC",
+    "CORRUPTION_TOPIC",
+    "STATE_TOPIC",
+    "ACTION_TOPIC",
+]
+
+IMAGE_TOPIC = "/camera/image"
+CLEAN_IMAGE_TOPIC = "/camera/image_clean"
+CORRUPTION_TOPIC = "/camera/corruption"
+STATE_TOPIC = "/state"
+ACTION_TOPIC = "/action"
+_MAGIC = b"\x89MCAP0\r\n"
+_PART = ".part"
+
+# foxglove.RawImage as Foxglove's JSON-schema definitions give it (bytes as base64 strings).
+_RAW_IMAGE_SCHEMA = {
+    "title": "foxglove.RawImage",
+    "description": "A raw image",
+    "type": "object",
+    "properties": {
+        "timestamp": {
+            "type": "object",
+            "title": "time",
+            "properties": {"sec": {"type": "integer", "minimum": 0},
+                           "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}},
+        },
+        "frame_id": {"type": "string"},
+        "width": {"type": "integer", "minimum": 0},
+        "height": {"type": "integer", "minimum": 0},
+        "encoding": {"type": "string"},
+        "step": {"type": "integer", "minimum": 0},
+        "data": {"type": "string", "contentEncoding": "base64"},
+    },
+}
+_VECTOR_SCHEMA = {
+    "type": "object",
+    "properties": {"step": {"type": "integer"},
+                   "value": {"type": "array", "items": {"type": "number"}}},
+}
+
+
+class CorruptLogError(ValueError):
+    """An MCAP log whose bytes fail a CRC or do not parse where the file is complete."""
+
+
+class TruncatedLogWarning(UserWarning):
+    """An episode log ended early (the writer was killed); complete frames were recovered."""
+
+
+def _ns(t: float) -> int:
+    return int(round(t * 1e9))
+
+
+def _infer_schema(value: Any) -> dict:
+    """A JSON schema describing ``value``'s structure (for a topic's first payload)."""
+    if isinstance(value, bool):
+        return {"type": "boolean"}
+    if isinstance(value, (int, np.integer)):
+        return {"type": "integer"}
+    if isinstance(value, (float, np.floating)):
+        return {"type": "number"}
+    if isinstance(value, str):
+        return {"type": "string"}
+    if isinstance(value, (list, tuple, np.ndarray)):
+        items = [_infer_schema(v) for v in value]
+        return {"type": "array", "items": items[0] if items else {}}
+    if isinstance(value, dict):
+        return {"type": "object", "properties": {str(k): _infer_schema(v) for k, v in value.items()}}
+    if value is None:
+        return {"type": "null"}
+    raise ValueError(f"cannot log a {type(value).__name__} as JSON: {value!r}")
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    return value
+
+
+class EpisodeWriter:
+    """Writes one episode to ``path`` (``NAME.mcap``) through ``NAME.mcap.part``.
+
+    Args:
+        path: final file name, ending in ``.mcap``.
+        metadata: the episode record (task, seed, policy, corruption, n_frames, ...); values are
+            any JSON-serialisable objects.
+
+    Use as a context manager; leaving the block with an exception keeps the ``.part`` file
+    (recoverable) instead of publishing it.
+    """
+
+    def __init__(self, path: str | os.PathLike, metadata: dict):
+        self.path = os.fspath(path)
+        if not self.path.endswith(".mcap"):
+            raise ValueError(f"episode logs end in .mcap, got {self.path!r}")
+        self.part_path = self.path + _PART
+        os.makedirs(os.path.dirname(os.path.abspath(self.path)), exist_ok=True)
+        self._file = open(self.part_path, "wb")
+        # Chunks are closed by flush() once per control step (recoverable granularity), so the
+        # size threshold only matters for unusually large steps.
+        self._writer = Writer(self._file, chunk_size=4 << 20, enable_data_crcs=True)
+        self._writer.start(profile="", library="lgssm-ppl")
+        self._channels: dict[str, int] = {}
+        self._writer.add_metadata("episode", {str(k): json.dumps(_jsonable(v)) for k, v in metadata.items()})
+        self._writer.flush()
+        self._closed = False
+
+    def _channel(self, topic: str, schema_name: str, schema: dict) -> int:
+        channel = self._channels.get(topic)
+        if channel is None:
+            schema_id = self._writer.register_schema(
+                name=schema_name, encoding="jsonschema", data=json.dumps(schema).encode()
+            )
+            channel = self._writer.register_channel(topic=topic, message_encoding="json", schema_id=schema_id)
+            self._channels[topic] = channel
+        return channel
+
+    def _write(self, channel: int, payload: dict, t: float) -> None:
+        if self._closed:
+            raise ValueError(f"episode log {self.path!r} is already closed")
+        ns = _ns(t)
+        self._writer.add_message(channel, log_time=ns, publish_time=ns,
+                                 data=json.dumps(payload, separators=(",", ":")).encode())
+
+    def log(self, topic: str, payload: dict, t: float, schema: dict | None = None) -> None:
+        """Log a JSON ``payload`` on ``topic`` at time ``t`` (seconds); schema from first use.
+
+        Args:
+            topic: e.g. ``"/latent"``.
+            payload: dict of JSON values or numpy arrays (converted to lists).
+            t: log time in seconds of simulated time.
+            schema: JSON schema for the topic; inferred from this payload when ``None``.
+        """
+        if not isinstance(payload, dict):
+            raise ValueError(f"payload for {topic!r} must be a dict, got {type(payload).__name__}")
+        payload = _jsonable(payload)
+        if topic not in self._channels:
+            schema = schema or _infer_schema(payload)
+            self._channel(topic, "lgssm_ppl" + topic.replace("/", "."), schema)
+        self._write(self._channels[topic], payload, t)
+
+    def log_vector(self, topic: str, step: int, value: np.ndarray, t: float) -> None:
+        """Log ``{"step": step, "value": value}`` (``/action``, ``/state``)."""
+        value = np.asarray(value, dtype=np.float64)
+        if value.ndim != 1:
+            raise ValueError(f"{topic} values are vectors (D,), got shape {value.shape}")
+        self.log(topic, {"step": int(step), "value": value.tolist()}, t, schema=_VECTOR_SCHEMA)
+
+    def log_image(self, topic: str, image: np.ndarray, t: float, frame_id: str = "camera") -> None:
+        """Log a uint8 ``(H, W)`` grayscale image as ``foxglove.RawImage`` (``mono8``)."""
+        image = np.asarray(image)
+        if image.dtype != np.uint8 or image.ndim != 2:
+            raise ValueError(f"images are logged as mono8: uint8 (H, W), got {image.dtype} {image.shape}")
+        H, W = image.shape
+        ns = _ns(t)
+        payload = {
+            "timestamp": {"sec": ns // 10**9, "nsec": ns % 10**9},
+            "frame_id": frame_id,
+            "width": W,
+            "height": H,
+            "encoding": "mono8",
+            "step": W,
+            "data": base64.b64encode(np.ascontiguousarray(image).tobytes()).decode("ascii"),
+        }
+        channel = self._channel(topic, "foxglove.RawImage", _RAW_IMAGE_SCHEMA)
+        self._write(channel, payload, t)
+
+    def flush(self) -> None:
+        """Close the current chunk and hand it to the OS: everything so far survives a kill."""
+        self._writer.flush()
+
+    def close(self) -> str:
+        """Write the summary and publish the file as ``path``; returns ``path``."""
+        if not self._closed:
+            self._writer.finish()
+            self._file.close()
+            os.replace(self.part_path, self.path)
+            self._closed = True
+        return self.path
+
+    def abort(self) -> None:
+        """Stop writing, keeping the ``.part`` file with every flushed step."""
+        if not self._closed:
+            self._file.close()
+            self._closed = True
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
+
+
+@dataclasses.dataclass
+class Episode:
+    """One episode read back from its log.
+
+    Attributes:
+        path: the file read.
+        metadata: the ``"episode"`` metadata record, values decoded from JSON.
+        images: uint8 ``(T, H, W)``, what the policy saw (``/camera/image``).
+        clean_images: uint8 ``(T, H, W)`` before corruption, or ``None`` when none was applied.
+        actions: float64 ``(T-1, Du)``; ``actions[k]`` moved ``x_k`` to ``x_{k+1}``.
+        states: float64 ``(T, Ds)`` ground truth.
+        times: float64 ``(T,)`` frame times in seconds.
+        topics: every other topic: ``topic -> [(t, payload), ...]`` in log order.
+        complete: the file was closed properly (footer and CRCs checked).
+        lost_frames: frames the metadata announced but the file did not hold (0 when complete).
+    """
+
+    path: str
+    metadata: dict
+    images: np.ndarray
+    clean_images: np.ndarray | None
+    actions: np.ndarray
+    states: np.ndarray
+    times: np.ndarray
+    topics: dict
+    complete: bool
+    lost_frames: int
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.images.shape[0])
+
+
+def _decode_image(payload: dict, path: str) -> np.ndarray:
+    if payload.get("encoding") != "mono8":
+        raise CorruptLogError(f"{path}: expected mono8 images, found encoding {payload.get('encoding')!r}")
+    H, W, step = payload["height"], payload["width"], payload["step"]
+    raw = np.frombuffer(base64.b64decode(payload["data"]), dtype=np.uint8)
+    if raw.size != H * step:
+        raise CorruptLogError(f"{path}: image holds {raw.size} bytes, expected {H}x{step}")
+    return raw.reshape(H, step)[:, :W]
+
+
+def _record_end(f: io.BufferedReader, start: int) -> int | None:
+    """End offset of the record starting at ``start`` (``None`` if its header is cut off).
+
+    Restores the file position, so the stream reader reading ``f`` is not disturbed.
+    """
+    here = f.tell()
+    f.seek(start)
+    header = f.read(9)
+    f.seek(here)
+    if len(header) < 9:
+        return None
+    _, length = struct.unpack("<BQ", header)
+    return start + 9 + length
+
+
+def _iter_records(path: str):
+    """Yield ``(record, offset)`` in file order, chunks opened; returns ``(complete, truncated_at)``.
+
+    A record that runs past the end of the file is truncation (the writer was killed) when the
+    file does not end in the MCAP magic; in a file that does (a closed one) it is corruption.
+    """
+    size = os.path.getsize(path)
+    with open(path, "rb") as f:
+        head = f.read(len(_MAGIC))
+        if head != _MAGIC:
+            raise ValueError(
+                f"{path} is not an MCAP file: it starts with {head[:8]!r}, not the MCAP magic "
+                f"{_MAGIC!r}"
+            )
+        f.seek(max(size - len(_MAGIC), 0))
+        closed = size >= 2 * len(_MAGIC) and f.read(len(_MAGIC)) == _MAGIC
+        f.seek(0)
+        reader = StreamReader(f, emit_chunks=True, validate_crcs=True, record_size_limit=size)
+        records = reader.records
+        offset = len(_MAGIC)
+
+        def cut_off() -> bool:
+            end = _record_end(f, offset)
+            return end is None or end > size
+
+        def corrupt(what: str, err: Exception) -> CorruptLogError:
+            return CorruptLogError(
+                f"{path}: {what} at byte offset {offset} ({type(err).__name__}: {err}); the "
+                f"file is damaged, not truncated, so it is not recovered"
+            )
+
+        while True:
+            try:
+                record = next(records)
+            except StopIteration:
+                return True, None
+            except Exception as err:  # noqa: BLE001 - classified as truncation or corruption
+                if cut_off() and not closed:
+                    return False, offset
+                raise corrupt("corrupt MCAP record", err) from err
+            if cut_off():
+                if closed:
+                    raise corrupt("record longer than the file", EOFError(f"file has {size} bytes"))
+                return False, offset
+            if isinstance(record, Chunk):
+                try:
+                    inner = breakup_chunk(record, validate_crc=True)
+                except Exception as err:  # noqa: BLE001 - a chunk failing its CRC or decompression
+                    raise corrupt("chunk failing its CRC or decompression", err) from err
+                for r in inner:
+                    yield r, offset
+            else:
+                yield record, offset
+            if isinstance(record, Footer):
+                return True, None
+            offset = f.tell()
+
+
+def read_episode(path: str | os.PathLike) -> Episode:
+    """Read an episode log, validating CRCs; recovers the complete frames of a truncated file.
+
+    Args:
+        path: ``NAME.mcap`` or an unfinished ``NAME.mcap.part``.
+
+    Returns:
+        an :class:`Episode`; when the file is truncated, ``complete`` is ``False``,
+        ``lost_frames`` counts the missing frames and a :class:`TruncatedLogWarning` is issued.
+
+    Raises:
+        FileNotFoundError: no such file.
+        ValueError: not an MCAP file, or not an episode log (no ``"episode"`` metadata).
+        CorruptLogError: a CRC mismatch or unparsable record inside the file.
+    """
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        hint = f" (an unfinished {path + _PART} exists)" if os.path.exists(path + _PART) else ""
+        raise FileNotFoundError(f"no episode log {path}{hint}")
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    messages: dict[str, list[tuple[int, dict]]] = {}
+    metadata = None
+    records = _iter_records(path)
+    while True:
+        try:
+            record, offset = next(records)
+        except StopIteration as stop:
+            complete, truncated_at = stop.value
+            break
+        if isinstance(record, Schema):
+            schemas[record.id] = record
+        elif isinstance(record, Channel):
+            channels[record.id] = record
+        elif isinstance(record, Metadata) and record.name == "episode" and metadata is None:
+            metadata = {k: json.loads(v) for k, v in record.metadata.items()}
+        elif isinstance(record, Message):
+            channel = channels.get(record.channel_id)
+            if channel is None:
+                raise CorruptLogError(f"{path}: message at offset {offset} on unknown channel {record.channel_id}")
+            try:
+                payload = json.loads(record.data)
+            except ValueError as err:
+                raise CorruptLogError(f"{path}: message at offset {offset} on {channel.topic} is not JSON") from err
+            messages.setdefault(channel.topic, []).append((record.log_time, payload))
+    if metadata is None and not complete:
+        raise ValueError(f"{path} is truncated at byte {truncated_at}, before its episode metadata: "
+                         f"nothing to recover")
+    if metadata is None:
+        raise ValueError(f"{path} is an MCAP file but not an episode log: it has no 'episode' metadata")
+
+    images = [_decode_image(p, path) for _, p in messages.pop(IMAGE_TOPIC, [])]
+    clean = [_decode_image(p, path) for _, p in messages.pop(CLEAN_IMAGE_TOPIC, [])] \
+        if CLEAN_IMAGE_TOPIC in messages else None
+    states = messages.pop(STATE_TOPIC, [])
+    actions = messages.pop(ACTION_TOPIC, [])
+    # A frame is complete once its image (and clean image) and state are on disk.
+    T = min(len(images), len(states), len(clean) if clean is not None else len(images))
+    announced = int(metadata.get("n_frames", T))
+    lost = max(0, announced - T) if not complete else 0
+    if complete and (T != announced or len(actions) != max(T - 1, 0)):
+        raise CorruptLogError(
+            f"{path}: closed log holds {T} frames and {len(actions)} actions, but its metadata "
+            f"announces {announced} frames"
+        )
+    if not complete:
+        warnings.warn(
+            f"{path} is truncated at byte {truncated_at} (writer stopped early): recovered "
+            f"{T} complete frames of {announced}; {lost} lost",
+            TruncatedLogWarning,
+            stacklevel=2,
+        )
+    H, W = metadata.get("image_shape", [1, 0, 0])[-2:]
+    Du = int(metadata.get("action_dim", len(actions[0][1]["value"]) if actions else 0))
+    Ds = len(metadata.get("state_names", states[0][1]["value"] if states else []))
+
+    def frames(imgs):
+        return np.stack(imgs[:T]) if T else np.zeros((0, H, W), np.uint8)
+
+    action_array = np.array([p["value"] for _, p in actions[:max(T - 1, 0)]], dtype=np.float64)
+    return Episode(
+        path=path,
+        metadata=metadata,
+        images=frames(images),
+        clean_images=frames(clean) if clean is not None else None,
+        actions=action_array.reshape(max(T - 1, 0), Du),
+        states=np.array([p["value"] for _, p in states[:T]], dtype=np.float64).reshape(T, Ds),
+        times=np.array([t for t, _ in states[:T]], dtype=np.float64) * 1e-9,
+        topics={topic: [(t * 1e-9, p) for t, p in msgs] for topic, msgs in messages.items()},
+        complete=complete,
+        lost_frames=lost,
+    )
+

@@ -1,0 +1,226 @@
+"""Image corruptions applied to what the model sees, never to the simulator (section IV).
+
+Kinds, on a uint8 ``(H, W)`` frame ``x`` scaled to [0, 1]:
+
+- ``noise``: ``clip(x + ε, 0, 1)``, ``ε ~ N(noise_mean, noise_std²)`` per pixel (default N(0, 0.25²)).
+- ``abs_noise``: ``clip(x + |ε|, 0, 1)``, the authors' released variant (default ``|N(0.25, 0.25²)|``).
+- ``obstruction``: a white rectangle with sides in [``min_side``, ``max_side``] px whose top-left
+  corner is offset by [0, ``max_offset``] px from the image's (released code: 12-47 and 0-23 px).
+- ``drop``: an all-black frame (a dropped camera frame).
+
+Schedule (section IV-B): ``N_o`` occurrences, each ``D`` consecutive frames, placed uniformly at
+random without overlap in frames ``[first, T)``; one occurrence keeps one rectangle for its ``D``
+frames (an object in front of the camera). ``N_o = None`` corrupts every frame from ``first``
+on, each with its own rectangle. Everything is a function of the seed; the clean frame is never
+modified (a corrupted copy is returned).
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["Corruption", "CorruptionPlan", "KINDS"]
+
+KINDS = ("noise", "abs_noise", "obstruction", "drop")
+# Per-kind noise defaults: plain zero-mean noise, and the released code's |N(0.25, 0.25)|.
+_NOISE_DEFAULTS = {"noise": (0.0, 0.25), "abs_noise": (0.25, 0.25)}
+
+
+@dataclass(frozen=True)
+class Corruption:
+    """What to corrupt and how often; serialisable (:meth:`to_dict`, :meth:`parse`, ``str``).
+
+    Attributes:
+        kind: one of :data:`KINDS`.
+        N_o: number of occurrences, or ``None`` for every frame.
+        D: frames per occurrence.
+        first: earliest frame an occurrence may cover.
+        noise_mean, noise_std: parameters of ``ε`` for the noise kinds (``None``: kind default).
+        min_side, max_side, max_offset: obstruction geometry in pixels.
+    """
+
+    kind: str = "obstruction"
+    N_o: int | None = None
+    D: int = 1
+    first: int = 0
+    noise_mean: float | None = None
+    noise_std: float | None = None
+    min_side: int = 12
+    max_side: int = 47
+    max_offset: int = 23
+
+    def __post_init__(self):
+        if self.kind not in KINDS:
+            raise ValueError(f"unknown corruption kind {self.kind!r}; known kinds: {', '.join(KINDS)}")
+        mean, std = _NOISE_DEFAULTS.get(self.kind, (None, None))
+        if self.noise_mean is None:
+            object.__setattr__(self, "noise_mean", mean)
+        if self.noise_std is None:
+            object.__setattr__(self, "noise_std", std)
+        if self.kind in _NOISE_DEFAULTS and not self.noise_std > 0:
+            raise ValueError(f"noise_std must be > 0, got {self.noise_std}")
+        if self.N_o is not None and self.N_o < 0:
+            raise ValueError(f"N_o must be >= 0 or None (every frame), got {self.N_o}")
+        if self.D < 1 or self.first < 0:
+            raise ValueError(f"need D >= 1 and first >= 0, got D={self.D}, first={self.first}")
+        if not 1 <= self.min_side <= self.max_side or self.max_offset < 0:
+            raise ValueError(
+                f"need 1 <= min_side <= max_side and max_offset >= 0, got min_side={self.min_side}, "
+                f"max_side={self.max_side}, max_offset={self.max_offset}"
+            )
+
+    @classmethod
+    def parse(cls, spec: str) -> "Corruption":
+        """From a CLI string ``"kind=obstruction,N_o=2,D=2"``; unknown keys and bad values raise."""
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        values: dict[str, object] = {}
+        for item in filter(None, (s.strip() for s in spec.split(","))):
+            key, sep, text = item.partition("=")
+            key, text = key.strip(), text.strip()
+            if not sep or key not in fields:
+                raise ValueError(
+                    f"bad corruption setting {item!r} in {spec!r}: expected KEY=VALUE with KEY one "
+                    f"of {', '.join(fields)}"
+                )
+            values[key] = _parse_value(key, text, spec)
+        return cls(**values)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Corruption":
+        """Inverse of :meth:`to_dict` (e.g. from an episode's metadata)."""
+        unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
+        if unknown:
+            raise ValueError(f"unknown corruption setting(s) {sorted(unknown)} in {d}")
+        return cls(**d)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def __str__(self) -> str:
+        return ",".join(f"{k}={'none' if v is None else v}" for k, v in self.to_dict().items())
+
+    def plan(self, n_frames: int, image_shape: tuple[int, int], rng: np.random.Generator) -> "CorruptionPlan":
+        """Draw the schedule and the obstruction rectangles for an episode of ``n_frames``.
+
+        Args:
+            n_frames: ``T``.
+            image_shape: ``(H, W)``.
+            rng: the only source of randomness (the plan also draws a seed for the noise).
+
+        Returns:
+            a :class:`CorruptionPlan`, applied frame by frame as frames arrive (closed loop).
+        """
+        H, W = image_shape
+        span = n_frames - self.first
+        if self.N_o is None:
+            starts = list(range(self.first, n_frames))
+            duration = 1
+        else:
+            duration = self.D
+            free = span - self.N_o * self.D
+            if free < 0:
+                raise ValueError(
+                    f"{self.N_o} occurrences of {self.D} frames do not fit in frames "
+                    f"[{self.first}, {n_frames}); lower N_o or D, or use longer episodes"
+                )
+            # Uniform non-overlapping placement: choose which of the free + N_o slots are
+            # occurrences (stars and bars), then stretch each chosen slot to D frames.
+            chosen = np.sort(rng.choice(free + self.N_o, size=self.N_o, replace=False))
+            starts = [self.first + int(c) - i + i * self.D for i, c in enumerate(chosen)]
+        labels = [{"kind": "none", "occurrence": -1, "rect": None} for _ in range(n_frames)]
+        for i, s in enumerate(starts):
+            rect = self._rectangle(H, W, rng) if self.kind == "obstruction" else None
+            for k in range(s, min(s + duration, n_frames)):
+                labels[k] = {"kind": self.kind, "occurrence": i, "rect": rect}
+        return CorruptionPlan(self, labels, int(rng.integers(2**63)))
+
+    def _rectangle(self, H: int, W: int, rng: np.random.Generator) -> list[int]:
+        """``[top, left, height, width]`` clipped to the image."""
+        top, left = (int(v) for v in rng.integers(0, self.max_offset + 1, size=2))
+        h, w = (int(v) for v in rng.integers(self.min_side, self.max_side + 1, size=2))
+        return [top, left, max(0, min(h, H - top)), max(0, min(w, W - left))]
+
+    def apply(self, images: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, list[dict]]:
+        """Corrupt a whole episode at once.
+
+        Args:
+            images: uint8 ``(T, H, W)``; not modified.
+            rng: source of the schedule and noise.
+
+        Returns:
+            corrupted uint8 ``(T, H, W)`` and per-frame labels (see :class:`CorruptionPlan`).
+        """
+        images = _check_frames(images, ndim=3)
+        plan = self.plan(images.shape[0], images.shape[1:], rng)
+        return np.stack([plan.apply(k, x) for k, x in enumerate(images)]), plan.labels
+
+
+@dataclass(frozen=True)
+class CorruptionPlan:
+    """One episode's drawn corruption schedule.
+
+    Attributes:
+        corruption: the spec it was drawn from.
+        labels: per frame ``{"kind": "none" | kind, "occurrence": i or -1,
+            "rect": [top, left, h, w] or None}``.
+        noise_seed: seed of frame ``k``'s noise (``default_rng((noise_seed, k))``), so a frame's
+            noise does not depend on which frames were corrupted before it.
+    """
+
+    corruption: Corruption
+    labels: list
+    noise_seed: int
+
+    @property
+    def corrupted(self) -> np.ndarray:
+        """bool ``(T,)``: which frames the plan corrupts."""
+        return np.array([lab["kind"] != "none" for lab in self.labels])
+
+    def apply(self, k: int, image: np.ndarray) -> np.ndarray:
+        """Frame ``k`` as the model sees it: a corrupted copy of uint8 ``(H, W)`` ``image``."""
+        image = _check_frames(image, ndim=2)
+        if not 0 <= k < len(self.labels):
+            raise ValueError(f"frame {k} is outside this plan's {len(self.labels)} frames")
+        label = self.labels[k]
+        kind = label["kind"]
+        if kind == "none":
+            return image.copy()
+        if kind == "drop":
+            return np.zeros_like(image)
+        if kind == "obstruction":
+            top, left, h, w = label["rect"]
+            out = image.copy()
+            out[top:top + h, left:left + w] = 255
+            return out
+        c = self.corruption
+        eps = np.random.default_rng((self.noise_seed, k)).normal(c.noise_mean, c.noise_std, image.shape)
+        if kind == "abs_noise":
+            eps = np.abs(eps)
+        x = image.astype(np.float64) / 255.0 + eps
+        return np.rint(np.clip(x, 0.0, 1.0) * 255.0).astype(np.uint8)
+
+
+def _check_frames(images: np.ndarray, ndim: int) -> np.ndarray:
+    images = np.asarray(images)
+    if images.dtype != np.uint8 or images.ndim != ndim:
+        want = "(T, H, W)" if ndim == 3 else "(H, W)"
+        raise ValueError(
+            f"corruptions act on uint8 mono8 frames {want}, got {images.dtype} {images.shape}; "
+            f"convert float images with np.rint(x * 255).astype(np.uint8)"
+        )
+    return images
+
+
+def _parse_value(key: str, text: str, spec: str):
+    if text.lower() == "none" and key in ("N_o", "noise_mean", "noise_std"):
+        return None
+    try:
+        if key == "kind":
+            return text
+        if key in ("noise_mean", "noise_std"):
+            return float(text)
+        return int(text)
+    except ValueError:
+        raise ValueError(f"corruption setting {key}={text!r} in {spec!r} is not a number") from None
