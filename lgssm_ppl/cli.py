@@ -16,6 +16,7 @@ from lgssm_ppl.plugins import UnknownPluginError
 
 # Modules contributing subcommands, in the order `lgssm --help` lists them.
 COMMAND_MODULES = (
+    "lgssm_ppl.report",
 )
 
 
