@@ -1,0 +1,218 @@
+"""UR10 visual reacher: the 2-D reaching task of section IV-B (SenseAct's UR-Reacher-2).
+
+Generative program of one step: frame ``x_k`` is rendered by a fixed side camera; the commanded
+velocities ``u_k = (q̇2*, q̇3*)`` of the shoulder-lift and elbow joints, clipped to ±0.5 rad/s, are
+held for ``control_period = 0.5`` s by velocity servos while the other four joints are held at
+``HOME`` by position servos; this gives ``x_{k+1}``. The arm's own weight is compensated (as the
+robot's controller does), so the servos only fight inertia and the joints track their commands.
+Joints 2 and 3 stay inside ``WORKSPACE_LOW..WORKSPACE_HIGH``, a box where the whole arm is in
+frame and clear of the floor. The ground truth ``(q2, q3, q̇2, q̇3)`` is for evaluation only.
+
+The model (``ur10/ur10.xml``, ``ur10/scene.xml``) is built from the published UR10 DH table;
+``ur10/README.md`` says where each number came from.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Callable
+
+import mujoco
+import numpy as np
+
+from lgssm_ppl.plugins import TASKS
+from lgssm_ppl.tasks.base import Task, check_action, gaussian_exploration
+
+__all__ = ["UR10ReacherTask", "SCENE_XML", "HOME", "WORKSPACE_LOW", "WORKSPACE_HIGH"]
+
+SCENE_XML = Path(__file__).with_name("ur10") / "scene.xml"
+CAMERA = "side"
+
+JOINTS = (
+    "shoulder_pan_joint",
+    "shoulder_lift_joint",
+    "elbow_joint",
+    "wrist_1_joint",
+    "wrist_2_joint",
+    "wrist_3_joint",
+)
+# Joints 2 and 3 are commanded; the others are held.
+MOVED = (1, 2)
+HELD = (0, 3, 4, 5)
+
+# Home pose (rad), joints 1..6. Joint 1 at 0 puts the arm's plane of motion at world y = 0,
+# facing the camera; wrist 1 at -90° continues wrist 2 along the forearm and wrist 2 at 90°
+# points the flange at right angles to it, so the tool reads as a hook in the image.
+# Joints 2 and 3 at HOME are the centre of the workspace and the default goal.
+HOME = np.deg2rad([0.0, -90.0, -70.0, -90.0, 90.0, 0.0])
+
+# Safe box for (q2, q3), rad: upper arm 60°..120° above horizontal, forearm between pointing up
+# and 20° below horizontal. Over the whole box every moving geom stays > 4 cm above the floor
+# and inside the camera frame (tests/test_ur10.py checks both).
+WORKSPACE_LOW = np.deg2rad([-120.0, -110.0])
+WORKSPACE_HIGH = np.deg2rad([-60.0, -30.0])
+# Random starts are drawn this far inside the box, so an exploration episode (whose drift has
+# a standard deviation of about 0.3 rad over 15 frames) rarely reaches a wall.
+START_MARGIN = np.deg2rad(10.0)
+
+SPEED_LIMIT = 0.5  # rad/s on joints 2 and 3 (section IV-B)
+EXPLORATION_STD = 0.1  # rad/s, u ~ N(0, 0.1²) per joint (reference-settings.md)
+ACTION_REPEAT = 3  # each exploration draw is held for 3 steps
+
+# Luma of ITU-R BT.601, the usual RGB -> grayscale weights.
+_LUMA = np.array([0.299, 0.587, 0.114], dtype=np.float32)
+
+
+@TASKS.register("ur10")
+class UR10ReacherTask(Task):
+    """Velocity control of UR10 joints 2 and 3 from 64x64 grayscale side views.
+
+    Attributes:
+        model, data: the ``mujoco.MjModel`` / ``mujoco.MjData`` being simulated (read them; the
+            task owns writes).
+    """
+
+    name = "ur10"
+    action_dim = 2
+    state_names = ("shoulder_lift_angle", "elbow_angle", "shoulder_lift_velocity", "elbow_velocity")
+    control_period = 0.5
+    episode_length = 15
+
+    def __init__(self, image_size: int = 64, **options):
+        super().__init__(image_size, **options)
+        self.model = mujoco.MjModel.from_xml_path(str(SCENE_XML))
+        self.data = mujoco.MjData(self.model)
+        m = self.model
+        self._qpos = np.array([m.jnt_qposadr[m.joint(j).id] for j in JOINTS])
+        self._qvel = np.array([m.jnt_dofadr[m.joint(j).id] for j in JOINTS])
+        # The robot file keeps the published ±360° limits; the task narrows joints 2 and 3.
+        for i, lo, hi in zip(MOVED, WORKSPACE_LOW, WORKSPACE_HIGH):
+            m.jnt_range[m.joint(JOINTS[i]).id] = (lo, hi)
+        self._act = np.array([m.actuator(n).id for n in (
+            "shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_2", "wrist_3"
+        )])
+        self._substeps = int(round(self.control_period / m.opt.timestep))
+        if not np.isclose(self._substeps * m.opt.timestep, self.control_period):
+            raise ValueError(
+                f"timestep {m.opt.timestep} does not divide the control period {self.control_period}"
+            )
+        size = self.image_shape[1]
+        m.vis.global_.offwidth = max(m.vis.global_.offwidth, size)
+        m.vis.global_.offheight = max(m.vis.global_.offheight, size)
+        self._renderer = mujoco.Renderer(m, size, size)
+        for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION,
+                     mujoco.mjtRndFlag.mjRND_SKYBOX):
+            self._renderer.scene.flags[flag] = False
+        self._camera = m.camera(CAMERA).id
+        self._rgb = np.empty((size, size, 3), dtype=np.uint8)
+        self._low = np.full(2, -SPEED_LIMIT)
+        self._high = np.full(2, SPEED_LIMIT)
+        self.reset(seed=0)
+
+    def reset(self, seed: int | None = None, state: np.ndarray | None = None) -> None:
+        """Start at ``state = (q2, q3, q̇2, q̇3)``, or at a uniform random ``(q2, q3)`` at rest.
+
+        Args:
+            seed: seed of the random start, drawn uniformly from the workspace box shrunk by
+                ``START_MARGIN`` (``None``: fresh entropy). Ignored when ``state`` is given.
+            state: float ``(4,)``; positions must lie in the workspace box, speeds within
+                the speed limit.
+        """
+        mujoco.mj_resetData(self.model, self.data)
+        q = HOME.copy()
+        qd = np.zeros(6)
+        if state is None:
+            rng = np.random.default_rng(seed)
+            q[list(MOVED)] = rng.uniform(WORKSPACE_LOW + START_MARGIN, WORKSPACE_HIGH - START_MARGIN)
+        else:
+            state = self._check_state(state)
+            q[list(MOVED)] = state[:2]
+            qd[list(MOVED)] = state[2:]
+        self.data.qpos[self._qpos] = q
+        self.data.qvel[self._qvel] = qd
+        self.data.ctrl[self._act] = np.where(np.isin(np.arange(6), MOVED), qd, q)
+        mujoco.mj_forward(self.model, self.data)
+
+    def _check_state(self, state) -> np.ndarray:
+        state = np.asarray(state, dtype=np.float64)
+        if state.shape != (4,):
+            raise ValueError(
+                f"task 'ur10' expects a state (q2, q3, q2_dot, q3_dot) of shape (4,), got "
+                f"{state.shape}; goal_state() and start_configurations() give valid ones"
+            )
+        if not np.all(np.isfinite(state)):
+            raise ValueError(f"task 'ur10' got a non-finite state {state.tolist()}")
+        q, qd = state[:2], state[2:]
+        if np.any(q < WORKSPACE_LOW) or np.any(q > WORKSPACE_HIGH):
+            raise ValueError(
+                f"task 'ur10': joint positions {q.tolist()} rad lie outside the workspace box "
+                f"[{WORKSPACE_LOW.tolist()}, {WORKSPACE_HIGH.tolist()}]"
+            )
+        if np.any(np.abs(qd) > SPEED_LIMIT):
+            raise ValueError(
+                f"task 'ur10': joint speeds {qd.tolist()} rad/s exceed the limit {SPEED_LIMIT}"
+            )
+        return state
+
+    def step(self, u: np.ndarray) -> None:
+        """Hold the commanded joint-2/3 velocities ``u`` (``(2,)`` rad/s) for 0.5 s.
+
+        Raises:
+            RuntimeError: MuJoCo reported a simulation warning (instability, contact overflow).
+        """
+        self.data.ctrl[self._act[list(MOVED)]] = check_action(self, u)
+        mujoco.mj_step(self.model, self.data, nstep=self._substeps)
+        warned = [
+            f"{mujoco.mjtWarning(i).name} x{w.number}"
+            for i, w in enumerate(self.data.warning) if w.number > 0
+        ]
+        if warned:
+            raise RuntimeError(f"task 'ur10': MuJoCo warned during step: {', '.join(warned)}")
+
+    def render(self) -> np.ndarray:
+        """The side camera's view, uint8 ``(H, W)`` grayscale (BT.601 luma)."""
+        self._renderer.update_scene(self.data, camera=self._camera)
+        self._renderer.render(out=self._rgb)
+        return np.rint(self._rgb @ _LUMA).astype(np.uint8)
+
+    def state(self) -> np.ndarray:
+        """``(q2, q3, q̇2, q̇3)``, float64 ``(4,)``, rad and rad/s."""
+        return np.concatenate([
+            self.data.qpos[self._qpos[list(MOVED)]], self.data.qvel[self._qvel[list(MOVED)]]
+        ])
+
+    def joint_positions(self) -> np.ndarray:
+        """All six joint angles, float64 ``(6,)`` rad (joints 1..6)."""
+        return self.data.qpos[self._qpos].copy()
+
+    @property
+    def action_low(self) -> np.ndarray:
+        return self._low.copy()
+
+    @property
+    def action_high(self) -> np.ndarray:
+        return self._high.copy()
+
+    def exploration_policy(self, rng: np.random.Generator) -> Callable[[int], np.ndarray]:
+        """``u ~ N(0, 0.1² I)`` rad/s held for 3 steps, clipped to ±0.5 rad/s."""
+        return gaussian_exploration(
+            rng, np.full(2, EXPLORATION_STD), self._low, self._high, repeat=ACTION_REPEAT
+        )
+
+    def goal_state(self) -> np.ndarray:
+        """The workspace centre at rest, ``(q2, q3, 0, 0)`` = ``(-90°, -70°, 0, 0)``."""
+        return np.concatenate([HOME[list(MOVED)], np.zeros(2)])
+
+    def start_configurations(self) -> np.ndarray:
+        """Six start states for control trials, float64 ``(6, 4)``, at rest.
+
+        The paper ran six trials from different start images to one goal image (section IV-B)
+        without publishing the configurations; these sit on an ellipse around the goal (semi-axes
+        0.3 rad on joint 2, 0.45 rad on joint 3, every 60°), inside the random-start box.
+        """
+        angles = np.deg2rad(np.arange(0.0, 360.0, 60.0))
+        offsets = np.stack([0.3 * np.cos(angles), 0.45 * np.sin(angles)], axis=-1)
+        q = self.goal_state()[:2] + offsets
+        return np.concatenate([q, np.zeros_like(q)], axis=-1)
+
+    def close(self) -> None:
+        self._renderer.close()
