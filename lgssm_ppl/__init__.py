@@ -18,6 +18,9 @@ _EXPORTS = {
     "DYNAMICS": "lgssm_ppl.plugins",
     "NOVELTY": "lgssm_ppl.plugins",
     "TASKS": "lgssm_ppl.plugins",
+    "LatentDynamicsModel": "lgssm_ppl.model",
+    "ModelConfig": "lgssm_ppl.model",
+    "CollapsedLGSSM": "lgssm_ppl.distributions",
     "LatentMPC": "lgssm_ppl.mpc",
     "MPCConfig": "lgssm_ppl.mpc",
 }

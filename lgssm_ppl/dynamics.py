@@ -1,0 +1,347 @@
+"""Locally linear latent dynamics (eqs. 2, 3, 7): DYNAMICS plugins and the filter that runs them.
+
+The LGSSM of the paper, with matrices chosen step by step::
+
+    z_1     ~ N(0, Sigma_1)
+    a_k     ~ N(C_k z_k, R / alpha_k)                      k = 1..T
+    z_{k+1} ~ N(A_k z_k + B_k u_k, Q)                      k = 1..T-1
+    (A_k, B_k, C_{k+1}), h_{k+1} = g_psi(input_k, u_k, h_k)   (eq. 7)
+    g_psi:  w = softmax(Linear(GRU(input_k, u_k, h_k))),  (A, B, C) = sum_i w^i (A^i, B^i, C^i)
+
+with K learned base matrices (``A^i`` initialised to I). What ``input_k`` is distinguishes the
+plugins; each is an ``nn.Module`` built as ``cls(config)`` from a ModelConfig:
+
+- ``gru_filtered`` (paper, default): the filtered mean ``E[z_k | a_{1:k}]``, so the matrices
+  depend on the filter and everything runs in one sequential loop (:func:`filter_sequential`).
+- ``gru_measurement`` (KVAE, Fraccaro et al. 2017): the measurement ``a_k``, so all matrices
+  are computed first (:meth:`matrices`) and the Kalman recursion runs without the network.
+- ``constant``: one ``A, B, C`` (a plain LGSSM).
+
+Since the matrices used at step k depend only on ``a_{1:k-1}``, ``log p(a | u)`` is still the
+exact sum of the Kalman innovations' log densities (eq. 9). The weights for ``C_1`` come from a
+learned initial GRU input. ``Q = diag(q)`` and ``R = diag(r)`` are positive diagonal, fixed or
+learned (``learn_Q``, ``learn_R``); ``Sigma_1 = init_cov * I``.
+
+The common protocol, used by :func:`filter_sequential`, :func:`rollout` and the model:
+
+- ``initial(batch_shape) -> (C_1 (*b, Da, Dz), h)``
+- ``step(z (*b, Dz), a (*b, Da), u (*b, Du), h) -> (A_k, B_k, C_{k+1}, h_{k+1})``
+- ``parallel`` (bool) and, where true, ``matrices(a, u) -> (A (*b, T-1, Dz, Dz),
+  B (*b, T-1, Dz, Du), C (*b, T, Da, Dz))`` (time axis 1 when constant).
+"""
+from __future__ import annotations
+
+import math
+from typing import NamedTuple, Optional
+
+import torch
+from torch import Tensor, nn
+
+from lgssm_ppl import kalman
+from lgssm_ppl.plugins import DYNAMICS
+
+__all__ = [
+    "LinearGaussianDynamics",
+    "GRUFilteredDynamics",
+    "GRUMeasurementDynamics",
+    "ConstantDynamics",
+    "DynamicsState",
+    "SequentialFiltered",
+    "Rollout",
+    "filter_sequential",
+    "rollout",
+    "check_sequence",
+]
+
+
+class DynamicsState(NamedTuple):
+    """Where a filter stopped: the recurrent state ``h (*b, H)`` (``None`` for constant
+    dynamics) after the last :meth:`step`, and the last measurement ``a (*b, Da)``. With the
+    last filtered ``N(mean, cov)`` this is enough to continue predicting."""
+
+    h: Optional[Tensor]
+    a: Tensor
+
+
+class SequentialFiltered(NamedTuple):
+    """Kalman filter run with the dynamics network (a superset of :class:`kalman.Filtered`).
+
+    - ``log_marginal (*b,)``: ``log p(a_{1:T} | u)`` tempered by alpha (eqs. 9, 12)
+    - ``means, pred_means (*b, T, Dz)``, ``covs, pred_covs (*b, T, Dz, Dz)``: ``p(z_k | a_{1:k})``
+      and ``p(z_k | a_{1:k-1})``
+    - ``A (*b, T-1, Dz, Dz)``, ``B (*b, T-1, Dz, Du)``, ``C (*b, T, Da, Dz)``: the matrices used
+    - ``state``: :class:`DynamicsState` after the last measurement
+    """
+
+    log_marginal: Tensor
+    means: Tensor
+    covs: Tensor
+    pred_means: Tensor
+    pred_covs: Tensor
+    A: Tensor
+    B: Tensor
+    C: Tensor
+    state: DynamicsState
+
+
+class Rollout(NamedTuple):
+    """Open-loop prediction: ``means (*b, H, Dz)``, ``covs (*b, H, Dz, Dz)`` of ``z``,
+    ``a_means (*b, H, Da)``, and the ``A (*b, H, Dz, Dz)``, ``B (*b, H, Dz, Du)`` that moved the
+    mean there, with the final :class:`DynamicsState`."""
+
+    means: Tensor
+    covs: Tensor
+    a_means: Tensor
+    A: Tensor
+    B: Tensor
+    state: DynamicsState
+
+
+def _positive(name: str, value: float) -> float:
+    if not value > 0:
+        raise ValueError(f"{name}: got {value}, expected a positive variance")
+    return math.log(value)
+
+
+class LinearGaussianDynamics(nn.Module):
+    """Base matrices, noise covariances and the initial state shared by every plugin.
+
+    Args:
+        config: a ModelConfig (``z_dim, a_dim, u_dim, num_bases, Q_init, learn_Q, R_init,
+            learn_R, init_cov``).
+        num_bases: overrides ``config.num_bases`` (1 for constant dynamics).
+    """
+
+    parallel = False
+
+    def __init__(self, config, num_bases: Optional[int] = None):
+        super().__init__()
+        K = config.num_bases if num_bases is None else num_bases
+        Dz, Da, Du = config.z_dim, config.a_dim, config.u_dim
+        self.z_dim, self.a_dim, self.u_dim, self.num_bases = Dz, Da, Du, K
+        self.A_bases = nn.Parameter(torch.eye(Dz).expand(K, Dz, Dz).clone())
+        # small random B and C so that the K bases are distinguishable from the start
+        self.B_bases = nn.Parameter(0.1 * torch.randn(K, Dz, Du))
+        self.C_bases = nn.Parameter(torch.randn(K, Da, Dz) / math.sqrt(Dz))
+        for name, value, learn, dim in (("Q", config.Q_init, config.learn_Q, Dz),
+                                        ("R", config.R_init, config.learn_R, Da)):
+            log_diag = torch.full((dim,), _positive(f"{name}_init", value))
+            if learn:
+                setattr(self, f"log_{name}_diag", nn.Parameter(log_diag))
+            else:
+                self.register_buffer(f"log_{name}_diag", log_diag)
+        self.register_buffer("init_mean", torch.zeros(Dz))
+        self.register_buffer("init_cov", math.exp(_positive("init_cov", config.init_cov))
+                             * torch.eye(Dz))
+
+    @property
+    def Q(self) -> Tensor:
+        """Process noise ``(Dz, Dz)``, positive diagonal."""
+        return torch.diag_embed(self.log_Q_diag.exp())
+
+    @property
+    def R(self) -> Tensor:
+        """Measurement noise ``(Da, Da)``, positive diagonal."""
+        return torch.diag_embed(self.log_R_diag.exp())
+
+    def mix(self, w: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """``(A, B, C) = sum_i w^i (A^i, B^i, C^i)`` for weights ``w (*b, K)`` (eq. 7)."""
+        return (torch.einsum("...k,kij->...ij", w, self.A_bases),
+                torch.einsum("...k,kij->...ij", w, self.B_bases),
+                torch.einsum("...k,kij->...ij", w, self.C_bases))
+
+    def params(self, A: Tensor, B: Tensor, C: Tensor) -> kalman.LGSSMParams:
+        """:class:`kalman.LGSSMParams` with these matrices and this module's ``Q, R, Sigma_1``."""
+        return kalman.LGSSMParams(A, B, C, self.Q, self.R, self.init_mean, self.init_cov)
+
+
+class _GRUDynamics(LinearGaussianDynamics):
+    """Mixing weights from a one-layer GRU on ``[input_k, u_k]`` (eq. 7); the weights for
+    ``C_1`` come from a learned initial input."""
+
+    def __init__(self, config, input_dim: int):
+        super().__init__(config)
+        self.rnn_hidden = config.rnn_hidden
+        self.gru = nn.GRU(input_dim + config.u_dim, config.rnn_hidden, batch_first=True)
+        self.to_logits = nn.Linear(config.rnn_hidden, self.num_bases)
+        self.init_input = nn.Parameter(torch.zeros(input_dim + config.u_dim))
+
+    def _run(self, inputs: Tensor, h: Optional[Tensor]) -> tuple[Tensor, Tensor]:
+        """GRU over ``inputs (*b, L, D)`` from ``h (*b, H)`` (zeros if None); returns the mixing
+        weights ``(*b, L, K)`` and the last hidden state ``(*b, H)``."""
+        batch = inputs.shape[:-2]
+        flat = inputs.reshape(-1, *inputs.shape[-2:])
+        h0 = None if h is None else h.reshape(1, -1, h.shape[-1]).contiguous()
+        out, hn = self.gru(flat, h0)
+        w = torch.softmax(self.to_logits(out), -1)
+        return w.reshape(*batch, *w.shape[-2:]), hn[0].reshape(*batch, -1)
+
+    def initial(self, batch_shape: torch.Size) -> tuple[Tensor, Tensor]:
+        x = self.init_input.expand(*batch_shape, 1, self.init_input.shape[-1])
+        w, h = self._run(x, None)
+        return self.mix(w[..., 0, :])[2], h
+
+    def step(self, z: Tensor, a: Tensor, u: Tensor, h: Tensor
+             ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        x = a if self.reads_measurement else z
+        w, h = self._run(torch.cat([x, u], -1).unsqueeze(-2), h)
+        A, B, C = self.mix(w[..., 0, :])
+        return A, B, C, h
+
+
+@DYNAMICS.register("gru_filtered")
+class GRUFilteredDynamics(_GRUDynamics):
+    """The paper's dynamics: the GRU reads the filtered mean ``E[z_k | a_{1:k}]`` and ``u_k``."""
+
+    reads_measurement = False
+
+    def __init__(self, config):
+        super().__init__(config, config.z_dim)
+
+
+@DYNAMICS.register("gru_measurement")
+class GRUMeasurementDynamics(_GRUDynamics):
+    """KVAE-style dynamics: the GRU reads the measurement ``a_k`` and ``u_k``, so
+    :meth:`matrices` computes every ``A, B, C`` before filtering. In open-loop prediction the
+    measurement is replaced by its predicted mean ``C_k E[z_k]``."""
+
+    parallel = True
+    reads_measurement = True
+
+    def __init__(self, config):
+        super().__init__(config, config.a_dim)
+
+    def matrices(self, a: Tensor, u: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """``a (*b, T, Da)``, ``u (*b, T-1, Du)`` -> ``A (*b, T-1, Dz, Dz)``,
+        ``B (*b, T-1, Dz, Du)``, ``C (*b, T, Da, Dz)``."""
+        batch = torch.broadcast_shapes(a.shape[:-2], u.shape[:-2])
+        first = self.init_input.expand(*batch, 1, self.init_input.shape[-1])
+        rest = torch.cat([a[..., :-1, :].expand(*batch, -1, -1),
+                          u.expand(*batch, -1, -1)], -1)
+        # weight k (0-based) gives C_{k+1} and, for k >= 1, the transition A_k, B_k
+        w, _ = self._run(torch.cat([first, rest], -2), None)
+        A, B, C = self.mix(w)
+        return A[..., 1:, :, :], B[..., 1:, :, :], C
+
+
+@DYNAMICS.register("constant")
+class ConstantDynamics(LinearGaussianDynamics):
+    """One ``A, B, C`` for all time: a plain LGSSM with learned matrices."""
+
+    parallel = True
+
+    def __init__(self, config):
+        super().__init__(config, num_bases=1)
+
+    def initial(self, batch_shape: torch.Size) -> tuple[Tensor, None]:
+        return self.C_bases[0].expand(*batch_shape, self.a_dim, self.z_dim), None
+
+    def step(self, z: Tensor, a: Tensor, u: Tensor, h: None) -> tuple[Tensor, Tensor, Tensor,
+                                                                       None]:
+        return self.A_bases[0], self.B_bases[0], self.C_bases[0], None
+
+    def matrices(self, a: Tensor, u: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        return self.A_bases, self.B_bases, self.C_bases
+
+
+def check_sequence(dynamics: LinearGaussianDynamics, a: Tensor, u: Tensor,
+                   alpha: Optional[Tensor] = None) -> torch.Size:
+    """Check ``a (*b, T, Da)``, ``u (*b, T-1, Du)``, ``alpha (*b, T)`` against the dynamics'
+    sizes and each other; return the broadcast batch shape. Raises ``ValueError``."""
+    Da, Du = dynamics.a_dim, dynamics.u_dim
+    if not isinstance(a, Tensor) or a.dim() < 2 or a.shape[-1] != Da or a.shape[-2] < 1:
+        got = tuple(a.shape) if isinstance(a, Tensor) else type(a).__name__
+        raise ValueError(f"a: got {got}, expected (*batch, T, {Da}) with T >= 1")
+    T = a.shape[-2]
+    if not isinstance(u, Tensor) or u.dim() < 2 or tuple(u.shape[-2:]) != (T - 1, Du):
+        got = tuple(u.shape) if isinstance(u, Tensor) else type(u).__name__
+        raise ValueError(f"u: got {got}, expected (*batch, {T - 1}, {Du}): one control per "
+                         f"transition between the T = {T} frames")
+    shapes = [a.shape[:-2], u.shape[:-2]]
+    for name, x in (("a", a), ("u", u), ("alpha", alpha)):
+        if x is not None and (x.dtype != a.dtype or not torch.isfinite(x.detach()).all()):
+            raise ValueError(f"{name}: got dtype {x.dtype} or non-finite values, expected "
+                             f"finite {a.dtype} values")
+    if alpha is not None:
+        if alpha.dim() < 1 or alpha.shape[-1] != T:
+            raise ValueError(f"alpha: got {tuple(alpha.shape)}, expected (*batch, {T})")
+        if (alpha.detach() < 0).any():
+            raise ValueError("alpha: got negative weights, expected alpha >= 0 (0 = no "
+                             "measurement)")
+        shapes.append(alpha.shape[:-1])
+    try:
+        return torch.broadcast_shapes(*shapes)
+    except RuntimeError:
+        raise ValueError(f"batch shapes of a {tuple(a.shape)}, u {tuple(u.shape)}"
+                         + ("" if alpha is None else f", alpha {tuple(alpha.shape)}")
+                         + " do not broadcast") from None
+
+
+def filter_sequential(dynamics: LinearGaussianDynamics, a: Tensor, u: Tensor,
+                      alpha: Optional[Tensor] = None) -> SequentialFiltered:
+    """Kalman filter with the dynamics network in the loop (eqs. 3, 4, 7, 9, 12).
+
+    ``a (*b, T, Da)``, ``u (*b, T-1, Du)``, ``alpha (*b, T)`` or ``None`` (all ones; 0 drops a
+    measurement exactly). Works for every plugin; for ``gru_filtered`` it is the only way.
+    """
+    batch = check_sequence(dynamics, a, u, alpha)
+    Dz = dynamics.z_dim
+    a = a.expand(*batch, *a.shape[-2:])
+    u = u.expand(*batch, *u.shape[-2:])
+    Q, R = dynamics.Q.to(a.dtype), dynamics.R.to(a.dtype)
+    mean = dynamics.init_mean.to(a.dtype).expand(*batch, Dz)
+    cov = dynamics.init_cov.to(a.dtype).expand(*batch, Dz, Dz)
+    C, h = dynamics.initial(batch)
+    a_steps, u_steps = a.unbind(-2), u.unbind(-2)
+    alphas = (None,) * len(a_steps) if alpha is None else alpha.expand(*batch, -1).unbind(-1)
+    out = {k: [] for k in ("means", "covs", "pred_means", "pred_covs", "ll", "A", "B", "C")}
+    for k, a_k in enumerate(a_steps):
+        if k:
+            A, B, C, h = dynamics.step(mean, a_steps[k - 1], u_steps[k - 1], h)
+            mean, cov = kalman.predict_step(mean, cov, A, B, u_steps[k - 1], Q)
+            out["A"].append(A.expand(*batch, Dz, Dz))
+            out["B"].append(B.expand(*batch, *B.shape[-2:]))
+        out["pred_means"].append(mean)
+        out["pred_covs"].append(cov)
+        out["C"].append(C.expand(*batch, *C.shape[-2:]))
+        mean, cov, ll = kalman.update_step(mean, cov, a_k, C, R, alphas[k])
+        out["means"].append(mean)
+        out["covs"].append(cov)
+        out["ll"].append(ll)
+    def stack(key: str, dim: int, empty: tuple) -> Tensor:
+        # T = 1 has no transitions: an empty (*b, 0, ...) stack
+        return torch.stack(out[key], dim) if out[key] else a.new_zeros(empty)
+
+    Du = dynamics.u_dim
+    return SequentialFiltered(torch.stack(out["ll"], -1).sum(-1), stack("means", -2, ()),
+                              stack("covs", -3, ()), stack("pred_means", -2, ()),
+                              stack("pred_covs", -3, ()), stack("A", -3, (*batch, 0, Dz, Dz)),
+                              stack("B", -3, (*batch, 0, Dz, Du)), stack("C", -3, ()),
+                              DynamicsState(h, a_steps[-1]))
+
+
+def rollout(dynamics: LinearGaussianDynamics, mean: Tensor, cov: Tensor, state: DynamicsState,
+            u: Tensor) -> Rollout:
+    """Open-loop prediction from ``N(mean (*b, Dz), cov (*b, Dz, Dz))`` under controls
+    ``u (*b, H, Du)``: ``z_{k+1} ~ N(A_k m_k + B_k u_k, A_k P_k A_k^T + Q)`` with the matrices
+    evaluated at the predicted mean (and predicted measurement ``C_{k+1} m_{k+1}``) — the
+    mean propagation MPC linearises around (eq. 14)."""
+    if not isinstance(u, Tensor) or u.dim() < 2 or u.shape[-1] != dynamics.u_dim:
+        got = tuple(u.shape) if isinstance(u, Tensor) else type(u).__name__
+        raise ValueError(f"u: got {got}, expected (*batch, H, {dynamics.u_dim})")
+    Q = dynamics.Q.to(mean.dtype)
+    h, a = state
+    out = {k: [] for k in ("means", "covs", "a_means", "A", "B")}
+    for u_k in u.unbind(-2):
+        A, B, C, h = dynamics.step(mean, a, u_k, h)
+        mean, cov = kalman.predict_step(mean, cov, A, B, u_k, Q)
+        a = (C @ mean.unsqueeze(-1)).squeeze(-1)
+        for k, v in zip(out, (mean, cov, a, A, B)):
+            out[k].append(v)
+    batch = out["means"][0].shape[:-1]
+    Dz = dynamics.z_dim
+    return Rollout(torch.stack(out["means"], -2), torch.stack(out["covs"], -3),
+                   torch.stack(out["a_means"], -2),
+                   torch.stack([A.expand(*batch, Dz, Dz) for A in out["A"]], -3),
+                   torch.stack([B.expand(*batch, Dz, dynamics.u_dim) for B in out["B"]], -3),
+                   DynamicsState(h, a))

@@ -1,0 +1,312 @@
+"""The paper's generative model and guide as a Pyro pair (section III-A, eqs. 5-9, 11-13).
+
+Generative program of :meth:`LatentDynamicsModel.model` for a batch of B sequences::
+
+    for b in plate("sequences", B):
+        a_b ~ CollapsedLGSSM(dynamics, u_b, alpha_b)          # p(a | u), z marginalised (eq. 9)
+        x_b ~ prod_k likelihood(decoder(a_b,k))                  # p(x | a) (eq. 6), observed
+
+and of :meth:`LatentDynamicsModel.guide`::
+
+    for b in plate("sequences", B):
+        a_b ~ prod_k q(a_b,k | encoder(x_b,k))                   # q(a | x) (eq. 5)
+
+so ``Trace_ELBO`` over the pair is eq. 8 with the KL estimated from one sample of ``a`` against
+the exact Kalman marginal. Site ``"a"`` is scaled by ``kl_scale * kl_weight`` in both (KL / beta
+annealing), site ``"x"`` by ``recon_weight``. A frame with ``mask = False`` is neither
+reconstructed nor used as a measurement (``alpha = 0``), and its ``q(a_k)`` is left out too, so
+the bound is that of the observed frames.
+
+Shapes: ``x (B, T, C, H, W)`` float in [0, 1], ``u (B, T-1, Du)``, ``alpha, mask (B, T)``.
+"""
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import NamedTuple, Optional
+
+import pyro
+import pyro.distributions as dist
+import torch
+from pyro import poutine
+from torch import Tensor, nn
+
+from lgssm_ppl.distributions import CollapsedLGSSM
+from lgssm_ppl.dynamics import (DynamicsState, LinearGaussianDynamics, SequentialFiltered,
+                                filter_sequential, rollout)
+from lgssm_ppl.networks import build_decoder, build_encoder, check_images
+from lgssm_ppl.plugins import DYNAMICS, GUIDES, LIKELIHOODS, NOVELTY
+
+__all__ = ["ModelConfig", "LatentDynamicsModel", "Posterior", "Prediction", "DiagNormalGuide",
+           "DeltaGuide"]
+
+Posterior = SequentialFiltered
+"""The filtered posterior :meth:`LatentDynamicsModel.filter` returns."""
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Every size and option of :class:`LatentDynamicsModel`; defaults are the paper's pendulum
+    (paper/reference-settings.md)."""
+
+    image_size: int = 64
+    channels: int = 1
+    z_dim: int = 3
+    a_dim: int = 2
+    u_dim: int = 1
+    num_bases: int = 15
+    rnn_hidden: int = 128
+    encoder: str = "conv"  # "conv" (paper) or "mlp" (toy problems)
+    decoder: str = "conv"
+    encoder_channels: tuple = (32, 64, 128, 256)
+    decoder_channels: tuple = (128, 64, 32)
+    dynamics: str = "gru_filtered"  # DYNAMICS plugin: "gru_filtered", "gru_measurement", "constant"
+    guide: str = "diag_normal"  # GUIDES plugin: "diag_normal", "delta"
+    likelihood: str = "gaussian"  # LIKELIHOODS plugin: "gaussian", "laplace", "bernoulli"
+    # s^2 = 1/2 makes -log p(x | a) the summed squared error of the released code
+    likelihood_scale: float = math.sqrt(0.5)
+    learn_likelihood_scale: bool = False
+    Q_init: float = 0.08
+    learn_Q: bool = False
+    R_init: float = 1.0
+    learn_R: bool = False
+    init_cov: float = 20.0
+    novelty: str = "paper"  # NOVELTY plugin: "paper" (eq. 13), "released"
+    recon_weight: float = 1.0
+    kl_weight: float = 1.0
+    conv_bf16: bool = True  # bf16 autocast for the conv nets only; the Kalman part stays fp32
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ModelConfig":
+        """Build from a dict (e.g. a checkpoint's); an unknown key or a value of the wrong type
+        is a ``ValueError`` naming it."""
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - set(fields))
+        if unknown:
+            raise ValueError(f"ModelConfig: unknown key(s) {', '.join(unknown)}; known keys: "
+                             f"{', '.join(fields)}")
+        values = {}
+        for name, value in d.items():
+            default = fields[name].default
+            if isinstance(default, tuple) and isinstance(value, list):
+                value = tuple(value)
+            if isinstance(default, float) and isinstance(value, int) and not isinstance(
+                    value, bool):
+                value = float(value)
+            if type(value) is not type(default):
+                raise ValueError(f"ModelConfig.{name}: got {value!r} ({type(value).__name__}), "
+                                 f"expected a {type(default).__name__} like {default!r}")
+            values[name] = value
+        return cls(**values)
+
+
+class Prediction(NamedTuple):
+    """Open-loop prediction: ``z_means (*b, H, Dz)``, ``z_covs (*b, H, Dz, Dz)``,
+    ``a_means (*b, H, Da)``, decoded ``images (*b, H, C, H, W)``, the ``A, B`` used and the
+    dynamics ``state`` at the end."""
+
+    z_means: Tensor
+    z_covs: Tensor
+    a_means: Tensor
+    images: Tensor
+    A: Tensor
+    B: Tensor
+    state: DynamicsState
+
+
+@GUIDES.register("diag_normal")
+class DiagNormalGuide(nn.Module):
+    """``q(a_k | x_k) = N(mu_phi(x_k), diag sigma_phi(x_k)^2)`` (eq. 5)."""
+
+    def __init__(self, config):
+        super().__init__()
+
+    def forward(self, mean: Tensor, scale: Tensor) -> dist.TorchDistribution:
+        """``mean, scale (*b, T, Da)`` -> batch ``(*b, T)``, event ``(Da,)``."""
+        return dist.Normal(mean, scale).to_event(1)
+
+
+@GUIDES.register("delta")
+class DeltaGuide(nn.Module):
+    """``q(a_k | x_k) = delta(mu_phi(x_k))``: a point estimate, so the bound becomes the
+    regularised autoencoder objective ``log p(x | a) + log p(a | u)``."""
+
+    def __init__(self, config):
+        super().__init__()
+
+    def forward(self, mean: Tensor, scale: Tensor) -> dist.TorchDistribution:
+        return dist.Delta(mean, event_dim=1)
+
+
+def _site_scale(scale: float):
+    """``poutine.scale`` for a positive weight; a zero weight drops the site (Pyro's scale
+    must be positive), identically in model and guide."""
+    if scale < 0:
+        raise ValueError(f"kl_scale * kl_weight: got {scale}, expected >= 0")
+    if scale == 1:
+        return contextlib.nullcontext()
+    return poutine.scale(scale=scale) if scale > 0 else poutine.mask(mask=False)
+
+
+def _plugin(registry, name: str, config) -> nn.Module:
+    module = registry.create(name, config)
+    if not isinstance(module, nn.Module):
+        raise ValueError(f"{registry.family} plugin {name!r} built a {type(module).__name__}, "
+                         "expected a torch.nn.Module")
+    return module
+
+
+class LatentDynamicsModel(nn.Module):
+    """Encoder, decoder, dynamics, likelihood and guide built from a :class:`ModelConfig`.
+
+    Args:
+        config: sizes and plugin names (default: the paper's pendulum model).
+        encoder, decoder: modules to use instead of ``config.encoder`` / ``config.decoder``
+            (same call contract as :mod:`lgssm_ppl.networks`).
+    """
+
+    def __init__(self, config: Optional[ModelConfig] = None, encoder: Optional[nn.Module] = None,
+                 decoder: Optional[nn.Module] = None):
+        super().__init__()
+        self.config = config = ModelConfig() if config is None else config
+        self.encoder = build_encoder(config.encoder, config) if encoder is None else encoder
+        self.decoder = build_decoder(config.decoder, config) if decoder is None else decoder
+        self.dynamics = _plugin(DYNAMICS, config.dynamics, config)
+        if not isinstance(self.dynamics, LinearGaussianDynamics):
+            raise ValueError(f"dynamics plugin {config.dynamics!r} must subclass "
+                             "lgssm_ppl.dynamics.LinearGaussianDynamics")
+        self.likelihood = _plugin(LIKELIHOODS, config.likelihood, config)
+        self.q = _plugin(GUIDES, config.guide, config)
+        self.novelty = NOVELTY.get(config.novelty)
+
+    # ------------------------------------------------------------------ inputs
+
+    def _inputs(self, x: Tensor, u: Tensor, alpha: Optional[Tensor], mask: Optional[Tensor]
+                ) -> tuple[Optional[Tensor], Optional[Tensor]]:
+        """Check the batch; return the measurement weights (alpha times mask) and the mask."""
+        c = self.config
+        check_images(x, c.channels, c.image_size)
+        if x.dim() != 5:
+            raise ValueError(f"x: got shape {tuple(x.shape)}, expected (B, T, {c.channels}, "
+                             f"{c.image_size}, {c.image_size}) with one batch dim")
+        B, T = x.shape[:2]
+        if not isinstance(u, Tensor) or tuple(u.shape) != (B, T - 1, c.u_dim):
+            got = tuple(u.shape) if isinstance(u, Tensor) else type(u).__name__
+            raise ValueError(f"u: got {got}, expected ({B}, {T - 1}, {c.u_dim}): one control "
+                             "per transition")
+        if u.dtype != x.dtype or not torch.isfinite(u).all():
+            raise ValueError(f"u: expected finite {x.dtype} controls, got {u.dtype}")
+        weights = None
+        if alpha is not None:
+            if not isinstance(alpha, Tensor) or tuple(alpha.shape) != (B, T) or \
+                    alpha.dtype != x.dtype:
+                got = tuple(alpha.shape) if isinstance(alpha, Tensor) else type(alpha).__name__
+                raise ValueError(f"alpha: got {got}, expected a {x.dtype} tensor ({B}, {T})")
+            if not torch.isfinite(alpha).all() or (alpha < 0).any():
+                raise ValueError("alpha: expected finite weights >= 0")
+            weights = alpha
+        if mask is not None:
+            if not isinstance(mask, Tensor) or tuple(mask.shape) != (B, T) or \
+                    mask.dtype != torch.bool:
+                got = (f"{tuple(mask.shape)} {mask.dtype}" if isinstance(mask, Tensor)
+                       else type(mask).__name__)
+                raise ValueError(f"mask: got {got}, expected a bool tensor ({B}, {T}), True "
+                                 "where the frame is observed")
+            weights = mask.to(x.dtype) if weights is None else weights * mask
+        return weights, mask
+
+    # ------------------------------------------------------------------ networks
+
+    def encode(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """``x (*b, T, C, H, W)`` -> ``(a_mean, a_scale)``, each ``(*b, T, Da)`` (eq. 5)."""
+        check_images(x, self.config.channels, self.config.image_size)
+        return self.encoder(x)
+
+    def decode(self, a: Tensor) -> Tensor:
+        """``a (*b, T, Da)`` -> mean image ``(*b, T, C, H, W)`` (eq. 6)."""
+        return self.decoder(a)
+
+    def reconstruction_error(self, x: Tensor) -> Tensor:
+        """``L_k = ||x_k - x_hat_k(a_k)||_F^2`` with ``a_k`` the encoder mean (eq. 13); ``(*b, T)``."""
+        return (x - self.decode(self.encode(x)[0])).square().sum((-3, -2, -1))
+
+    def alpha(self, x: Tensor, L_train: float) -> Tensor:
+        """Measurement weights ``(*b, T)`` from the novelty plugin (eq. 13)."""
+        return self.novelty(self.reconstruction_error(x), L_train)
+
+    # ------------------------------------------------------------------ Pyro pair
+
+    def model(self, x: Tensor, u: Tensor, alpha: Optional[Tensor] = None,
+              mask: Optional[Tensor] = None, kl_scale: float = 1.0) -> Tensor:
+        """Pyro model (module docstring); returns the sampled ``a (B, T, Da)``."""
+        weights, mask = self._inputs(x, u, alpha, mask)
+        pyro.module("lgssm", self)
+        c = self.config
+        with pyro.plate("sequences", x.shape[0], dim=-1):
+            with _site_scale(kl_scale * c.kl_weight):
+                a = pyro.sample("a", CollapsedLGSSM(self.dynamics, u, weights))
+            px = self.likelihood(self.decode(a))
+            if mask is not None:
+                px = px.mask(mask)
+            with _site_scale(c.recon_weight):
+                pyro.sample("x", px.to_event(1), obs=x)
+        return a
+
+    def guide(self, x: Tensor, u: Tensor, alpha: Optional[Tensor] = None,
+              mask: Optional[Tensor] = None, kl_scale: float = 1.0) -> Tensor:
+        """Pyro guide ``q(a | x)`` (eq. 5), same signature as :meth:`model`."""
+        _, mask = self._inputs(x, u, alpha, mask)
+        pyro.module("lgssm", self)
+        q = self.q(*self.encoder(x))
+        if mask is not None:
+            q = q.mask(mask)
+        with pyro.plate("sequences", x.shape[0], dim=-1):
+            with _site_scale(kl_scale * self.config.kl_weight):
+                return pyro.sample("a", q.to_event(1))
+
+    def loss_terms(self, x: Tensor, u: Tensor, alpha: Optional[Tensor] = None,
+                   mask: Optional[Tensor] = None, kl_scale: float = 1.0) -> dict[str, Tensor]:
+        """One-sample parts of the bound, each the mean over sequences: ``recon``
+        ``E_q log p(x | a)``, ``log_prior`` ``log p(a | u)``, ``entropy`` ``-log q(a | x)``,
+        ``kl = -(log_prior + entropy)`` and the weighted ``elbo`` the Pyro pair maximises."""
+        weights, mask = self._inputs(x, u, alpha, mask)
+        c = self.config
+        q = self.q(*self.encoder(x))
+        a = q.rsample()
+        log_q = q.log_prob(a)
+        recon = self.likelihood(self.decode(a)).log_prob(x)
+        if mask is not None:
+            log_q, recon = log_q * mask, recon * mask
+        log_prior = CollapsedLGSSM(self.dynamics, u, weights).log_prob(a)
+        log_q, recon = log_q.sum(-1), recon.sum(-1)
+        elbo = c.recon_weight * recon + kl_scale * c.kl_weight * (log_prior - log_q)
+        return {"recon": recon.mean(), "log_prior": log_prior.mean(),
+                "entropy": -log_q.mean(), "kl": (log_q - log_prior).mean(), "elbo": elbo.mean()}
+
+    # ------------------------------------------------------------------ inference, prediction
+
+    def filter(self, a: Tensor, u: Tensor, alpha: Optional[Tensor] = None) -> Posterior:
+        """Kalman filter of ``a (*b, T, Da)`` given ``u (*b, T-1, Du)`` with the learned
+        dynamics and weights ``alpha (*b, T)`` (eqs. 9, 12); see :class:`Posterior`."""
+        return filter_sequential(self.dynamics, a, u, alpha)
+
+    def predict(self, posterior: Posterior, u_future: Tensor) -> Prediction:
+        """Open-loop rollout from the last filtered state under ``u_future (*b, H, Du)``,
+        ``u_future[..., 0, :]`` being the control applied after the last filtered frame."""
+        r = rollout(self.dynamics, posterior.means[..., -1, :], posterior.covs[..., -1, :, :],
+                    posterior.state, u_future)
+        return Prediction(r.means, r.covs, r.a_means, self.decode(r.a_means), r.A, r.B, r.state)
+
+    def linearize(self, z0: Tensor, state: DynamicsState, u_plan: Tensor
+                  ) -> tuple[Tensor, Tensor]:
+        """``A (*b, T, Dz, Dz)``, ``B (*b, T, Dz, Du)`` along the mean trajectory from
+        ``z0 (*b, Dz)`` under ``u_plan (*b, T, Du)``, for the MPC's QP (eq. 14)."""
+        Dz = self.config.z_dim
+        cov = torch.zeros(*z0.shape[:-1], Dz, Dz, dtype=z0.dtype, device=z0.device)
+        r = rollout(self.dynamics, z0, cov, state, u_plan)
+        return r.A, r.B

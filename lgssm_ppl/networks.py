@@ -1,0 +1,193 @@
+"""Encoders ``q_phi(a_k | x_k)`` (eq. 5) and decoders ``p_theta(x_k | a_k)`` (eq. 6).
+
+Every network acts frame by frame on images ``(*batch, T, C, H, W)`` (float in [0, 1]):
+
+- an encoder returns ``(a_mean, a_scale)``, each ``(*batch, T, Da)``;
+- a decoder returns the mean image ``(*batch, T, C, H, W)`` in [0, 1].
+
+``conv`` is the paper's pair (after Ha & Schmidhuber 2018; sizes in
+paper/reference-settings.md): four 4x4 stride-2 convolutions and a fully connected layer to the
+mean and log-variance of ``a``, and a linear layer to a 1x1 map followed by four stride-2
+transposed convolutions (kernels 5, 5, 6, 6) and a sigmoid. ``mlp`` is a small fully connected
+pair for toy problems and tests. With ``bf16=True`` the convolutions run under CPU bf16 autocast
+(AMX units) and their outputs are cast back to float32, so the Kalman part stays in float32.
+"""
+from __future__ import annotations
+
+import contextlib
+from typing import Sequence
+
+import torch
+from torch import Tensor, nn
+
+__all__ = [
+    "ConvEncoder",
+    "ConvDecoder",
+    "MLPEncoder",
+    "MLPDecoder",
+    "ENCODERS",
+    "DECODERS",
+    "build_encoder",
+    "build_decoder",
+    "check_images",
+]
+
+# smallest scale of q(a | x); keeps log q finite when the log-variance head saturates
+_MIN_SCALE = 1e-4
+
+
+def check_images(x: Tensor, channels: int, image_size: int, name: str = "x") -> None:
+    """Raise ``ValueError`` unless ``x`` is a float ``(*batch, T, C, H, W)`` image tensor with
+    finite values in [0, 1] and ``C, H, W = channels, image_size, image_size``."""
+    if not isinstance(x, Tensor):
+        raise ValueError(f"{name}: expected a torch.Tensor of images, got {type(x).__name__}")
+    expected = f"(*batch, T, {channels}, {image_size}, {image_size})"
+    if x.dim() < 4 or tuple(x.shape[-3:]) != (channels, image_size, image_size):
+        raise ValueError(f"{name}: got shape {tuple(x.shape)}, expected {expected} "
+                         "(images as float in [0, 1], channels first)")
+    if not x.is_floating_point():
+        raise ValueError(f"{name}: got dtype {x.dtype}, expected a float tensor in [0, 1]; "
+                         "convert uint8 images with x.float() / 255")
+    xd = x.detach()
+    if not torch.isfinite(xd).all():
+        raise ValueError(f"{name}: got non-finite pixel values (NaN or inf) in shape "
+                         f"{tuple(x.shape)}, expected finite values in [0, 1]")
+    if xd.numel() and (xd.min() < 0 or xd.max() > 1):
+        raise ValueError(f"{name}: got pixel values in [{xd.min().item():.3g}, "
+                         f"{xd.max().item():.3g}], expected [0, 1]; divide uint8 images by 255")
+
+
+def _frames(fn, x: Tensor, event_dims: int) -> Tensor:
+    """Apply ``fn`` to ``x (*batch, ..event)`` flattened to ``(N, ..event)`` and restore
+    the batch dims on the result."""
+    batch = x.shape[:x.dim() - event_dims]
+    y = fn(x.reshape(-1, *x.shape[x.dim() - event_dims:]))
+    return y.reshape(*batch, *y.shape[1:])
+
+
+def _autocast(enabled: bool):
+    return (torch.autocast("cpu", dtype=torch.bfloat16) if enabled
+            else contextlib.nullcontext())
+
+
+def _gaussian_head(h: Tensor, a_dim: int) -> tuple[Tensor, Tensor]:
+    mean, log_var = h.float().split(a_dim, -1)
+    return mean, (0.5 * log_var).exp() + _MIN_SCALE
+
+
+class ConvEncoder(nn.Module):
+    """The paper's encoder: ``len(channels)`` convolutions (kernel 4, stride 2, no padding,
+    ReLU), flatten, one linear layer to ``[mean, log-variance]`` of ``a``.
+
+    For 64x64 images and channels (32, 64, 128, 256) the maps are 31, 14, 6, 2 px and the
+    flattened feature has 1024 entries. ``x (*batch, T, C, H, W)`` -> two ``(*batch, T, Da)``.
+    """
+
+    def __init__(self, a_dim: int, image_size: int = 64, in_channels: int = 1,
+                 channels: Sequence[int] = (32, 64, 128, 256), bf16: bool = False):
+        super().__init__()
+        layers, c, size = [], in_channels, image_size
+        for c_out in channels:
+            layers += [nn.Conv2d(c, c_out, 4, stride=2), nn.ReLU()]
+            c, size = c_out, (size - 4) // 2 + 1
+            if size < 1:
+                raise ValueError(f"encoder: image_size {image_size} is too small for "
+                                 f"{len(channels)} stride-2 4x4 convolutions; use image_size "
+                                 "64 or fewer encoder_channels")
+        self.a_dim, self.bf16 = a_dim, bf16
+        self.features = nn.Sequential(*layers, nn.Flatten())
+        self.head = nn.Linear(c * size * size, 2 * a_dim)
+
+    def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        with _autocast(self.bf16):
+            h = _frames(lambda f: self.head(self.features(f)), x, 3)
+        return _gaussian_head(h, self.a_dim)
+
+
+class ConvDecoder(nn.Module):
+    """The paper's decoder: linear ``Da -> 1024``, reshaped to ``(1024, 1, 1)``, transposed
+    convolutions with stride 2 and kernels 5, 5, 6, 6 (ReLU between; 1 -> 5 -> 13 -> 30 -> 64 px),
+    sigmoid. ``a (*batch, T, Da)`` -> ``x_mean (*batch, T, C, 64, 64)``.
+    """
+
+    kernels = (5, 5, 6, 6)
+
+    def __init__(self, a_dim: int, image_size: int = 64, out_channels: int = 1,
+                 channels: Sequence[int] = (128, 64, 32), hidden: int = 1024, bf16: bool = False):
+        super().__init__()
+        if len(channels) != len(self.kernels) - 1:
+            raise ValueError(f"decoder_channels: got {tuple(channels)}, expected "
+                             f"{len(self.kernels) - 1} values (one per inner transposed "
+                             "convolution, e.g. (128, 64, 32))")
+        size = 1
+        for k in self.kernels:
+            size = (size - 1) * 2 + k
+        if size != image_size:
+            raise ValueError(f"decoder: the transposed convolutions (kernels {self.kernels}, "
+                             f"stride 2) produce {size}x{size} images, got image_size "
+                             f"{image_size}; use image_size {size} or the 'mlp' decoder")
+        layers, c = [], hidden
+        for c_out, k in zip((*channels, out_channels), self.kernels):
+            layers += [nn.ConvTranspose2d(c, c_out, k, stride=2), nn.ReLU()]
+            c = c_out
+        self.bf16, self.hidden = bf16, hidden
+        self.fc = nn.Linear(a_dim, hidden)
+        self.deconv = nn.Sequential(*layers[:-1])
+
+    def forward(self, a: Tensor) -> Tensor:
+        with _autocast(self.bf16):
+            # (N, Da) -> (N, 1024, 1, 1) -> (N, C, 64, 64)
+            logits = _frames(lambda f: self.deconv(self.fc(f)[..., None, None]), a, 1)
+        return torch.sigmoid(logits.float())
+
+
+class MLPEncoder(nn.Module):
+    """Fully connected encoder on flattened frames: ``C*H*W -> hidden -> [mean, log-var]``."""
+
+    def __init__(self, a_dim: int, image_size: int = 64, in_channels: int = 1,
+                 hidden: int = 64, **_: object):
+        super().__init__()
+        self.a_dim = a_dim
+        self.net = nn.Sequential(nn.Flatten(), nn.Linear(in_channels * image_size ** 2, hidden),
+                                 nn.Tanh(), nn.Linear(hidden, 2 * a_dim))
+
+    def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        return _gaussian_head(_frames(self.net, x, 3), self.a_dim)
+
+
+class MLPDecoder(nn.Module):
+    """Fully connected decoder: ``Da -> hidden -> C*H*W``, sigmoid."""
+
+    def __init__(self, a_dim: int, image_size: int = 64, out_channels: int = 1,
+                 hidden: int = 64, **_: object):
+        super().__init__()
+        self.shape = (out_channels, image_size, image_size)
+        self.net = nn.Sequential(nn.Linear(a_dim, hidden), nn.Tanh(),
+                                 nn.Linear(hidden, out_channels * image_size ** 2))
+
+    def forward(self, a: Tensor) -> Tensor:
+        return torch.sigmoid(_frames(self.net, a, 1)).unflatten(-1, self.shape)
+
+
+ENCODERS = {"conv": ConvEncoder, "mlp": MLPEncoder}
+DECODERS = {"conv": ConvDecoder, "mlp": MLPDecoder}
+
+
+def _pick(table: dict, kind: str, name: str):
+    if name not in table:
+        raise ValueError(f"unknown {kind} {name!r}; known {kind}s: {', '.join(sorted(table))}")
+    return table[name]
+
+
+def build_encoder(name: str, config) -> nn.Module:
+    """The encoder ``name`` ("conv" or "mlp") sized by a :class:`~lgssm_ppl.model.ModelConfig`."""
+    return _pick(ENCODERS, "encoder", name)(
+        config.a_dim, image_size=config.image_size, in_channels=config.channels,
+        channels=config.encoder_channels, bf16=config.conv_bf16)
+
+
+def build_decoder(name: str, config) -> nn.Module:
+    """The decoder ``name`` ("conv" or "mlp") sized by a :class:`~lgssm_ppl.model.ModelConfig`."""
+    return _pick(DECODERS, "decoder", name)(
+        config.a_dim, image_size=config.image_size, out_channels=config.channels,
+        channels=config.decoder_channels, bf16=config.conv_bf16)
