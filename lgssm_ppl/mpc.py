@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import logging
 import time
+import warnings
 from dataclasses import dataclass
 from typing import Callable, NamedTuple, Sequence
 
@@ -181,7 +182,7 @@ def _as_array(x, shape: tuple, name: str, hint: str = "") -> np.ndarray:
         raise ValueError(
             f"{name} must have shape {shape}, got {arr.shape}{'; ' + hint if hint else ''}"
         )
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():
         raise ValueError(f"{name} contains NaN or inf; expected finite values")
     return arr
 
@@ -326,7 +327,7 @@ def _rollout(z0: np.ndarray, A: np.ndarray, B: np.ndarray, u: np.ndarray) -> np.
 def _cost(z: np.ndarray, u: np.ndarray, z_goal: np.ndarray, Q: np.ndarray, R: np.ndarray) -> float:
     # eq. 14: Σ_k (z_{k+1} - z_g)ᵀ Q (z_{k+1} - z_g) + u_kᵀ R u_k
     e = z[1:] - z_goal
-    return float(np.einsum("ti,ij,tj->", e, Q, e) + np.einsum("ti,ij,tj->", u, R, u))
+    return float((e * (e @ Q)).sum() + (u * (u @ R)).sum())
 
 
 class _Problem(NamedTuple):
@@ -342,10 +343,13 @@ class _Problem(NamedTuple):
     hi: np.ndarray
 
 
-def _finish(prob: _Problem, u: np.ndarray, status: str, iters: int, t0: float,
-            tol: float) -> QPSolution:
-    """Bound check (violations beyond ``tol`` are errors, not clipped), rollout and cost."""
-    violation = float(np.max(np.maximum(prob.lo - u, u - prob.hi), initial=0.0))
+def _finish(prob: _Problem, u: np.ndarray, predict: Callable[[np.ndarray], np.ndarray],
+            status: str, iters: int, t0: float, tol: float) -> QPSolution:
+    """Bound check (violations beyond ``tol`` are errors, not clipped), prediction and cost.
+
+    ``predict(u (T, Du)) -> z (T+1, Dz)`` gives the latents of eq. 14's linear model.
+    """
+    violation = max(float(np.max(prob.lo - u)), float(np.max(u - prob.hi)), 0.0)
     if violation > tol:
         raise MPCSolveError(
             f"solver returned controls violating the bounds by {violation:.3g} "
@@ -354,7 +358,7 @@ def _finish(prob: _Problem, u: np.ndarray, status: str, iters: int, t0: float,
     u = np.clip(u, prob.lo, prob.hi)
     if status != "solved":
         _log.warning("MPC QP status %r: solution accepted with reduced accuracy", status)
-    z = _rollout(prob.z0, prob.A, prob.B, u)
+    z = predict(u)
     return QPSolution(u, z, _cost(z, u, prob.z_goal, prob.Q, prob.R), status,
                       time.perf_counter() - t0, int(iters))
 
@@ -410,7 +414,8 @@ def naive_cvxpy_solve(z0, z_goal, A, B, config: MPCConfig, solver: str | None = 
     status = _cvxpy_status(problem)
     prob = _Problem(z0, zg, A, B, Q, R, lo, hi)
     iters = problem.solver_stats.num_iters or 0
-    return _finish(prob, np.asarray(u.value), status, iters, t0, _bound_tol(config, lo, hi))
+    return _finish(prob, np.asarray(u.value), lambda u_: _rollout(z0, A, B, u_), status, iters, t0,
+                   _bound_tol(config, lo, hi))
 
 
 def _cvxpy_status(problem) -> str:
@@ -453,10 +458,10 @@ class LatentMPC:
         self._nu = T * m
         self._lo_bar = np.tile(self.lo, T)
         self._hi_bar = np.tile(self.hi, T)
-        # Preallocated condensing buffers: Γ as (T, Dz, T*Du); the columns right of step k's block
-        # are never written, so they stay zero across solves.
-        self._Gam = np.zeros((T, n, self._nu))
-        self._free = np.empty((T, n))
+        # Preallocated condensing buffer [Φ z0 | Γ] as (T, Dz, 1 + T*Du): column 0 is the free
+        # response, then Γ's blocks; the columns right of step k's block are never written, so
+        # they stay zero across solves.
+        self._M = np.zeros((T, n, 1 + self._nu))
         self._Rbar = np.kron(np.eye(T), self.R)
         self._last_u: np.ndarray | None = None
         if config.backend == "osqp":
@@ -513,18 +518,24 @@ class LatentMPC:
 
     # ------------------------------------------------------------------ condensing
 
-    def _condense(self, z0: np.ndarray, A: np.ndarray, B: np.ndarray):
-        """Fill Γ ``(T, Dz, T*Du)`` and the free response ``Φ z0`` ``(T, Dz)`` in place."""
-        m, Gam, free = self.m, self._Gam, self._free
-        prev_z = z0
-        for k in range(A.shape[0]):
-            # Γ_{kj} = A_k Γ_{k-1,j} (j < k), Γ_{kk} = B_k;  (Φ z0)_k = A_k (Φ z0)_{k-1}
-            if k:
-                np.matmul(A[k], Gam[k - 1, :, : k * m], out=Gam[k, :, : k * m])
-            Gam[k, :, k * m:(k + 1) * m] = B[k]
-            free[k] = A[k] @ prev_z
-            prev_z = free[k]
-        return Gam, free
+    def _condense(self, z0: np.ndarray, A: np.ndarray, B: np.ndarray) -> np.ndarray:
+        """Fill ``M = [Φ z0 | Γ]`` ``(T, Dz, 1 + T*Du)`` in place (one matmul per step)."""
+        m, M = self.m, self._M
+        M[0, :, 0] = A[0] @ z0
+        M[0, :, 1:1 + m] = B[0]
+        for k in range(1, A.shape[0]):
+            # (Φ z0)_k = A_k (Φ z0)_{k-1};  Γ_{kj} = A_k Γ_{k-1,j} (j < k);  Γ_{kk} = B_k
+            w = 1 + k * m
+            np.matmul(A[k], M[k - 1, :, :w], out=M[k, :, :w])
+            M[k, :, w:w + m] = B[k]
+        return M
+
+    def _predict(self, z0: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """``z (T+1, Dz)`` from the condensed model ``Z = Φ z0 + Γ U`` of the last condensing."""
+        z = np.empty((self.config.horizon + 1, self.n))
+        z[0] = z0
+        z[1:] = self._M[:, :, 0] + self._M[:, :, 1:] @ u.reshape(self._nu)
+        return z
 
     # ------------------------------------------------------------------ public
 
@@ -550,9 +561,10 @@ class LatentMPC:
         prob = self._problem(z0, z_goal, A, B, "solve():")
         if warm_u is not None:
             warm_u = _as_array(warm_u, (self.config.horizon, self.m), "warm_u")
-        Gam, free = self._condense(prob.z0, prob.A, prob.B)
+        M = self._condense(prob.z0, prob.A, prob.B)
+        Gam = M[:, :, 1:]
         T, n, nu = self.config.horizon, self.n, self._nu
-        c = free - prob.z_goal  # (T, Dz): Φ z0 - Z_g
+        c = M[:, :, 0] - prob.z_goal  # (T, Dz): Φ z0 - Z_g
         if self.config.backend == "osqp":
             QG = np.matmul(self.Q, Gam).reshape(T * n, nu)
             G = Gam.reshape(T * n, nu)
@@ -576,14 +588,19 @@ class LatentMPC:
             # G = Q̄^{1/2} Γ, h = Q̄^{1/2} (Φ z0 - Z_g), so ||G U + h||² = (Z - Z_g)ᵀ Q̄ (Z - Z_g)
             self._G.value = np.matmul(self._Lq, Gam).reshape(T * n, nu)
             self._h.value = (c @ self._Lq.T).reshape(T * n)
-            self.cvxpy_problem.solve(
-                solver=cp.OSQP, warm_start=True, eps_abs=self.config.eps_abs,
-                eps_rel=self.config.eps_rel, polishing=self.config.polish,
-                max_iter=self.config.solver_max_iter,
-            )
+            with warnings.catch_warnings():
+                # the status is checked (and an inaccurate solve logged) right below
+                warnings.filterwarnings("ignore", "Solution may be inaccurate", UserWarning)
+                self.cvxpy_problem.solve(
+                    solver=cp.OSQP, warm_start=True, eps_abs=self.config.eps_abs,
+                    eps_rel=self.config.eps_rel, polishing=self.config.polish,
+                    max_iter=self.config.solver_max_iter,
+                )
             status = _cvxpy_status(self.cvxpy_problem)
             u, iters = self._U.value, self.cvxpy_problem.solver_stats.num_iters or 0
-        return _finish(prob, np.asarray(u).reshape(T, self.m), status, iters, t0, self._bound_tol)
+        u = np.asarray(u).reshape(T, self.m)
+        return _finish(prob, u, lambda u_: self._predict(prob.z0, u_), status, iters, t0,
+                       self._bound_tol)
 
     def reset(self) -> None:
         """Forget the previous plan (start of a new episode)."""
