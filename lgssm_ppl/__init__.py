@@ -23,6 +23,10 @@ _EXPORTS = {
     "CollapsedLGSSM": "lgssm_ppl.distributions",
     "LatentMPC": "lgssm_ppl.mpc",
     "MPCConfig": "lgssm_ppl.mpc",
+    "EpisodeDataset": "lgssm_ppl.dataset",
+    "read_episode": "lgssm_ppl.mcap_log",
+    "EpisodeWriter": "lgssm_ppl.mcap_log",
+    "run_episode": "lgssm_ppl.rollout",
 }
 
 __all__ = ["__version__", *_EXPORTS]

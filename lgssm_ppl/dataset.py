@@ -1,0 +1,184 @@
+"""Training windows over a directory of episode logs, decoded once into a memory-mapped cache.
+
+Item ``i`` is a window of ``T = window`` consecutive frames of one episode starting at
+``start``: ``x`` float32 ``(T, 1, H, W)`` in [0, 1], ``u`` float32 ``(T-1, Du)`` with ``u[k]``
+moving ``x[k]`` to ``x[k+1]``, and the ground truth ``state`` float32 ``(T, Ds)`` (evaluation only).
+Windows start every ``stride`` frames. The split is by episode, so no validation frame was
+seen in training.
+
+The first use of a directory decodes every ``episode_*.mcap`` (CRCs checked) into
+``DIR/.lgssm_cache/`` (uint8 images in one ``.npy``, read memory-mapped); later uses only
+compare file names, sizes and modification times with the cache's index and rebuild it when
+any differ. Unfinished ``.mcap.part`` files are not training data and are ignored.
+"""
+from __future__ import annotations
+
+import glob
+import json
+import os
+import uuid
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from lgssm_ppl.mcap_log import read_episode
+
+__all__ = ["EpisodeDataset", "split_episodes"]
+
+_CACHE_DIR = ".lgssm_cache"
+_CACHE_VERSION = 1
+_SPLITS = ("train", "val", "all")
+
+
+def split_episodes(n: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Deterministic split of episodes ``0..n-1``: sorted ``(train, val)`` index arrays.
+
+    ``round(val_fraction * n)`` episodes (at least 1 when ``0 < val_fraction`` and ``n > 1``) go
+    to validation, chosen by a permutation drawn from ``seed``.
+    """
+    if not 0.0 <= val_fraction < 1.0:
+        raise ValueError(f"val_fraction must be in [0, 1), got {val_fraction}")
+    n_val = int(round(val_fraction * n))
+    if val_fraction > 0 and n > 1:
+        n_val = min(max(n_val, 1), n - 1)
+    perm = np.random.default_rng(seed).permutation(n)
+    return np.sort(perm[n_val:]), np.sort(perm[:n_val])
+
+
+def _fingerprint(files: list[str]) -> list[list]:
+    return [[os.path.basename(f), os.path.getsize(f), os.stat(f).st_mtime_ns] for f in files]
+
+
+def _build_cache(root: str, files: list[str], cache_dir: str) -> dict:
+    """Decode every file into ``cache_dir``; returns the index (written last, atomically)."""
+    from tqdm import tqdm
+
+    episodes, reference = [], None
+    for f in tqdm(files, desc=f"decode {root}", unit="ep", disable=len(files) < 64):
+        ep = read_episode(f)
+        key = {k: ep.metadata.get(k) for k in ("task", "image_shape", "action_dim", "state_names")}
+        if reference is None:
+            reference = (f, key)
+        elif key != reference[1]:
+            raise ValueError(
+                f"{root} mixes episodes of different tasks or shapes: {reference[0]} has "
+                f"{reference[1]} but {f} has {key}; keep one task per directory"
+            )
+        episodes.append((ep.images, ep.actions, ep.states))
+    lengths = [len(im) for im, _, _ in episodes]
+    token = uuid.uuid4().hex
+    os.makedirs(cache_dir, exist_ok=True)
+    # Actions are padded to one row per frame, so one offset array serves all three.
+    Du = episodes[0][1].shape[1]
+    arrays = {
+        "images": np.concatenate([im for im, _, _ in episodes]),
+        "actions": np.concatenate([np.vstack([a, np.full((1, Du), np.nan)]) for _, a, _ in episodes]),
+        "states": np.concatenate([s for _, _, s in episodes]),
+    }
+    for name, array in arrays.items():
+        tmp = os.path.join(cache_dir, f"{name}-{token}.npy.tmp")
+        with open(tmp, "wb") as fh:
+            np.save(fh, array)
+        os.replace(tmp, os.path.join(cache_dir, f"{name}-{token}.npy"))
+    index = {
+        "version": _CACHE_VERSION,
+        "token": token,
+        "files": _fingerprint(files),
+        "offsets": np.concatenate([[0], np.cumsum(lengths)]).tolist(),
+        "metadata": reference[1],
+    }
+    tmp = os.path.join(cache_dir, "index.json.tmp")
+    with open(tmp, "w") as fh:
+        json.dump(index, fh)
+    os.replace(tmp, os.path.join(cache_dir, "index.json"))
+    for stale in glob.glob(os.path.join(cache_dir, "*.npy")):
+        if token not in os.path.basename(stale):
+            os.remove(stale)
+    return index
+
+
+class EpisodeDataset(Dataset):
+    """Windows of consecutive frames from ``root/episode_*.mcap``.
+
+    Args:
+        root: directory written by ``lgssm collect``.
+        window: frames per item ``T >= 1`` (the paper: 16 or 31 for the pendulum, 6 for UR10).
+        stride: frames between consecutive window starts.
+        split: ``"train"``, ``"val"`` or ``"all"``; by episode, see :func:`split_episodes`.
+        val_fraction, seed: the split.
+
+    Items: ``{"x": (T, 1, H, W), "u": (T-1, Du), "state": (T, Ds)`` float32 tensors,
+    ``"episode": int`` (index among the directory's sorted files), ``"start": int}``.
+    """
+
+    def __init__(self, root: str | os.PathLike, window: int, stride: int = 1, split: str = "train",
+                 val_fraction: float = 0.1, seed: int = 0):
+        root = os.fspath(root)
+        if not os.path.isdir(root):
+            raise FileNotFoundError(f"no episode directory {root}; write one with `lgssm collect`")
+        if split not in _SPLITS:
+            raise ValueError(f"split must be one of {_SPLITS}, got {split!r}")
+        if window < 1 or stride < 1:
+            raise ValueError(f"window and stride must be >= 1, got window={window}, stride={stride}")
+        files = sorted(glob.glob(os.path.join(root, "*.mcap")))
+        if not files:
+            raise FileNotFoundError(f"{root} holds no .mcap episode files; write some with `lgssm collect`")
+        cache_dir = os.path.join(root, _CACHE_DIR)
+        index = self._load_index(cache_dir)
+        if index is None or index["files"] != _fingerprint(files):
+            index = _build_cache(root, files, cache_dir)
+        token = index["token"]
+        self.images, self.actions, self.states = (
+            np.load(os.path.join(cache_dir, f"{name}-{token}.npy"), mmap_mode="r")
+            for name in ("images", "actions", "states")
+        )
+        self.root, self.window, self.stride, self.split = root, int(window), int(stride), split
+        self.files = files
+        self.metadata = index["metadata"]
+        offsets = np.asarray(index["offsets"])
+        lengths = np.diff(offsets)
+        short = np.flatnonzero(lengths < window)
+        if short.size:
+            raise ValueError(
+                f"window={window} is longer than {short.size} episode(s) in {root}, e.g. "
+                f"{files[short[0]]} with {lengths[short[0]]} frames; use window <= {lengths.min()}"
+            )
+        train, val = split_episodes(len(files), val_fraction, seed)
+        self.episodes = {"train": train, "val": val, "all": np.arange(len(files))}[split]
+        # (episode, start) of every window, in episode order.
+        self._windows = np.array(
+            [(e, s) for e in self.episodes for s in range(0, lengths[e] - window + 1, stride)],
+            dtype=np.int64,
+        ).reshape(-1, 2)
+        self._offsets = offsets
+
+    @staticmethod
+    def _load_index(cache_dir: str) -> dict | None:
+        try:
+            with open(os.path.join(cache_dir, "index.json")) as fh:
+                index = json.load(fh)
+        except (OSError, ValueError):
+            return None
+        ok = index.get("version") == _CACHE_VERSION and all(
+            os.path.exists(os.path.join(cache_dir, f"{n}-{index.get('token')}.npy"))
+            for n in ("images", "actions", "states"))
+        return index if ok else None
+
+    def __len__(self) -> int:
+        return len(self._windows)
+
+    def __getitem__(self, i: int) -> dict:
+        if not -len(self) <= i < len(self):
+            raise IndexError(f"window {i} out of range for {len(self)} windows")
+        episode, start = (int(v) for v in self._windows[i])
+        a = self._offsets[episode] + start
+        b = a + self.window
+        x = torch.from_numpy(np.asarray(self.images[a:b], dtype=np.float32) / 255.0)
+        return {
+            "x": x.unsqueeze(1),  # (T, 1, H, W)
+            "u": torch.from_numpy(np.asarray(self.actions[a:b - 1], dtype=np.float32)),
+            "state": torch.from_numpy(np.asarray(self.states[a:b], dtype=np.float32)),
+            "episode": episode,
+            "start": start,
+        }

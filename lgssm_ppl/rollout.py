@@ -1,0 +1,310 @@
+"""Episodes: one runner for data collection and closed-loop control, and ``lgssm collect``.
+
+An episode of ``T`` frames (section IV): for k = 0..T-1 the camera frame ``x_k`` is rendered,
+corrupted if a corruption is scheduled for it (the simulator never is), logged with its clean
+copy and the ground truth; for k < T-1 the policy sees the corrupted frame and returns ``u_k``,
+which advances the simulation by one control period to ``x_{k+1}``. Everything is a function
+of the episode's seed, so collection gives the same files whatever the number of workers.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import warnings
+from typing import Protocol
+
+import numpy as np
+
+from lgssm_ppl.mcap_log import (
+    ACTION_TOPIC,
+    CLEAN_IMAGE_TOPIC,
+    CORRUPTION_TOPIC,
+    IMAGE_TOPIC,
+    STATE_TOPIC,
+    EpisodeWriter,
+)
+
+__all__ = ["Policy", "ExplorationPolicy", "Rollout", "run_episode", "episode_path", "collect"]
+
+
+class Policy(Protocol):
+    """What :func:`run_episode` drives.
+
+    ``act(k, image_seen, clean_image)`` gets float32 ``(1, H, W)`` images in [0, 1] (the clean one
+    is for logging and oracles only: a fair controller ignores it) and returns the control
+    ``u_k`` ``(Du,)`` and ``extra``: ``topic -> JSON payload`` logged at frame ``k``'s time
+    (``/latent``, ``/alpha``, ``/mpc/plan``).
+    """
+
+    name: str
+
+    def reset(self, task) -> None: ...
+
+    def act(self, k: int, image_seen: np.ndarray, clean_image: np.ndarray) -> tuple[np.ndarray, dict]: ...
+
+
+class ExplorationPolicy:
+    """The task's zero-mean Gaussian exploration with action repeat 3 (section IV)."""
+
+    name = "exploration"
+
+    def __init__(self, seed: int | np.random.SeedSequence):
+        self._seed = seed
+        self._policy = None
+
+    def reset(self, task) -> None:
+        self._policy = task.exploration_policy(np.random.default_rng(self._seed))
+
+    def act(self, k, image_seen, clean_image):
+        return self._policy(k), {}
+
+
+@dataclasses.dataclass
+class Rollout:
+    """What an episode produced (also in its log at ``path``).
+
+    Attributes:
+        path: the MCAP file written.
+        images: uint8 ``(T, H, W)`` as the policy saw them; ``clean_images`` before corruption.
+        actions: float64 ``(T-1, Du)`` applied (after clipping to the bounds).
+        states: float64 ``(T, Ds)`` ground truth.
+        corrupted: bool ``(T,)``.
+        sim_warnings: MuJoCo warnings raised during the episode, by name (empty when none).
+    """
+
+    path: str
+    images: np.ndarray
+    clean_images: np.ndarray
+    actions: np.ndarray
+    states: np.ndarray
+    corrupted: np.ndarray
+    sim_warnings: dict
+
+
+def run_episode(
+    task,
+    policy: Policy,
+    n_frames: int,
+    path: str | os.PathLike,
+    seed: int,
+    corruption=None,
+    *,
+    start_state: np.ndarray | None = None,
+    metadata: dict | None = None,
+) -> Rollout:
+    """Run and log one episode of ``n_frames`` frames.
+
+    Args:
+        task: a :class:`lgssm_ppl.tasks.base.Task`.
+        policy: see :class:`Policy`; ``reset(task)`` is called after the task is reset.
+        n_frames: ``T >= 1``.
+        path: the ``.mcap`` file to write (through ``.mcap.part``, see :mod:`lgssm_ppl.mcap_log`).
+        seed: episode seed: the task's random start and the corruption schedule derive from it.
+        corruption: a :class:`lgssm_ppl.tasks.corruptions.Corruption` or ``None``.
+        start_state: ground-truth start instead of the seeded random one.
+        metadata: extra keys for the episode record (e.g. the checkpoint hash for control).
+
+    Returns:
+        a :class:`Rollout`.
+    """
+    from lgssm_ppl.tasks.base import check_action
+
+    if n_frames < 1:
+        raise ValueError(f"an episode needs at least 1 frame, got n_frames={n_frames}")
+    task_seed, corruption_seed = np.random.SeedSequence(seed).spawn(2)
+    task.reset(seed=int(task_seed.generate_state(1)[0]), state=start_state)
+    policy.reset(task)
+    _, H, W = task.image_shape
+    plan = corruption.plan(n_frames, (H, W), np.random.default_rng(corruption_seed)) if corruption else None
+    record = {
+        "task": task.name,
+        "seed": int(seed),
+        "policy": policy.name,
+        "corruption": corruption.to_dict() if corruption else None,
+        "n_frames": int(n_frames),
+        "image_shape": list(task.image_shape),
+        "action_dim": int(task.action_dim),
+        "action_low": task.action_low.tolist(),
+        "action_high": task.action_high.tolist(),
+        "state_names": list(task.state_names),
+        "control_period": float(task.control_period),
+        "start_state": None if start_state is None else np.asarray(start_state).tolist(),
+        **(metadata or {}),
+    }
+    seen, clean, actions, states = [], [], [], []
+    dt = task.control_period
+    with EpisodeWriter(path, record) as writer:
+        for k in range(n_frames):
+            t = k * dt
+            x = task.render()
+            x_seen = plan.apply(k, x) if plan is not None else x
+            s = task.state()
+            writer.log_image(IMAGE_TOPIC, x_seen, t)
+            if plan is not None:
+                writer.log_image(CLEAN_IMAGE_TOPIC, x, t)
+                writer.log(CORRUPTION_TOPIC, {"step": k, **plan.labels[k]}, t)
+            writer.log_vector(STATE_TOPIC, k, s, t)
+            seen.append(x_seen)
+            clean.append(x)
+            states.append(s)
+            if k < n_frames - 1:
+                u, extra = policy.act(k, _as_float(x_seen), _as_float(x))
+                u = check_action(task, u)
+                for topic, payload in extra.items():
+                    writer.log(topic, payload, t)
+                writer.log_vector(ACTION_TOPIC, k, u, t + 0.5 * dt)
+                task.step(u)
+                actions.append(u)
+            writer.flush()
+    sim_warnings = task.warnings() if hasattr(task, "warnings") else {}
+    if sim_warnings:
+        warnings.warn(f"MuJoCo warnings in episode {path}: {sim_warnings}", RuntimeWarning, stacklevel=2)
+    return Rollout(
+        path=os.fspath(path),
+        images=np.stack(seen),
+        clean_images=np.stack(clean),
+        actions=np.array(actions, dtype=np.float64).reshape(n_frames - 1, task.action_dim),
+        states=np.stack(states),
+        corrupted=plan.corrupted if plan is not None else np.zeros(n_frames, bool),
+        sim_warnings=sim_warnings,
+    )
+
+
+def _as_float(image: np.ndarray) -> np.ndarray:
+    """uint8 ``(H, W)`` -> float32 ``(1, H, W)`` in [0, 1]."""
+    return (image.astype(np.float32) / 255.0)[None]
+
+
+def episode_path(out_dir: str | os.PathLike, index: int) -> str:
+    return os.path.join(os.fspath(out_dir), f"episode_{index:05d}.mcap")
+
+
+# Per-worker state: each process builds its task once (renderer contexts are per process).
+_WORKER: dict = {}
+
+
+def _init_worker(task_name: str, task_options: dict) -> None:
+    from lgssm_ppl.plugins import TASKS
+
+    _WORKER["task"] = TASKS.create(task_name, **task_options)
+
+
+def _collect_one(job: tuple) -> tuple[int, str, dict]:
+    index, seed, n_frames, out_dir, corruption = job
+    task = _WORKER["task"]
+    rollout = run_episode(task, ExplorationPolicy(np.random.SeedSequence([seed, 1])), n_frames,
+                          episode_path(out_dir, index), seed, corruption)
+    return index, rollout.path, rollout.sim_warnings
+
+
+def collect(
+    task_name: str,
+    episodes: int,
+    out_dir: str | os.PathLike,
+    seed: int = 0,
+    workers: int = 1,
+    n_frames: int | None = None,
+    corruption=None,
+    task_options: dict | None = None,
+    progress: bool = True,
+) -> list[str]:
+    """Collect ``episodes`` exploration episodes into ``out_dir/episode_00000.mcap``, ...
+
+    Episode ``i`` uses seed ``seed + i``, so the files do not depend on ``workers``. Workers are
+    spawned processes (each with its own renderer), ``workers = 1`` runs in this process.
+
+    Returns:
+        the written paths, in episode order.
+    """
+    from tqdm import tqdm
+
+    from lgssm_ppl.plugins import TASKS
+
+    if episodes < 1 or workers < 1:
+        raise ValueError(f"need --episodes >= 1 and --workers >= 1, got {episodes} and {workers}")
+    task_options = task_options or {}
+    if n_frames is None:
+        n_frames = TASKS.get(task_name).episode_length
+    os.makedirs(out_dir, exist_ok=True)
+    jobs = [(i, seed + i, n_frames, os.fspath(out_dir), corruption) for i in range(episodes)]
+    paths: list[str] = [""] * episodes
+    bar = tqdm(total=episodes, desc=f"collect {task_name}", unit="ep", disable=not progress)
+    bad = {}
+
+    def done(result):
+        index, path, sim_warnings = result
+        paths[index] = path
+        if sim_warnings:
+            bad[index] = sim_warnings
+        bar.update(1)
+
+    try:
+        if workers == 1:
+            _init_worker(task_name, task_options)
+            try:
+                for job in jobs:
+                    done(_collect_one(job))
+            finally:
+                _WORKER.pop("task").close()
+        else:
+            import multiprocessing as mp
+
+            ctx = mp.get_context("spawn")
+            with ctx.Pool(workers, initializer=_init_worker, initargs=(task_name, task_options)) as pool:
+                for result in pool.imap_unordered(_collect_one, jobs, chunksize=4):
+                    done(result)
+    finally:
+        bar.close()
+    if bad:
+        warnings.warn(f"MuJoCo warnings in {len(bad)} episode(s): {dict(list(bad.items())[:5])}",
+                      RuntimeWarning, stacklevel=2)
+    return paths
+
+
+def _parse_options(items: list[str]) -> dict:
+    options = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise ValueError(f"--option expects KEY=VALUE, got {item!r}")
+        try:
+            options[key] = int(value)
+        except ValueError:
+            try:
+                options[key] = float(value)
+            except ValueError:
+                options[key] = value
+    return options
+
+
+def _cli_collect(args: argparse.Namespace) -> int:
+    from lgssm_ppl.tasks.corruptions import Corruption
+
+    corruption = Corruption.parse(args.corrupt) if args.corrupt else None
+    paths = collect(args.task, args.episodes, args.out, seed=args.seed, workers=args.workers,
+                    n_frames=args.frames, corruption=corruption,
+                    task_options=_parse_options(args.option))
+    print(f"wrote {len(paths)} episodes to {args.out}")
+    return 0
+
+
+def add_cli(subparsers) -> None:
+    p = subparsers.add_parser(
+        "collect",
+        help="collect exploration episodes as MCAP logs",
+        description="Collect random-exploration episodes of a task, one MCAP file per episode "
+                    "(episode i uses seed SEED+i, whatever the number of workers).",
+    )
+    p.add_argument("task", help="task name (pendulum, ur10, or a plugin)")
+    p.add_argument("--episodes", type=int, required=True, help="number of episodes")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--seed", type=int, default=0, help="seed of episode 0 (default 0)")
+    p.add_argument("--workers", type=int, default=1, help="processes (default 1)")
+    p.add_argument("--frames", type=int, default=None,
+                   help="frames per episode (default: the task's episode_length)")
+    p.add_argument("--corrupt", default=None, metavar="SPEC",
+                   help="corrupt what is logged as seen, e.g. 'kind=obstruction,N_o=2,D=2'")
+    p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
+                   help="task option, e.g. exploration_std=0.5 (repeatable)")
+    p.set_defaults(func=_cli_collect)
