@@ -84,9 +84,13 @@ class UR10ReacherTask(Task):
         m = self.model
         self._qpos = np.array([m.jnt_qposadr[m.joint(j).id] for j in JOINTS])
         self._qvel = np.array([m.jnt_dofadr[m.joint(j).id] for j in JOINTS])
-        # The robot file keeps the published ±360° limits; the task narrows joints 2 and 3.
+        # The robot file keeps the published ±360° limits; the task narrows joints 2 and 3. The
+        # stiffest stable limit (time constant of two timesteps) lets a servo pushing at full
+        # speed into a wall overshoot it by about 1°, where the default would give 4°.
         for i, lo, hi in zip(MOVED, WORKSPACE_LOW, WORKSPACE_HIGH):
-            m.jnt_range[m.joint(JOINTS[i]).id] = (lo, hi)
+            jid = m.joint(JOINTS[i]).id
+            m.jnt_range[jid] = (lo, hi)
+            m.jnt_solref[jid] = (2 * m.opt.timestep, 1.0)
         self._act = np.array([m.actuator(n).id for n in (
             "shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_2", "wrist_3"
         )])
