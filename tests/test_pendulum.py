@@ -1,0 +1,115 @@
+"""The pendulum task: real dm-control physics rendered through the reused cheap camera."""
+import warnings
+
+import numpy as np
+import pytest
+
+from lgssm_ppl.plugins import TASKS
+from lgssm_ppl.tasks.base import ActionClipWarning
+
+
+@pytest.fixture(scope="module")
+def task():
+    t = TASKS.create("pendulum")
+    yield t
+    t.close()
+
+
+def test_interface(task):
+    assert task.image_shape == (1, 64, 64)
+    assert task.action_dim == 1 and task.state_names == ("angle", "angular_velocity")
+    np.testing.assert_array_equal(task.action_low, [-1.0])
+    np.testing.assert_array_equal(task.action_high, [1.0])
+    x = task.observe()
+    assert x.shape == (1, 64, 64) and x.dtype == np.float32
+    assert 0.0 <= x.min() and x.max() <= 1.0 and x.max() > 0.5  # the pole is drawn
+
+
+def test_image_is_a_function_of_the_angle(task):
+    def image(angle, velocity):
+        task.reset(state=np.array([angle, velocity]))
+        return task.render()
+
+    a = image(0.7, 0.0)
+    np.testing.assert_array_equal(a, image(0.7, 2.5))  # velocity does not show in one frame
+    np.testing.assert_array_equal(a, image(0.7 + 2 * np.pi, 0.0))
+    angles = np.linspace(-np.pi, np.pi, 24, endpoint=False)
+    images = np.stack([image(th, 0.0) for th in angles]).astype(int)
+    # Every pair of distinct angles gives a different picture, mirror images included.
+    diffs = np.abs(images[:, None] - images[None]).sum(axis=(2, 3))
+    assert (diffs[~np.eye(len(angles), dtype=bool)] > 0).all()
+    # Nearby angles look more alike than far ones.
+    assert diffs[0, 1] < diffs[0, 12]
+
+
+def test_deterministic_for_a_seed_and_steps_without_warnings(task):
+    def episode(seed):
+        task.reset(seed=seed)
+        policy = task.exploration_policy(np.random.default_rng(seed))
+        frames, states, actions = [], [], []
+        for k in range(30):
+            frames.append(task.render())
+            states.append(task.state())
+            u = policy(k)
+            actions.append(u)
+            task.step(u)
+        return np.stack(frames), np.stack(states), np.stack(actions)
+
+    f1, s1, u1 = episode(5)
+    f2, s2, u2 = episode(5)
+    np.testing.assert_array_equal(f1, f2)
+    np.testing.assert_array_equal(s1, s2)
+    assert task.warnings() == {}
+    f3, s3, _ = episode(6)
+    assert not np.array_equal(s1[0], s3[0])
+    # Bounds respected, action repeat 3, zero-mean exploration.
+    assert (np.abs(u1) <= 1.0).all()
+    np.testing.assert_array_equal(u1[0::3], u1[1::3])
+    np.testing.assert_array_equal(u1[0::3], u1[2::3])
+    blocks = u1[0::3, 0]
+    inside = blocks[np.abs(blocks) < 1.0]
+    assert len(np.unique(inside)) == len(inside) > 3  # a fresh draw every 3 steps
+    assert (-np.pi <= s1[:, 0]).all() and (s1[:, 0] < np.pi).all()
+
+
+def test_exploration_is_zero_mean_and_uses_the_range(task):
+    policy = task.exploration_policy(np.random.default_rng(0))
+    u = np.array([policy(k) for k in range(0, 3 * 4000, 3)])
+    assert abs(u.mean()) < 0.05
+    assert 0.3 < np.mean(np.abs(u) == 1.0) < 0.35  # std = half-range: P(|N(0,1)| > 1) = 0.317
+
+
+def test_angular_velocity_matches_finite_differences(task):
+    task.reset(state=np.array([2.0, 0.0]))
+    s0 = task.state()
+    task.step(np.zeros(1))
+    s1 = task.state()
+    # Falling from 2 rad (below horizontal): speed grows away from upright.
+    assert s1[1] > 0
+    # Accelerating monotonically, the mean speed lies between the end speeds.
+    assert s0[1] < (s1[0] - s0[0]) / task.control_period < s1[1]
+
+
+def test_out_of_bounds_control_is_clipped_with_a_warning(task):
+    task.reset(state=np.array([np.pi - 0.1, 0.0]))
+    with pytest.warns(ActionClipWarning, match="clipped"):
+        task.step(np.array([5.0]))
+    with pytest.raises(ValueError, match="shape"):
+        task.step(np.zeros(2))
+    with pytest.raises(ValueError, match="non-finite"):
+        task.step(np.array([np.nan]))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        task.step(np.array([1.0]))
+
+
+def test_bad_state_and_options():
+    with pytest.raises(ValueError, match="unknown option"):
+        TASKS.create("pendulum", colour="red")
+    t = TASKS.create("pendulum", image_size=32)
+    try:
+        assert t.render().shape == (32, 32)
+        with pytest.raises(ValueError, match="shape \\(2,\\)"):
+            t.reset(state=np.zeros(3))
+    finally:
+        t.close()
