@@ -223,7 +223,7 @@ def validate_params(params: LGSSMParams, a: Optional[Tensor] = None, u: Optional
     return LGSSMParams(A, B, C, Q, R, m0, P0)
 
 
-def _batch_shape(p: LGSSMParams, *extra: tuple) -> torch.Size:
+def _batch_shape(p: LGSSMParams, *extra: torch.Size) -> torch.Size:
     shapes = [p.A.shape[:-3], p.C.shape[:-3], p.R.shape[:-3], p.Q.shape[:-2],
               p.init_mean.shape[:-1], p.init_cov.shape[:-2], *extra]
     if p.B is not None:
@@ -231,14 +231,88 @@ def _batch_shape(p: LGSSMParams, *extra: tuple) -> torch.Size:
     return torch.broadcast_shapes(*shapes)
 
 
+# The numerical cores work on flattened batches and column vectors, (N, r, c), so that every
+# product is one ``bmm``/``baddbmm``: eager torch is bound by per-op overhead at these sizes,
+# and ``bmm`` costs half of a broadcasting ``matmul``. The public functions reshape around them.
+
+
+def _flat(x: Tensor, batch: torch.Size, event: int) -> Tensor:
+    """``x (*b, *event)`` broadcast to ``batch`` and flattened to ``(N, *event)``."""
+    tail = x.shape[x.dim() - event:]
+    return x.expand(*batch, *tail).reshape(-1, *tail)
+
+
 def _steps(M: Tensor, n: int) -> Sequence[Tensor]:
-    """The n per-step matrices of ``M (*b, 1 or n, r, c)``, unbound once (slicing inside a
+    """The n per-step matrices of ``M (N, 1 or n, r, c)``, unbound once (slicing inside a
     loop makes the backward pass O(n^2))."""
-    return [M[..., 0, :, :]] * n if M.shape[-3] == 1 else M.unbind(-3)
+    return [M[:, 0]] * n if M.shape[1] == 1 else M.unbind(1)
+
+
+def _eye(n: int, N: int, like: Tensor) -> Tensor:
+    return torch.eye(n, dtype=like.dtype, device=like.device).expand(N, n, n)
 
 
 def _sym(P: Tensor) -> Tensor:
     return 0.5 * (P + P.mT)
+
+
+def _predict(m: Tensor, P: Tensor, A: Tensor, Bu: Optional[Tensor], Q: Tensor):
+    """``m (N, Dz, 1)``, ``P, A, Q (N, Dz, Dz)``, ``Bu (N, Dz, 1)`` or None."""
+    # m' = A m + B u
+    m = torch.bmm(A, m) if Bu is None else torch.baddbmm(Bu, A, m)
+    # P' = A P A^T + Q
+    return m, torch.baddbmm(Q, torch.bmm(A, P), A.mT)
+
+
+def _update(m: Tensor, P: Tensor, a: Tensor, C: Tensor, R: Tensor, alpha: Optional[Tensor],
+            eye_z: Tensor, eye_a: Tensor):
+    """``m (N, Dz, 1)``, ``P (N, Dz, Dz)``, ``a (N, Da, 1)``, ``C (N, Da, Dz)``,
+    ``R (N, Da, Da)``, ``alpha (N, 1, 1)`` or None. Returns the filtered ``m, P``, the residual
+    ``r = a - C m``, ``L^{-1}`` for the Cholesky factor ``L`` of ``S' = alpha C P C^T + R``,
+    the gain ``K (N, Dz, Da)`` and the Cholesky ``info`` (nonzero where ``S'`` failed)."""
+    CP = torch.bmm(C, P)
+    # S' = alpha C P C^T + R = alpha S, S the innovation covariance for R / alpha (eq. 12);
+    # written this way alpha = 0 needs no division
+    S = torch.baddbmm(R, CP if alpha is None else alpha * CP, C.mT)
+    # cholesky_ex skips a per-step synchronising check; callers check ``info`` once
+    L, info = torch.linalg.cholesky_ex(S)
+    L_inv = torch.linalg.solve_triangular(L, eye_a, upper=False)
+    # r = a - C m
+    r = torch.baddbmm(a, C, m, alpha=-1.0)
+    # K = P C^T S^{-1} = alpha P C^T S'^{-1} = alpha (L^{-1} C P)^T L^{-1}
+    Kt = torch.bmm(torch.bmm(L_inv, CP).mT, L_inv)
+    K = Kt if alpha is None else alpha * Kt
+    # m+ = m + K r
+    m = torch.baddbmm(m, K, r)
+    # Joseph form P+ = (I - K C) P (I - K C)^T + K (R / alpha) K^T, where
+    # K (R / alpha) K^T = K R Kt^T needs no division by alpha
+    J = torch.baddbmm(eye_z, K, C, alpha=-1.0)
+    P = torch.baddbmm(torch.bmm(torch.bmm(K, R), Kt.mT), torch.bmm(J, P), J.mT)
+    return m, _sym(P), r, L_inv, K, info
+
+
+def _check_info(info: Tensor, where: str) -> None:
+    if info.any():
+        raise ValueError(f"{where}: the innovation covariance alpha C P C^T + R lost positive-"
+                         "definiteness numerically; expected a well-conditioned R (scale the "
+                         "measurements, or use float64)")
+
+
+def _log_lik(r: Tensor, L_inv: Tensor, alpha: Optional[Tensor]) -> Tensor:
+    """``log N(r; 0, S' / alpha)`` from ``r (..., Da, 1)``, ``L_inv (..., Da, Da)`` and
+    ``alpha (...)``; 0 where ``alpha == 0``."""
+    Da = r.shape[-2]
+    quad = (L_inv @ r).square().sum((-2, -1))
+    # log N = -1/2 (Da log 2pi + log|S'| - Da log alpha + alpha r^T S'^{-1} r),
+    # log|S'| = -2 sum log diag L^{-1}
+    ll = L_inv.diagonal(dim1=-2, dim2=-1).log().sum(-1) - 0.5 * Da * _LOG_2PI
+    if alpha is None:
+        return ll - 0.5 * quad
+    keep = alpha > 0
+    # log(1) where alpha == 0 keeps the discarded branch, and so its gradient, finite
+    safe = torch.where(keep, alpha, torch.ones_like(alpha))
+    return torch.where(keep, ll + 0.5 * Da * safe.log() - 0.5 * alpha * quad,
+                       torch.zeros_like(ll))
 
 
 # ----------------------------------------------------------------------------- single steps
@@ -248,54 +322,20 @@ def predict_step(mean: Tensor, cov: Tensor, A: Tensor, B: Optional[Tensor], u: O
                  Q: Tensor) -> tuple[Tensor, Tensor]:
     """One time update ``p(z_{k+1} | a_{1:k}) = N(A m + B u, A P A^T + Q)`` (eq. 3).
 
-    ``mean (*b, Dz)``, ``cov (*b, Dz, Dz)``, ``A (*b, Dz, Dz)``, ``B (*b, Dz, Du)``,
-    ``u (*b, Du)``, ``Q (*b, Dz, Dz)``; returns ``(mean (*b, Dz), cov (*b, Dz, Dz))``.
-    ``u=None`` means no control; ``B=None`` with a ``u (*b, Dz)`` adds ``u`` as an offset
-    already in latent space (a precomputed ``B u``).
+    ``mean (*b, Dz)``, ``cov (*b, Dz, Dz)``, ``A (*b, Dz, Dz)``, ``B (*b, Dz, Du)`` or None,
+    ``u (*b, Du)`` or None, ``Q (*b, Dz, Dz)``; the ``*b`` broadcast. Returns
+    ``(mean (*b, Dz), cov (*b, Dz, Dz))``. ``u=None`` means no control; ``B=None`` with a
+    ``u (*b, Dz)`` adds ``u`` as an offset already in latent space (a precomputed ``B u``).
     """
-    # m' = A m + B u
-    mean = (A @ mean.unsqueeze(-1)).squeeze(-1)
+    shapes = [mean.shape[:-1], cov.shape[:-2], A.shape[:-2], Q.shape[:-2]]
     if u is not None:
-        mean = mean + (u if B is None else (B @ u.unsqueeze(-1)).squeeze(-1))
-    # P' = A P A^T + Q
-    return mean, _sym(A @ cov @ A.mT + Q)
-
-
-def _update(mean: Tensor, cov: Tensor, a: Tensor, C: Tensor, R: Tensor,
-            alpha: Optional[Tensor]) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """The measurement update, also returning the gain ``K (*b, Dz, Da)``."""
-    CP = C @ cov
-    # S' = alpha C P C^T + R = alpha S, with S the innovation covariance for R / alpha (eq. 12)
-    S = CP @ C.mT
-    if alpha is not None:
-        al = alpha.unsqueeze(-1)
-        S = al.unsqueeze(-1) * S
-    L = torch.linalg.cholesky(S + R)
-    r = a - (C @ mean.unsqueeze(-1)).squeeze(-1)
-    # [S'^{-1} r | S'^{-1} C P] with one Cholesky solve
-    sol = torch.cholesky_solve(torch.cat([r.unsqueeze(-1), CP], -1), L)
-    Sr, Kt = sol[..., 0], sol[..., 1:]
-    quad = (r * Sr).sum(-1)
-    # log N(r; 0, S'/alpha) = -1/2 (Da log 2pi + log|S'| - Da log alpha + alpha r^T S'^{-1} r)
-    ll = -0.5 * (r.shape[-1] * _LOG_2PI) - L.diagonal(dim1=-2, dim2=-1).log().sum(-1)
-    # K = P C^T S^{-1} = alpha P C^T S'^{-1}
-    K = Kt.mT
-    if alpha is not None:
-        K = al.unsqueeze(-1) * K
-        keep = alpha > 0
-        # log(1) where alpha == 0 keeps the masked branch (and its gradient) finite
-        safe = torch.where(keep, alpha, torch.ones_like(alpha))
-        ll = torch.where(keep, ll + 0.5 * r.shape[-1] * safe.log() - 0.5 * alpha * quad,
-                         torch.zeros_like(ll))
-    else:
-        ll = ll - 0.5 * quad
-    # m+ = m + K r
-    mean = mean + (K @ r.unsqueeze(-1)).squeeze(-1)
-    # Joseph form P+ = (I - K C) P (I - K C)^T + K (R / alpha) K^T; K (R / alpha) K^T = K R Kt
-    # with Kt = S'^{-1} C P, so R is never divided by alpha
-    J = torch.eye(cov.shape[-1], dtype=cov.dtype, device=cov.device) - K @ C
-    cov = _sym(J @ cov @ J.mT + K @ (R @ Kt))
-    return mean, cov, ll, K
+        shapes.append(u.shape[:-1])
+        Bu = u if B is None else (B @ u.unsqueeze(-1)).squeeze(-1)
+    batch = torch.broadcast_shapes(*shapes, *(() if B is None else (B.shape[:-2],)))
+    m, P = _predict(_flat(mean, batch, 1).unsqueeze(-1), _flat(cov, batch, 2), _flat(A, batch, 2),
+                    None if u is None else _flat(Bu, batch, 1).unsqueeze(-1), _flat(Q, batch, 2))
+    Dz = m.shape[1]
+    return m.reshape(*batch, Dz), _sym(P).reshape(*batch, Dz, Dz)
 
 
 def update_step(mean: Tensor, cov: Tensor, a: Tensor, C: Tensor, R: Tensor,
@@ -303,16 +343,82 @@ def update_step(mean: Tensor, cov: Tensor, a: Tensor, C: Tensor, R: Tensor,
     """One measurement update of ``N(mean, cov)`` with ``a ~ N(C z, R / alpha)`` (eqs. 9, 12).
 
     ``mean (*b, Dz)``, ``cov (*b, Dz, Dz)``, ``a (*b, Da)``, ``C (*b, Da, Dz)``,
-    ``R (*b, Da, Da)``, ``alpha (*b,)`` or ``None`` (= 1). Returns the filtered
-    ``(mean (*b, Dz), cov (*b, Dz, Dz), log_lik (*b,))`` with
+    ``R (*b, Da, Da)``, ``alpha (*b,)`` or ``None`` (= 1); the ``*b`` broadcast. Returns the
+    filtered ``(mean (*b, Dz), cov (*b, Dz, Dz), log_lik (*b,))`` with
     ``log_lik = log N(a; C mean, C cov C^T + R / alpha)``; where ``alpha == 0`` the state is
     unchanged and ``log_lik`` is 0, exactly and with finite gradients.
     """
-    mean, cov, ll, _ = _update(mean, cov, a, C, R, alpha)
-    return mean, cov, ll
+    shapes = [mean.shape[:-1], cov.shape[:-2], a.shape[:-1], C.shape[:-2], R.shape[:-2]]
+    batch = torch.broadcast_shapes(*shapes, *(() if alpha is None else (alpha.shape,)))
+    Dz, Da = mean.shape[-1], a.shape[-1]
+    al = None if alpha is None else _flat(alpha, batch, 0).reshape(-1, 1, 1)
+    m = _flat(mean, batch, 1).unsqueeze(-1)
+    m, P, r, L_inv, _, info = _update(m, _flat(cov, batch, 2), _flat(a, batch, 1).unsqueeze(-1),
+                                      _flat(C, batch, 2), _flat(R, batch, 2), al,
+                                      _eye(Dz, m.shape[0], m), _eye(Da, m.shape[0], m))
+    _check_info(info, "update_step")
+    ll = _log_lik(r, L_inv, None if al is None else al[:, 0, 0])
+    return m.reshape(*batch, Dz), P.reshape(*batch, Dz, Dz), ll.reshape(batch)
 
 
 # ----------------------------------------------------------------------------- sequences
+
+
+class _Flat(NamedTuple):
+    """Validated parameters broadcast to one batch and flattened to N; column-vector inputs."""
+
+    batch: torch.Size
+    As: Sequence[Tensor]     # T-1 of (N, Dz, Dz)
+    Bus: Sequence            # T-1 of (N, Dz, 1) or None
+    Cs: Sequence[Tensor]     # T of (N, Da, Dz)
+    Rs: Sequence[Tensor]     # T of (N, Da, Da)
+    Q: Tensor                # (N, Dz, Dz)
+    m0: Tensor               # (N, Dz, 1)
+    P0: Tensor               # (N, Dz, Dz)
+    A: Tensor                # (N, 1 or T-1, Dz, Dz)
+
+
+def _flatten(p: LGSSMParams, batch: torch.Size, T: int, u: Optional[Tensor]) -> _Flat:
+    A = _flat(p.A, batch, 3)
+    Bus = (None,) * (T - 1)
+    if u is not None:
+        # all B_k u_k at once, added in the loop as latent offsets
+        Bus = _flat(p.B @ u.unsqueeze(-1), batch, 3).unbind(1)
+    return _Flat(batch, _steps(A, T - 1), Bus, _steps(_flat(p.C, batch, 3), T),
+                 _steps(_flat(p.R, batch, 3), T), _flat(p.Q, batch, 2),
+                 _flat(p.init_mean, batch, 1).unsqueeze(-1), _flat(p.init_cov, batch, 2), A)
+
+
+def _forward(p: LGSSMParams, a: Tensor, u: Optional[Tensor], alpha: Optional[Tensor]):
+    """The filter on flattened tensors; returns the flat system and the stacked
+    ``(N, T, ...)`` filtered and predicted moments and log-likelihood terms."""
+    T, Dz, Da = a.shape[-2], p.init_mean.shape[-1], a.shape[-1]
+    extra = [a.shape[:-2]] + ([] if u is None else [u.shape[:-2]]) + (
+        [] if alpha is None else [alpha.shape[:-1]])
+    f = _flatten(p, _batch_shape(p, *extra), T, u)
+    N = f.Q.shape[0]
+    eye_z, eye_a = _eye(Dz, N, f.Q), _eye(Da, N, f.Q)
+    a_k = _flat(a, f.batch, 2).unsqueeze(-1).unbind(1)
+    al = (None,) * T if alpha is None else _flat(alpha, f.batch, 1)[:, :, None, None].unbind(1)
+    m, P = f.m0, f.P0
+    pm, pP, ms, Ps, rs, Ls, infos = [], [], [], [], [], [], []
+    for k in range(T):
+        if k:
+            m, P = _predict(m, P, f.As[k - 1], f.Bus[k - 1], f.Q)
+        pm.append(m)
+        pP.append(P)
+        m, P, r, L_inv, _, info = _update(m, P, a_k[k], f.Cs[k], f.Rs[k], al[k], eye_z, eye_a)
+        infos.append(info)
+        ms.append(m)
+        Ps.append(P)
+        rs.append(r)
+        Ls.append(L_inv)
+    _check_info(torch.stack(infos), "filter")
+    # the log-likelihood terms of all steps at once, outside the sequential loop
+    ll = _log_lik(torch.stack(rs, 1), torch.stack(Ls, 1),
+                  None if alpha is None else _flat(alpha, f.batch, 1))
+    stack = [torch.stack(x, 1) for x in (ms, Ps, pm, pP)]
+    return f, ll.sum(-1), stack
 
 
 def filter(params: LGSSMParams, a: Tensor, u: Optional[Tensor] = None,
@@ -321,28 +427,164 @@ def filter(params: LGSSMParams, a: Tensor, u: Optional[Tensor] = None,
 
     ``a (*batch, T, Da)``, ``u (*batch, T-1, Du)`` or ``None``, ``alpha (*batch, T)`` or ``None``
     (all ones); measurement k is tempered to ``N(C_k z_k, R_k / alpha_k)`` (eq. 12) and dropped
-    where ``alpha_k = 0``. Returns :class:`Filtered`.
+    where ``alpha_k = 0``. Returns :class:`Filtered` (shapes there); the loop is
+    :func:`predict_step` then :func:`update_step` (Särkkä Thm. 4.2) on flattened batches.
     """
     p = validate_params(params, a, u, alpha)
-    T = a.shape[-2]
-    Dz = p.init_mean.shape[-1]
-    batch = _batch_shape(p, a.shape[:-2], *(() if u is None else (u.shape[:-2],)),
-                         *(() if alpha is None else (alpha.shape[:-1],)))
-    mean = p.init_mean.expand(*batch, Dz)
-    cov = p.init_cov.expand(*batch, Dz, Dz)
-    As, Cs, Rs = _steps(p.A, T - 1), _steps(p.C, T), _steps(p.R, T)
-    # all B_k u_k at once, then added as latent offsets
-    Bu = (None,) * (T - 1) if u is None else (p.B @ u.unsqueeze(-1)).squeeze(-1).unbind(-2)
-    alphas = (None,) * T if alpha is None else alpha.unbind(-1)
-    pred_means, pred_covs, means, covs, lls = [], [], [], [], []
-    for k, a_k in enumerate(a.unbind(-2)):
-        if k:
-            mean, cov = predict_step(mean, cov, As[k - 1], None, Bu[k - 1], p.Q)
-        pred_means.append(mean)
-        pred_covs.append(cov)
-        mean, cov, ll = update_step(mean, cov, a_k, Cs[k], Rs[k], alphas[k])
-        means.append(mean)
-        covs.append(cov)
-        lls.append(ll)
-    return Filtered(torch.stack(lls, -1).sum(-1).expand(batch), torch.stack(means, -2),
-                    torch.stack(covs, -3), torch.stack(pred_means, -2), torch.stack(pred_covs, -3))
+    f, ll, (ms, Ps, pm, pP) = _forward(p, a, u, alpha)
+    T, Dz = a.shape[-2], p.init_mean.shape[-1]
+    b = f.batch
+    return Filtered(ll.reshape(b), ms.reshape(*b, T, Dz), Ps.reshape(*b, T, Dz, Dz),
+                    pm.reshape(*b, T, Dz), pP.reshape(*b, T, Dz, Dz))
+
+
+def _backward_conditionals(f: _Flat, ms: Tensor, Ps: Tensor, pm: Tensor):
+    """``p(z_k | z_{k+1}, a_{1:k}) = N(b_k + G_k z_{k+1}, Sigma_k)`` for k = 1..T-1 at once.
+
+    It is the update of ``N(m_k, P_k)`` by the "measurement" ``z_{k+1} = A_k z_k + B_k u_k +
+    w, w ~ N(0, Q)``, so the same Joseph-form update serves: ``G_k`` is its gain (the RTS gain,
+    Särkkä Thm. 8.2) and ``Sigma_k`` its covariance; ``b_k = m_k - G_k m^-_{k+1}``.
+    ``ms, pm (N, T, Dz, 1)``, ``Ps (N, T, Dz, Dz)``; returns ``(b, G, Sigma)`` with time at
+    dim 1 (length T-1).
+    """
+    N, T, Dz = ms.shape[:3]
+    n = N * (T - 1)
+    mf = ms[:, :-1].reshape(n, Dz, 1)
+    A = f.A.expand(N, T - 1, Dz, Dz).reshape(n, Dz, Dz)
+    Q = f.Q.unsqueeze(1).expand(N, T - 1, Dz, Dz).reshape(n, Dz, Dz)
+    eye = _eye(Dz, n, Q)
+    _, Sigma, _, _, G, info = _update(mf, Ps[:, :-1].reshape(n, Dz, Dz), torch.zeros_like(mf),
+                                      A, Q, None, eye, eye)
+    _check_info(info, "smoother (A P A^T + Q)")
+    # b_k = m_k - G_k m^-_{k+1}
+    b = torch.baddbmm(mf, G, pm[:, 1:].reshape(n, Dz, 1), alpha=-1.0)
+    shape = (N, T - 1, Dz)
+    return b.reshape(*shape, 1), G.reshape(*shape, Dz), Sigma.reshape(*shape, Dz)
+
+
+def smooth(params: LGSSMParams, filtered: Filtered, u: Optional[Tensor] = None) -> Smoothed:
+    """Rauch-Tung-Striebel smoother ``p(z_k | a_{1:T}, u)`` (Särkkä Thm. 8.2), written as
+    ``m^s_k = b_k + G_k m^s_{k+1}``, ``P^s_k = Sigma_k + G_k P^s_{k+1} G_k^T`` (a sum of PSD
+    terms, so it stays PSD; see :func:`_backward_conditionals`).
+
+    ``filtered`` from :func:`filter` with the same ``params``; its ``pred_means`` already hold
+    the controls, so ``u (*batch, T-1, Du)`` is only checked against ``params``. Returns
+    :class:`Smoothed` with ``means (*batch, T, Dz)``, ``covs (*batch, T, Dz, Dz)``.
+    """
+    if not isinstance(filtered, Filtered):
+        raise ValueError(f"filtered: expected the Filtered result of kalman.filter, got "
+                         f"{type(filtered).__name__}")
+    T, Dz = filtered.means.shape[-2:]
+    a_like = filtered.means.new_zeros(()).expand(*filtered.means.shape[:-1], params.C.shape[-2])
+    p = validate_params(params, a_like, u)
+    batch = filtered.log_marginal.shape
+    f = _flatten(p, batch, T, None)
+    ms, pm = (_flat(x, batch, 2).unsqueeze(-1) for x in (filtered.means, filtered.pred_means))
+    Ps = _flat(filtered.covs, batch, 3)
+    m, P = ms[:, -1], Ps[:, -1]
+    out_m, out_P = [m], [P]
+    if T > 1:
+        b, G, Sigma = _backward_conditionals(f, ms, Ps, pm)
+        for bk, Gk, Sk in zip(b.unbind(1)[::-1], G.unbind(1)[::-1], Sigma.unbind(1)[::-1]):
+            m = torch.baddbmm(bk, Gk, m)
+            P = _sym(torch.baddbmm(Sk, torch.bmm(Gk, P), Gk.mT))
+            out_m.append(m)
+            out_P.append(P)
+    means = torch.stack(out_m[::-1], 1).reshape(*batch, T, Dz)
+    return Smoothed(means, torch.stack(out_P[::-1], 1).reshape(*batch, T, Dz, Dz))
+
+
+def sample_posterior(params: LGSSMParams, a: Tensor, u: Optional[Tensor] = None,
+                     alpha: Optional[Tensor] = None, sample_shape: Sequence[int] = ()) -> Tensor:
+    """Reparameterised draws ``z_{1:T} ~ p(z | a_{1:T}, u)`` by forward filtering, backward
+    sampling: ``z_T ~ N(m_T, P_T)``, then ``z_k = b_k + G_k z_{k+1} + chol(Sigma_k) eps_k``
+    (see :func:`_backward_conditionals`).
+
+    ``a (*batch, T, Da)``, ``u (*batch, T-1, Du)``, ``alpha (*batch, T)`` as in :func:`filter`.
+    Returns ``z (*sample_shape, *batch, T, Dz)``; gradients flow to every input.
+    """
+    p = validate_params(params, a, u, alpha)
+    f, _, (ms, Ps, pm, _) = _forward(p, a, u, alpha)
+    N, T, Dz = ms.shape[:3]
+    sample_shape = torch.Size(sample_shape)
+    S = sample_shape.numel()
+    # samples sit in the columns, so one bmm moves all of them
+    eps = torch.randn(N, T, Dz, S, dtype=ms.dtype, device=ms.device)
+    z = torch.baddbmm(ms[:, -1], torch.linalg.cholesky(Ps[:, -1]), eps[:, -1])
+    out = [z]
+    if T > 1:
+        b, G, Sigma = _backward_conditionals(f, ms, Ps, pm)
+        # chol(Sigma_k) eps_k for all k at once
+        noise = (torch.linalg.cholesky(Sigma) @ eps[:, :-1]).unbind(1)
+        for k in reversed(range(T - 1)):
+            z = torch.baddbmm(b[:, k] + noise[k], G[:, k], z)
+            out.append(z)
+    z = torch.stack(out[::-1], 1)  # (N, T, Dz, S)
+    return z.permute(3, 0, 1, 2).reshape(*sample_shape, *f.batch, T, Dz)
+
+
+def predict(params: LGSSMParams, z_mean: Tensor, z_cov: Tensor,
+            u: Tensor) -> tuple[Tensor, Tensor]:
+    """Open-loop rollout ``p(z_{k+h} | z_k ~ N(z_mean, z_cov), u_{k:k+h-1})`` for h = 1..H.
+
+    ``z_mean (*batch, Dz)``, ``z_cov (*batch, Dz, Dz)``, ``u (*batch, H, Du)``; ``params.A,
+    params.B`` have a time axis of length H or 1 (``C``, ``R`` are not used). Returns
+    ``means (*batch, H, Dz)`` and ``covs (*batch, H, Dz, Dz)``.
+    """
+    if not isinstance(u, Tensor) or u.dim() < 2:
+        _fail("u", u if isinstance(u, Tensor) else type(u).__name__, "(*batch, H, Du)")
+    H = u.shape[-2]
+    m0, P0 = z_mean, z_cov
+    p = validate_params(params._replace(init_mean=m0, init_cov=P0), None, u)
+    for name, M in (("params.A", p.A), ("params.B", p.B)):
+        if M.shape[-3] not in (1, H):
+            _fail(name, M, f"a time axis (dim -3) of length 1 or {H} (one per control in u)")
+    Dz = m0.shape[-1]
+    batch = _batch_shape(p, u.shape[:-2])
+    f = _flatten(p, batch, H + 1, u)
+    m, P = f.m0, f.P0
+    ms, Ps = [], []
+    for A, Bu in zip(f.As, f.Bus):
+        m, P = _predict(m, P, A, Bu, f.Q)
+        ms.append(m)
+        Ps.append(P)
+    return (torch.stack(ms, 1).reshape(*batch, H, Dz),
+            _sym(torch.stack(Ps, 1)).reshape(*batch, H, Dz, Dz))
+
+
+def to_gaussian_hmm(params: LGSSMParams, u: Optional[Tensor] = None, T: Optional[int] = None):
+    """The same model as a :class:`pyro.distributions.GaussianHMM` over ``a (*batch, T, Da)``.
+
+    This is the one place where the column-vector convention (``A @ z``) meets Pyro's row
+    vectors (``z @ M``): ``M = A^T``, observation matrix ``C^T``. Pyro starts from a state
+    before the first observation; its first transition is given matrix 0 and noise
+    ``N(init_mean, init_cov)``, so that Pyro's ``z_1`` is ours. ``u (*batch, T-1, Du)``.
+    ``T`` is needed only when every time axis has length 1 and ``u`` is None. Measurements
+    are not tempered here (alpha = 1). Its ``log_prob(a)`` equals ``filter(...).log_marginal``.
+    """
+    import pyro.distributions as dist
+
+    if T is None:
+        lengths = [params.A.shape[-3] + 1 if params.A.dim() > 2 else 1,
+                   params.C.shape[-3] if params.C.dim() > 2 else 1,
+                   params.R.shape[-3] if params.R.dim() > 2 else 1,
+                   u.shape[-2] + 1 if u is not None else 1]
+        T = max(lengths)
+    a_like = params.init_mean.new_zeros(()).expand(T, params.C.shape[-2])
+    p = validate_params(params, a_like, u)
+    Dz, Da = p.init_mean.shape[-1], p.C.shape[-2]
+    batch = _batch_shape(p, *(() if u is None else (u.shape[:-2],)))
+    A = p.A.expand(*batch, T - 1, Dz, Dz)
+    loc = p.init_mean.new_zeros(()).expand(*batch, T - 1, Dz)
+    if u is not None:
+        loc = (p.B @ u.unsqueeze(-1)).squeeze(-1).expand(*batch, T - 1, Dz)
+    trans_mat = torch.cat([A.new_zeros(()).expand(*batch, 1, Dz, Dz), A.mT], -3)
+    trans_loc = torch.cat([p.init_mean.expand(*batch, 1, Dz), loc], -2)
+    trans_cov = torch.cat([p.init_cov.expand(*batch, 1, Dz, Dz),
+                           p.Q.unsqueeze(-3).expand(*batch, T - 1, Dz, Dz)], -3)
+    obs_mat = p.C.mT.expand(*batch, T, Dz, Da)
+    obs_cov = p.R.expand(*batch, T, Da, Da)
+    initial = dist.MultivariateNormal(p.init_mean.new_zeros(Dz), torch.eye(Dz, dtype=A.dtype))
+    return dist.GaussianHMM(initial, trans_mat, dist.MultivariateNormal(trans_loc, trans_cov),
+                            obs_mat, dist.MultivariateNormal(obs_cov.new_zeros(()).expand(
+                                *batch, T, Da), obs_cov), duration=T)
