@@ -101,17 +101,19 @@ def _fail(name: str, got, expected: str, fix: str = "") -> None:
     raise ValueError(msg + (f"; {fix}" if fix else ""))
 
 
-def _with_time(name: str, M, rows: int, cols: Optional[int], lengths: Sequence[int]) -> Tensor:
-    """Check a matrix with a time axis at dim -3; a 2-D matrix becomes ``(1, rows, cols)``."""
+def _with_time(name: str, M, rows: int, cols: Optional[int],
+               lengths: Optional[Sequence[int]]) -> Tensor:
+    """Check a matrix with a time axis at dim -3 of one of ``lengths`` (None: any); a 2-D
+    matrix becomes ``(1, rows, cols)``."""
     if not isinstance(M, Tensor):
         raise ValueError(f"{name}: expected a torch.Tensor, got {type(M).__name__}")
     if M.dim() == 2:
         M = M.unsqueeze(-3)
-    lens = " or ".join(str(n) for n in dict.fromkeys(lengths))
+    lens = "L" if lengths is None else " or ".join(str(n) for n in dict.fromkeys(lengths))
     expected = f"(*batch, {lens}, {rows}, {cols if cols is not None else 'D'}) or ({rows}, {cols})"
     if M.dim() < 3 or M.shape[-2] != rows or (cols is not None and M.shape[-1] != cols):
         _fail(name, M, expected, "the time axis sits at dim -3 (length 1 = constant in time)")
-    if M.shape[-3] not in lengths:
+    if lengths is not None and M.shape[-3] not in lengths:
         _fail(name, M, expected, f"time axis (dim -3) has length {M.shape[-3]}")
     return M
 
@@ -156,9 +158,8 @@ def validate_params(params: LGSSMParams, a: Optional[Tensor] = None, u: Optional
         T = a.shape[-2]
         if T < 1:
             _fail("a", a, f"(*batch, T, {Da}) with T >= 1")
-    anyT = range(0, 1 << 62)
-    trans = (1, T - 1) if T is not None else anyT
-    meas = (1, T) if T is not None else anyT
+    trans = (1, T - 1) if T is not None else None
+    meas = (1, T) if T is not None else None
     A = _with_time("params.A", A, Dz, Dz, trans)
     C = _with_time("params.C", C, Da, Dz, meas)
     R = _with_time("params.R", R, Da, Da, meas)
