@@ -1,0 +1,104 @@
+"""Dynamics plugins: mixing of base matrices (eq. 7), the sequential filter, rollouts."""
+import pytest
+import torch
+
+from lgssm_ppl import kalman
+from lgssm_ppl.dynamics import (ConstantDynamics, GRUFilteredDynamics, GRUMeasurementDynamics,
+                                filter_sequential, rollout)
+from lgssm_ppl.model import ModelConfig
+from lgssm_ppl.plugins import DYNAMICS, UnknownPluginError
+
+BATCH_SHAPES = [(), (4,), (3, 2)]
+CFG = ModelConfig(z_dim=3, a_dim=2, u_dim=2, num_bases=5, rnn_hidden=8)
+
+
+@pytest.mark.parametrize("name, cls", [("gru_filtered", GRUFilteredDynamics),
+                                       ("gru_measurement", GRUMeasurementDynamics),
+                                       ("constant", ConstantDynamics)])
+def test_plugins_by_name(name, cls):
+    dyn = DYNAMICS.create(name, CFG)
+    assert type(dyn) is cls
+    assert dyn.A_bases.shape == (1 if name == "constant" else 5, 3, 3)
+    torch.testing.assert_close(dyn.A_bases, torch.eye(3).expand_as(dyn.A_bases))
+
+
+def test_unknown_dynamics_lists_known():
+    with pytest.raises(UnknownPluginError, match="gru_filtered.*gru_measurement|constant"):
+        DYNAMICS.get("lstm")
+
+
+def test_noise_covariances_positive_diagonal_and_learnable():
+    dyn = DYNAMICS.create("gru_filtered", ModelConfig(Q_init=0.08, R_init=0.5, learn_R=True))
+    torch.testing.assert_close(dyn.Q, 0.08 * torch.eye(3))
+    torch.testing.assert_close(dyn.R, 0.5 * torch.eye(2))
+    torch.testing.assert_close(dyn.init_cov, 20.0 * torch.eye(3))
+    names = {n for n, _ in dyn.named_parameters()}
+    assert "log_R_diag" in names and "log_Q_diag" not in names
+    with pytest.raises(ValueError, match="Q_init"):
+        DYNAMICS.create("constant", ModelConfig(Q_init=0.0))
+
+
+def test_mix_is_the_weighted_sum_of_bases():
+    dyn = DYNAMICS.create("gru_filtered", CFG)
+    w = torch.softmax(torch.randn(4, 5), -1)
+    A, B, C = dyn.mix(w)
+    torch.testing.assert_close(A[1], sum(w[1, i] * dyn.A_bases[i] for i in range(5)))
+    torch.testing.assert_close(C[2], sum(w[2, i] * dyn.C_bases[i] for i in range(5)))
+
+
+@pytest.mark.parametrize("batch_shape", BATCH_SHAPES, ids=str)
+def test_constant_dynamics_filter_equals_kalman_filter(batch_shape):
+    dyn = DYNAMICS.create("constant", CFG).double()
+    a = torch.randn(*batch_shape, 5, 2, dtype=torch.float64)
+    u = torch.randn(*batch_shape, 4, 2, dtype=torch.float64)
+    f = filter_sequential(dyn, a, u)
+    ref = kalman.filter(dyn.params(dyn.A_bases, dyn.B_bases, dyn.C_bases), a, u)
+    torch.testing.assert_close(f.log_marginal, ref.log_marginal)
+    torch.testing.assert_close(f.means, ref.means)
+    torch.testing.assert_close(f.pred_covs, ref.pred_covs)
+    assert f.A.shape == (*batch_shape, 4, 3, 3) and f.C.shape == (*batch_shape, 5, 2, 3)
+
+
+@pytest.mark.parametrize("batch_shape", BATCH_SHAPES, ids=str)
+def test_filtered_gru_reads_filtered_means(batch_shape):
+    """The matrices recorded by the filter are those step() gives on the filtered means."""
+    torch.manual_seed(1)
+    dyn = DYNAMICS.create("gru_filtered", CFG).double()
+    a = torch.randn(*batch_shape, 4, 2, dtype=torch.float64)
+    u = torch.randn(*batch_shape, 3, 2, dtype=torch.float64)
+    f = filter_sequential(dyn, a, u)
+    C, h = dyn.initial(batch_shape)
+    torch.testing.assert_close(C, f.C[..., 0, :, :])
+    for k in range(3):
+        A, B, C, h = dyn.step(f.means[..., k, :], a[..., k, :], u[..., k, :], h)
+        torch.testing.assert_close(A, f.A[..., k, :, :])
+        torch.testing.assert_close(B, f.B[..., k, :, :])
+        torch.testing.assert_close(C, f.C[..., k + 1, :, :])
+    torch.testing.assert_close(h, f.state.h)
+
+
+def test_single_frame_has_no_transitions():
+    dyn = DYNAMICS.create("gru_filtered", CFG).double()
+    f = filter_sequential(dyn, torch.randn(2, 1, 2, dtype=torch.float64),
+                          torch.zeros(2, 0, 2, dtype=torch.float64))
+    assert f.A.shape == (2, 0, 3, 3) and f.means.shape == (2, 1, 3)
+
+
+@pytest.mark.parametrize("name", ["gru_filtered", "gru_measurement", "constant"])
+def test_rollout_propagates_the_mean_and_covariance(name):
+    torch.manual_seed(2)
+    dyn = DYNAMICS.create(name, CFG).double()
+    a = torch.randn(3, 4, 2, dtype=torch.float64)
+    u = torch.randn(3, 3, 2, dtype=torch.float64)
+    f = filter_sequential(dyn, a, u)
+    uf = torch.randn(3, 6, 2, dtype=torch.float64)
+    r = rollout(dyn, f.means[:, -1], f.covs[:, -1], f.state, uf)
+    m, P = f.means[:, -1], f.covs[:, -1]
+    for k in range(6):
+        m = (r.A[:, k] @ m[..., None] + r.B[:, k] @ uf[:, k, :, None])[..., 0]
+        P = r.A[:, k] @ P @ r.A[:, k].mT + dyn.Q
+        torch.testing.assert_close(r.means[:, k], m)
+        torch.testing.assert_close(r.covs[:, k], P)
+    assert r.a_means.shape == (3, 6, 2)
+    with pytest.raises(ValueError, match="u: got"):
+        rollout(dyn, m, P, f.state, torch.zeros(3, 6, 1, dtype=torch.float64))
