@@ -160,17 +160,15 @@ class UR10ReacherTask(Task):
     def step(self, u: np.ndarray) -> None:
         """Hold the commanded joint-2/3 velocities ``u`` (``(2,)`` rad/s) for 0.5 s.
 
-        Raises:
-            RuntimeError: MuJoCo reported a simulation warning (instability, contact overflow).
+        MuJoCo warnings (instability, contact overflow) are counted, see :meth:`warnings`.
         """
         self.data.ctrl[self._act[list(MOVED)]] = check_action(self, u)
         mujoco.mj_step(self.model, self.data, nstep=self._substeps)
-        warned = [
-            f"{mujoco.mjtWarning(i).name} x{w.number}"
-            for i, w in enumerate(self.data.warning) if w.number > 0
-        ]
-        if warned:
-            raise RuntimeError(f"task 'ur10': MuJoCo warned during step: {', '.join(warned)}")
+
+    def warnings(self) -> dict[str, int]:
+        """MuJoCo warnings raised since the last reset, by name (empty when none)."""
+        return {mujoco.mjtWarning(i).name: int(w.number)
+                for i, w in enumerate(self.data.warning) if w.number}
 
     def render(self) -> np.ndarray:
         """The side camera's view, uint8 ``(H, W)`` grayscale (BT.601 luma)."""
@@ -219,4 +217,6 @@ class UR10ReacherTask(Task):
         return np.concatenate([q, np.zeros_like(q)], axis=-1)
 
     def close(self) -> None:
-        self._renderer.close()
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None

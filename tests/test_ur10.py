@@ -77,6 +77,14 @@ def test_registered_by_name():
         t.close()
 
 
+def test_stretched_arm_matches_published_reach(task):
+    """Arm straight out (q2 = q3 = 0, wrist 2 along the forearm): 1300 mm from the base axis."""
+    d = mujoco.MjData(task.model)
+    d.qpos[:] = [0.0, 0.0, 0.0, -np.pi / 2, 0.0, 0.0]
+    mujoco.mj_kinematics(task.model, d)
+    assert -d.body("wrist_3_link").xpos[0] == pytest.approx(1.300, abs=1e-3)
+
+
 @pytest.mark.parametrize("seed", range(5))
 def test_flange_site_matches_dh_table(task, seed):
     q = np.random.default_rng(seed).uniform(-np.pi, np.pi, 6)
@@ -91,7 +99,7 @@ def test_flange_site_matches_dh_table(task, seed):
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_steps_without_warnings_or_contacts(task, seed):
     states, _ = run_episode(task, seed)
-    assert all(w.number == 0 for w in task.data.warning)
+    assert task.warnings() == {}
     assert task.data.ncon == 0
     assert np.all(np.isfinite(states))
 
@@ -180,7 +188,7 @@ def test_workspace_box_stops_the_arm(task):
         task.step(np.array([0.5, -0.5]))
     np.testing.assert_allclose(task.state()[:2], [WORKSPACE_HIGH[0], WORKSPACE_LOW[1]], atol=0.025)
     np.testing.assert_allclose(task.state()[2:], 0.0, atol=1e-6)  # at rest against the walls
-    assert all(w.number == 0 for w in task.data.warning)
+    assert task.warnings() == {}
 
 
 def test_whole_box_clears_floor_and_stays_in_frame(task):
@@ -253,3 +261,12 @@ def test_exploration_is_held_gaussian_within_bounds(task):
     np.testing.assert_allclose(draws.std(axis=0), 0.1, rtol=0.06)
     np.testing.assert_allclose(draws.mean(axis=0), 0.0, atol=0.01)
     assert np.all(np.abs(u) <= 0.5)
+
+
+def test_simulation_warnings_are_reported(task):
+    task.reset(state=task.goal_state())
+    task.data.qvel[1] = np.nan  # what a blown-up integration leaves behind
+    task.step(np.zeros(2))
+    assert task.warnings() == {"mjWARN_BADQVEL": 1}
+    task.reset(seed=0)
+    assert task.warnings() == {}
