@@ -358,9 +358,10 @@ def _iter_records(path: str):
                     yield r, offset
             else:
                 yield record, offset
-            if isinstance(record, Footer):
-                return True, None
             offset = f.tell()
+            if isinstance(record, Footer):
+                # Only the closing magic makes the file complete (killed during close otherwise).
+                return (True, None) if closed else (False, offset)
 
 
 def read_episode(path: str | os.PathLike) -> Episode:

@@ -1,0 +1,92 @@
+"""EpisodeDataset: windows, split by episode, the decode-once cache, clear errors."""
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from lgssm_ppl import dataset as dataset_module
+from lgssm_ppl.dataset import EpisodeDataset, split_episodes
+from lgssm_ppl.mcap_log import EpisodeWriter, read_episode
+
+H = W = 16
+
+
+def write(path, T, seed, task="pendulum", Du=1):
+    rng = np.random.default_rng(seed)
+    with EpisodeWriter(path, {"task": task, "n_frames": T, "image_shape": [1, H, W],
+                              "action_dim": Du, "state_names": ["a", "b"]}) as w:
+        for k in range(T):
+            w.log_image("/camera/image", rng.integers(0, 256, (H, W), dtype=np.uint8), k)
+            w.log_vector("/state", k, rng.normal(size=2), k)
+            if k < T - 1:
+                w.log_vector("/action", k, rng.normal(size=Du), k + 0.5)
+            w.flush()
+
+
+@pytest.fixture
+def root(tmp_path):
+    for i in range(10):
+        write(tmp_path / f"episode_{i:05d}.mcap", T=12, seed=i)
+    return tmp_path
+
+
+def test_windows_match_the_episodes(root):
+    ds = EpisodeDataset(root, window=5, stride=3, split="all")
+    assert len(ds) == 10 * 3  # starts 0, 3, 6 of 12 frames
+    episodes = [read_episode(root / f"episode_{i:05d}.mcap") for i in range(10)]
+    for i in range(len(ds)):
+        item = ds[i]
+        ep, s = episodes[item["episode"]], item["start"]
+        assert item["x"].shape == (5, 1, H, W) and item["x"].dtype == torch.float32
+        assert item["u"].shape == (4, 1) and item["state"].shape == (5, 2)
+        np.testing.assert_array_equal(item["x"][:, 0].numpy(), ep.images[s:s + 5] / np.float32(255))
+        np.testing.assert_array_equal(item["u"].numpy(), ep.actions[s:s + 4].astype(np.float32))
+        np.testing.assert_array_equal(item["state"].numpy(), ep.states[s:s + 5].astype(np.float32))
+    batch = next(iter(torch.utils.data.DataLoader(ds, batch_size=4)))
+    assert batch["x"].shape == (4, 5, 1, H, W)
+    full = EpisodeDataset(root, window=12, split="all")
+    assert len(full) == 10 and full[0]["u"].shape == (11, 1)
+
+
+def test_split_by_episode_is_deterministic_and_disjoint(root):
+    train = EpisodeDataset(root, window=4, split="train", val_fraction=0.2, seed=1)
+    val = EpisodeDataset(root, window=4, split="val", val_fraction=0.2, seed=1)
+    tr = {train[i]["episode"] for i in range(len(train))}
+    va = {val[i]["episode"] for i in range(len(val))}
+    assert len(va) == 2 and len(tr) == 8 and not tr & va
+    again = EpisodeDataset(root, window=4, split="val", val_fraction=0.2, seed=1)
+    assert {again[i]["episode"] for i in range(len(again))} == va
+    assert len(split_episodes(10, 0.2, seed=2)[1]) == 2
+    assert set(split_episodes(10, 0.2, seed=2)[1]) != va or set(split_episodes(10, 0.2, seed=3)[1]) != va
+
+
+def test_cache_is_built_once_and_rebuilt_when_stale(root, monkeypatch):
+    EpisodeDataset(root, window=4)
+    decoded = []
+    real = dataset_module.read_episode
+    monkeypatch.setattr(dataset_module, "read_episode", lambda p: decoded.append(p) or real(p))
+    EpisodeDataset(root, window=4, split="val")
+    assert decoded == []  # a second use decodes nothing
+    write(root / "episode_00003.mcap", T=12, seed=99)
+    os.utime(root / "episode_00003.mcap", ns=(1, 1))
+    ds = EpisodeDataset(root, window=12, split="all")
+    assert len(decoded) == 10
+    np.testing.assert_array_equal(ds[3]["x"][:, 0].numpy() * 255,
+                                  read_episode(root / "episode_00003.mcap").images)
+    assert len(list((root / ".lgssm_cache").glob("*.npy"))) == 3  # stale arrays removed
+
+
+def test_clear_errors(tmp_path, root):
+    with pytest.raises(FileNotFoundError, match="no episode directory"):
+        EpisodeDataset(tmp_path / "nope", window=4)
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(FileNotFoundError, match="no .mcap episode files"):
+        EpisodeDataset(tmp_path / "empty", window=4)
+    with pytest.raises(ValueError, match="window=13 is longer"):
+        EpisodeDataset(root, window=13)
+    with pytest.raises(ValueError, match="split must be"):
+        EpisodeDataset(root, window=4, split="test")
+    write(root / "episode_00010.mcap", T=12, seed=0, task="ur10", Du=2)
+    with pytest.raises(ValueError, match="mixes episodes of different tasks"):
+        EpisodeDataset(root, window=4)
