@@ -36,8 +36,8 @@ JOINTS = (
     "wrist_3_joint",
 )
 # Joints 2 and 3 are commanded; the others are held.
-MOVED = (1, 2)
-HELD = (0, 3, 4, 5)
+MOVED = np.array([1, 2])
+HELD = np.array([0, 3, 4, 5])
 
 # Home pose (rad), joints 1..6. Joint 1 at 0 puts the arm's plane of motion at world y = 0,
 # facing the camera; wrist 1 at -90° continues wrist 2 along the forearm and wrist 2 at 90°
@@ -91,9 +91,7 @@ class UR10ReacherTask(Task):
             jid = m.joint(JOINTS[i]).id
             m.jnt_range[jid] = (lo, hi)
             m.jnt_solref[jid] = (2 * m.opt.timestep, 1.0)
-        self._act = np.array([m.actuator(n).id for n in (
-            "shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_2", "wrist_3"
-        )])
+        self._act = np.array([m.actuator(j.removesuffix("_joint")).id for j in JOINTS])
         self._substeps = int(round(self.control_period / m.opt.timestep))
         if not np.isclose(self._substeps * m.opt.timestep, self.control_period):
             raise ValueError(
@@ -126,14 +124,17 @@ class UR10ReacherTask(Task):
         qd = np.zeros(6)
         if state is None:
             rng = np.random.default_rng(seed)
-            q[list(MOVED)] = rng.uniform(WORKSPACE_LOW + START_MARGIN, WORKSPACE_HIGH - START_MARGIN)
+            q[MOVED] = rng.uniform(WORKSPACE_LOW + START_MARGIN, WORKSPACE_HIGH - START_MARGIN)
         else:
             state = self._check_state(state)
-            q[list(MOVED)] = state[:2]
-            qd[list(MOVED)] = state[2:]
+            q[MOVED] = state[:2]
+            qd[MOVED] = state[2:]
         self.data.qpos[self._qpos] = q
         self.data.qvel[self._qvel] = qd
-        self.data.ctrl[self._act] = np.where(np.isin(np.arange(6), MOVED), qd, q)
+        # Servo targets: the held joints' angles, and the moving joints' current speeds.
+        ctrl = q.copy()
+        ctrl[MOVED] = qd[MOVED]
+        self.data.ctrl[self._act] = ctrl
         mujoco.mj_forward(self.model, self.data)
 
     def _check_state(self, state) -> np.ndarray:
@@ -162,7 +163,7 @@ class UR10ReacherTask(Task):
 
         MuJoCo warnings (instability, contact overflow) are counted, see :meth:`warnings`.
         """
-        self.data.ctrl[self._act[list(MOVED)]] = check_action(self, u)
+        self.data.ctrl[self._act[MOVED]] = check_action(self, u)
         mujoco.mj_step(self.model, self.data, nstep=self._substeps)
 
     def warnings(self) -> dict[str, int]:
@@ -179,7 +180,7 @@ class UR10ReacherTask(Task):
     def state(self) -> np.ndarray:
         """``(q2, q3, q̇2, q̇3)``, float64 ``(4,)``, rad and rad/s."""
         return np.concatenate([
-            self.data.qpos[self._qpos[list(MOVED)]], self.data.qvel[self._qvel[list(MOVED)]]
+            self.data.qpos[self._qpos[MOVED]], self.data.qvel[self._qvel[MOVED]]
         ])
 
     def joint_positions(self) -> np.ndarray:
@@ -202,7 +203,7 @@ class UR10ReacherTask(Task):
 
     def goal_state(self) -> np.ndarray:
         """The workspace centre at rest, ``(q2, q3, 0, 0)`` = ``(-90°, -70°, 0, 0)``."""
-        return np.concatenate([HOME[list(MOVED)], np.zeros(2)])
+        return np.concatenate([HOME[MOVED], np.zeros(2)])
 
     def start_configurations(self) -> np.ndarray:
         """Six start states for control trials, float64 ``(6, 4)``, at rest.

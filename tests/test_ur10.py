@@ -179,7 +179,7 @@ def test_held_joints_stay_put(task):
         warnings.simplefilter("ignore", ActionClipWarning)
         for u in ([0.5, -0.5], [-0.5, 0.5], [0.5, 0.5], [-0.5, -0.5]):
             task.step(np.array(u))
-            np.testing.assert_allclose(task.joint_positions()[list(HELD)], HOME[list(HELD)], atol=1e-4)
+            np.testing.assert_allclose(task.joint_positions()[HELD], HOME[HELD], atol=1e-4)
 
 
 def test_workspace_box_stops_the_arm(task):
@@ -200,7 +200,7 @@ def test_whole_box_clears_floor_and_stays_in_frame(task):
     try:
         for q2, q3 in box_grid():
             d.qpos[:] = HOME
-            d.qpos[list(MOVED)] = q2, q3
+            d.qpos[MOVED] = q2, q3
             mujoco.mj_forward(m, d)
             clearance = min(mujoco.mj_geomDistance(m, d, g, floor, 1.0, None) for g in moving)
             assert clearance > 0.03, (q2, q3)
