@@ -16,7 +16,9 @@ from lgssm_ppl.plugins import UnknownPluginError
 
 # Modules contributing subcommands, in the order `lgssm --help` lists them.
 COMMAND_MODULES = (
+    "lgssm_ppl.replay",
     "lgssm_ppl.rollout",
+    "lgssm_ppl.train_cli",
     "lgssm_ppl.inspect_cmd",
     "lgssm_ppl.report",
 )

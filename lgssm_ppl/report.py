@@ -15,7 +15,7 @@ import tempfile
 from pathlib import Path
 from typing import Any, Sequence
 
-__all__ = ["write_section", "read_sections", "write_report", "markdown_table", "atomic_write_text"]
+__all__ = ["make_section", "write_section", "read_sections", "write_report", "markdown_table", "atomic_write_text"]
 
 RESULTS_DIR = "results"
 REPORT_NAME = "report.md"
@@ -50,8 +50,7 @@ def _jsonable(value: Any) -> Any:
     return value
 
 
-def write_section(
-    run_dir,
+def make_section(
     name: str,
     title: str,
     order: int = 50,
@@ -59,7 +58,23 @@ def write_section(
     tables: Sequence[dict] = (),
     figures: Sequence[dict] = (),
     data: Any = None,
-) -> Path:
+) -> dict:
+    """A validated report section (see :func:`write_section` for the fields), JSON-ready."""
+    if not name or not all(c.isalnum() or c in "-_" for c in name):
+        raise ValueError(f"section name must be letters, digits, '-' or '_', got {name!r}")
+    for t in tables:
+        _check_table(t, name)
+    for fig in figures:
+        if set(fig) - {"path", "caption"} or "path" not in fig:
+            raise ValueError(f"section {name!r}: a figure is {{'path', 'caption'}}, got {fig}")
+        if Path(fig["path"]).is_absolute():
+            raise ValueError(f"section {name!r}: figure paths are relative to the run, got {fig['path']}")
+    return _jsonable(dict(name=name, title=title, order=int(order), text=text, tables=list(tables),
+                          figures=list(figures), data=data))
+
+
+def write_section(run_dir, name: str, title: str, order: int = 50, text: str = "",
+                  tables: Sequence[dict] = (), figures: Sequence[dict] = (), data: Any = None) -> Path:
     """Record one report section as ``RUN_DIR/results/NAME.json``.
 
     Args:
@@ -75,20 +90,8 @@ def write_section(
     Returns:
         the JSON file's path.
     """
-    if not name or not all(c.isalnum() or c in "-_" for c in name):
-        raise ValueError(f"section name must be letters, digits, '-' or '_', got {name!r}")
-    run_dir = Path(run_dir)
-    for t in tables:
-        _check_table(t, name)
-    for fig in figures:
-        if set(fig) - {"path", "caption"} or "path" not in fig:
-            raise ValueError(f"section {name!r}: a figure is {{'path', 'caption'}}, got {fig}")
-        if Path(fig["path"]).is_absolute():
-            raise ValueError(f"section {name!r}: figure paths are relative to the run, got {fig['path']}")
-    section = dict(name=name, title=title, order=int(order), text=text, tables=list(tables),
-                   figures=list(figures), data=data)
-    return atomic_write_text(run_dir / RESULTS_DIR / f"{name}.json",
-                             json.dumps(_jsonable(section), indent=1))
+    section = make_section(name, title, order, text, tables, figures, data)
+    return atomic_write_text(Path(run_dir) / RESULTS_DIR / f"{name}.json", json.dumps(section, indent=1))
 
 
 def _check_table(t: dict, where: str) -> None:
