@@ -36,7 +36,7 @@ def test_corruption_reaches_the_policy_not_the_simulator(task, tmp_path):
     with pytest.warns(UserWarning, match="clipped"):
         r = run_episode(task, policy, 10, tmp_path / "c.mcap", seed=3, corruption=spec,
                         metadata={"checkpoint": "deadbeef"})
-    plain = run_episode(task, Recorder(), 10, tmp_path / "p.mcap", seed=3)
+        plain = run_episode(task, Recorder(), 10, tmp_path / "p.mcap", seed=3)
     # Same seed and controls: the simulator's images and states do not see the corruption.
     np.testing.assert_array_equal(r.clean_images, plain.images)
     np.testing.assert_array_equal(r.states, plain.states)
