@@ -27,6 +27,9 @@ _EXPORTS = {
     "read_episode": "lgssm_ppl.mcap_log",
     "EpisodeWriter": "lgssm_ppl.mcap_log",
     "run_episode": "lgssm_ppl.rollout",
+    "MPCPolicy": "lgssm_ppl.control",
+    "tracking_cost": "lgssm_ppl.control",
+    "run_control_experiment": "lgssm_ppl.control",
 }
 
 __all__ = ["__version__", *_EXPORTS]

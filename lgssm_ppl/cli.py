@@ -19,6 +19,7 @@ COMMAND_MODULES = (
     "lgssm_ppl.replay",
     "lgssm_ppl.rollout",
     "lgssm_ppl.train_cli",
+    "lgssm_ppl.control",
     "lgssm_ppl.inspect_cmd",
     "lgssm_ppl.report",
 )
