@@ -85,8 +85,11 @@ class MPCConfig:
             3 plan steps of 3 environment steps); :meth:`LatentMPC.plan` asks ``linearize`` for
             ``horizon * action_repeat`` per-step matrices and composes them
             (:func:`compose_action_repeat`).
-        eps_abs, eps_rel: OSQP absolute / relative tolerances (both backends).
-        polish: OSQP solution polishing (an exact solve on the identified active set).
+        eps_abs, eps_rel: OSQP absolute / relative tolerances (both backends). At 1e-7 the
+            condensed problem reaches ~1e-9 in ``u`` in the same time as looser settings.
+        polish: OSQP solution polishing (an exact solve on the identified active set). Off by
+            default: the tolerances above are already accurate, and OSQP 1.x prints a line on
+            stdout, whatever ``verbose`` says, whenever it finds no active bound to polish on.
         solver_max_iter: OSQP's own iteration cap for one QP.
     """
 
@@ -99,9 +102,9 @@ class MPCConfig:
     tol: float = 1e-4
     backend: str = "osqp"
     action_repeat: int = 1
-    eps_abs: float = 1e-6
-    eps_rel: float = 1e-6
-    polish: bool = True
+    eps_abs: float = 1e-7
+    eps_rel: float = 1e-7
+    polish: bool = False
     solver_max_iter: int = 4000
 
     def __post_init__(self):
@@ -131,6 +134,7 @@ class QPSolution(NamedTuple):
         status: ``"solved"`` or ``"solved_inaccurate"`` (the latter is logged as a warning).
         solve_time_s: wall time of the whole solve (condensing, solver, checks).
         solver_iters: iterations the QP solver took.
+        solver: the solver that produced it (``"OSQP"``, ``"cvxpy/OSQP"``, ``"CLARABEL"``, ...).
     """
 
     u: np.ndarray
@@ -139,6 +143,7 @@ class QPSolution(NamedTuple):
     status: str
     solve_time_s: float
     solver_iters: int
+    solver: str
 
 
 class Plan(NamedTuple):
@@ -344,12 +349,12 @@ class _Problem(NamedTuple):
 
 
 def _finish(prob: _Problem, u: np.ndarray, predict: Callable[[np.ndarray], np.ndarray],
-            status: str, iters: int, t0: float, tol: float) -> QPSolution:
+            status: str, iters: int, solver: str, t0: float, tol: float) -> QPSolution:
     """Bound check (violations beyond ``tol`` are errors, not clipped), prediction and cost.
 
     ``predict(u (T, Du)) -> z (T+1, Dz)`` gives the latents of eq. 14's linear model.
     """
-    violation = max(float(np.max(prob.lo - u)), float(np.max(u - prob.hi)), 0.0)
+    violation = max(float((prob.lo - u).max()), float((u - prob.hi).max()), 0.0)
     if violation > tol:
         raise MPCSolveError(
             f"solver returned controls violating the bounds by {violation:.3g} "
@@ -360,7 +365,7 @@ def _finish(prob: _Problem, u: np.ndarray, predict: Callable[[np.ndarray], np.nd
         _log.warning("MPC QP status %r: solution accepted with reduced accuracy", status)
     z = predict(u)
     return QPSolution(u, z, _cost(z, u, prob.z_goal, prob.Q, prob.R), status,
-                      time.perf_counter() - t0, int(iters))
+                      time.perf_counter() - t0, int(iters), solver)
 
 
 def _bound_tol(config: MPCConfig, lo: np.ndarray, hi: np.ndarray) -> float:
@@ -370,7 +375,8 @@ def _bound_tol(config: MPCConfig, lo: np.ndarray, hi: np.ndarray) -> float:
     return _BOUND_SLACK * (config.eps_abs + config.eps_rel * scale)
 
 
-def naive_cvxpy_solve(z0, z_goal, A, B, config: MPCConfig, solver: str | None = None) -> QPSolution:
+def naive_cvxpy_solve(z0, z_goal, A, B, config: MPCConfig, solver: str | None = None,
+                      **solver_opts) -> QPSolution:
     """Eq. 14 built from scratch in cvxpy and solved once, as the authors' controller does.
 
     States and controls are both variables, with one equality constraint per step; nothing is
@@ -379,7 +385,8 @@ def naive_cvxpy_solve(z0, z_goal, A, B, config: MPCConfig, solver: str | None = 
 
     Args:
         z0, z_goal: ``(Dz,)``; A: ``(T, Dz, Dz)``; B: ``(T, Dz, Du)``; config: weights and bounds
-        (its ``horizon`` must equal ``T``); solver: a cvxpy solver name, default cvxpy's choice.
+        (its ``horizon`` must equal ``T``); solver: a cvxpy solver name, default cvxpy's choice;
+        solver_opts: passed to ``Problem.solve`` (e.g. tighter tolerances for a reference).
     """
     import cvxpy as cp
 
@@ -410,12 +417,12 @@ def naive_cvxpy_solve(z0, z_goal, A, B, config: MPCConfig, solver: str | None = 
         if np.isfinite(hi[j]):
             constraints.append(u[:, j] <= hi[j])
     problem = cp.Problem(cp.Minimize(cost), constraints)
-    problem.solve(solver=solver)
+    problem.solve(solver=solver, **solver_opts)
     status = _cvxpy_status(problem)
     prob = _Problem(z0, zg, A, B, Q, R, lo, hi)
     iters = problem.solver_stats.num_iters or 0
-    return _finish(prob, np.asarray(u.value), lambda u_: _rollout(z0, A, B, u_), status, iters, t0,
-                   _bound_tol(config, lo, hi))
+    return _finish(prob, np.asarray(u.value), lambda u_: _rollout(z0, A, B, u_), status, iters,
+                   problem.solver_stats.solver_name, t0, _bound_tol(config, lo, hi))
 
 
 def _cvxpy_status(problem) -> str:
@@ -525,9 +532,9 @@ class LatentMPC:
         M[0, :, 1:1 + m] = B[0]
         for k in range(1, A.shape[0]):
             # (Φ z0)_k = A_k (Φ z0)_{k-1};  Γ_{kj} = A_k Γ_{k-1,j} (j < k);  Γ_{kk} = B_k
-            w = 1 + k * m
-            np.matmul(A[k], M[k - 1, :, :w], out=M[k, :, :w])
-            M[k, :, w:w + m] = B[k]
+            # (full width: the columns right of block k-1 are zero, so stay zero)
+            np.matmul(A[k], M[k - 1], out=M[k])
+            M[k, :, 1 + k * m:1 + (k + 1) * m] = B[k]
         return M
 
     def _predict(self, z0: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -561,6 +568,10 @@ class LatentMPC:
         prob = self._problem(z0, z_goal, A, B, "solve():")
         if warm_u is not None:
             warm_u = _as_array(warm_u, (self.config.horizon, self.m), "warm_u")
+        return self._solve(prob, warm_u, t0)
+
+    def _solve(self, prob: _Problem, warm_u: np.ndarray | None, t0: float) -> QPSolution:
+        """:meth:`solve` on validated inputs; ``t0`` is when the caller's clock started."""
         M = self._condense(prob.z0, prob.A, prob.B)
         Gam = M[:, :, 1:]
         T, n, nu = self.config.horizon, self.n, self._nu
@@ -581,7 +592,7 @@ class LatentMPC:
                 raise MPCSolveError(
                     f"OSQP status {res.info.status!r} after {res.info.iter} iterations"
                 )
-            u, iters = res.x, res.info.iter
+            u, iters, solver = res.x, res.info.iter, "OSQP"
         else:
             import cvxpy as cp
 
@@ -598,9 +609,10 @@ class LatentMPC:
                 )
             status = _cvxpy_status(self.cvxpy_problem)
             u, iters = self._U.value, self.cvxpy_problem.solver_stats.num_iters or 0
+            solver = "cvxpy/" + self.cvxpy_problem.solver_stats.solver_name
         u = np.asarray(u).reshape(T, self.m)
-        return _finish(prob, u, lambda u_: self._predict(prob.z0, u_), status, iters, t0,
-                       self._bound_tol)
+        return _finish(prob, u, lambda u_: self._predict(prob.z0, u_), status, iters, solver,
+                       t0, self._bound_tol)
 
     def reset(self) -> None:
         """Forget the previous plan (start of a new episode)."""
@@ -618,8 +630,8 @@ class LatentMPC:
             linearize: ``(z0 (Dz,), u (T*r, Du)) -> (A (T*r, Dz, Dz), B (T*r, Dz, Du))``, the
                 model's matrices along the controls (``r = action_repeat``; the plan's controls
                 are passed repeated ``r`` times and the matrices composed per plan step).
-            u_init: ``(T, Du)`` first guess; default: the previous plan shifted by one step (its
-                last control repeated), or zeros after :meth:`reset`.
+            u_init: ``(T, Du)`` first guess (clipped to the bounds); default: the previous plan
+                shifted by one step (its last control repeated), or zeros after :meth:`reset`.
         Returns:
             :class:`Plan`.
         """
@@ -642,10 +654,12 @@ class LatentMPC:
             t_lin = time.perf_counter()
             A, B = linearize(z0.copy(), np.repeat(u, r, axis=0))
             lin_time += time.perf_counter() - t_lin
+            t_solve = time.perf_counter()
             A, B = _check_dynamics(A, B, T * r, self.n, m, "linearize() returned")
             if r > 1:
                 A, B = compose_action_repeat(A, B, r)
-            sol = self.solve(z0, z_goal, A, B, warm_u=u)
+            prob = _Problem(z0, z_goal, A, B, self.Q, self.R, self.lo, self.hi)
+            sol = self._solve(prob, u, t_solve)
             delta = float(np.max(np.abs(sol.u - u)))
             u = sol.u
             deltas.append(delta)

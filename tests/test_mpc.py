@@ -12,7 +12,9 @@ from lgssm_ppl.mpc import (
 )
 
 BACKENDS = ["osqp", "cvxpy"]
-TIGHT = dict(eps_abs=1e-10, eps_rel=1e-10, polish=True, solver_max_iter=20000)
+TIGHT = dict(eps_abs=1e-10, eps_rel=1e-10, solver_max_iter=20000)
+# an interior-point reference is accurate in u only to ~sqrt(gap): ask Clarabel for a tight gap
+CLARABEL_TIGHT = dict(tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12)
 
 
 def random_dynamics(rng, T, n, m, radius=0.95):
@@ -107,11 +109,13 @@ def bounded_problem(seed):
 
 @pytest.mark.parametrize("seed", range(4), ids=str)
 @pytest.mark.parametrize("bounds", [(-0.5, 0.5), ((-0.3, -0.6), (0.4, 0.2))], ids=str)
-def test_backends_agree_with_clarabel_on_bounded_problems(seed, bounds):
+@pytest.mark.parametrize("polish", [False, True], ids=["plain", "polished"])
+def test_backends_agree_with_clarabel_on_bounded_problems(seed, bounds, polish):
     z0, z_goal, A, B = bounded_problem(seed)
-    cfg = MPCConfig(u_min=bounds[0], u_max=bounds[1], eps_abs=1e-8, eps_rel=1e-8)
+    cfg = MPCConfig(u_min=bounds[0], u_max=bounds[1], polish=polish)
     lo, hi = np.broadcast_to(bounds[0], 2), np.broadcast_to(bounds[1], 2)
-    ref = naive_cvxpy_solve(z0, z_goal, A, B, cfg, solver=cp.CLARABEL)
+    ref = naive_cvxpy_solve(z0, z_goal, A, B, cfg, solver=cp.CLARABEL, **CLARABEL_TIGHT)
+    assert ref.solver == "CLARABEL"
     sols = [LatentMPC(10, 2, MPCConfig(**{**cfg.__dict__, "backend": b})).solve(z0, z_goal, A, B)
             for b in BACKENDS]
     active = np.isclose(ref.u, lo, atol=1e-6) | np.isclose(ref.u, hi, atol=1e-6)
@@ -119,9 +123,10 @@ def test_backends_agree_with_clarabel_on_bounded_problems(seed, bounds):
     for sol in sols:
         assert sol.status == "solved"
         assert np.all(sol.u >= lo) and np.all(sol.u <= hi)
-        np.testing.assert_allclose(sol.u, ref.u, atol=1e-5)
-        assert sol.cost == pytest.approx(ref.cost, rel=1e-7)
+        np.testing.assert_allclose(sol.u, ref.u, atol=1e-6)
+        assert sol.cost == pytest.approx(ref.cost, rel=1e-8)
     np.testing.assert_allclose(sols[0].u, sols[1].u, atol=1e-6)
+    assert [s.solver for s in sols] == ["OSQP", "cvxpy/OSQP"]
     # the unbounded optimum would leave the box, so the bounds did bind
     unb = kkt_reference(z0, z_goal, A, B, np.eye(10), np.eye(2))
     assert np.any(unb < lo - 1e-3) or np.any(unb > hi + 1e-3)
