@@ -16,6 +16,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")  # small matrices; do not fight other users for the 2 cores
 
 import argparse
+import dataclasses
 import time
 
 import numpy as np
@@ -66,7 +67,7 @@ def main():
     rng = np.random.default_rng(args.seed)
     problems = [make_problem(rng) for _ in range(args.problems)]
     cfg = MPCConfig(horizon=T, u_min=-0.5, u_max=0.5, tol=1e-4, max_iters=10)
-    mpcs = {b: LatentMPC(N, M, MPCConfig(**{**cfg.__dict__, "backend": b}))
+    mpcs = {b: LatentMPC(N, M, dataclasses.replace(cfg, backend=b))
             for b in ("osqp", "cvxpy")}
     for mpc in mpcs.values():  # the first solve pays for setup / canonicalisation
         mpc.solve(*problems[0])

@@ -482,7 +482,7 @@ class LatentMPC:
         import osqp
 
         if int(osqp.__version__.split(".")[0]) < 1:
-            raise ValueError(f"the osqp backend needs osqp >= 1.0, found {osqp.__version__}")
+            raise ImportError(f"the osqp backend needs osqp >= 1.0, found {osqp.__version__}")
         nu = self._nu
         # P is dense: fix its upper-triangular CSC pattern once (explicit entries, even zeros).
         cols = np.repeat(np.arange(nu), np.arange(1, nu + 1))

@@ -1,3 +1,5 @@
+import dataclasses
+
 import cvxpy as cp
 import numpy as np
 import pytest
@@ -116,7 +118,7 @@ def test_backends_agree_with_clarabel_on_bounded_problems(seed, bounds, polish):
     lo, hi = np.broadcast_to(bounds[0], 2), np.broadcast_to(bounds[1], 2)
     ref = naive_cvxpy_solve(z0, z_goal, A, B, cfg, solver=cp.CLARABEL, **CLARABEL_TIGHT)
     assert ref.solver == "CLARABEL"
-    sols = [LatentMPC(10, 2, MPCConfig(**{**cfg.__dict__, "backend": b})).solve(z0, z_goal, A, B)
+    sols = [LatentMPC(10, 2, dataclasses.replace(cfg, backend=b)).solve(z0, z_goal, A, B)
             for b in BACKENDS]
     active = np.isclose(ref.u, lo, atol=1e-6) | np.isclose(ref.u, hi, atol=1e-6)
     assert active.any(), "the test problem should have active bounds"
