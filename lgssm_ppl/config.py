@@ -1,0 +1,456 @@
+"""Frozen run configurations, recipes and type-checked ``key=value`` overrides.
+
+A run is described by one :class:`RunConfig`: the model (:class:`~lgssm_ppl.model.ModelConfig`),
+the data (:class:`DataConfig`: which task, how many episodes, how they are cut into windows) and
+the optimisation (:class:`TrainConfig`). A recipe (``recipes/<name>.py``) builds one such config
+and binds it to the module-level name ``CONFIG``; :func:`load_recipe` finds it by name or path.
+
+Overrides name a field by its dotted path, e.g. ``model.z_dim=4``, ``train.lr=1e-3``,
+``data.episodes=64``, ``name=my_run``; the value is parsed as the field's declared type and an
+unknown key is a ``ValueError`` naming it and listing close matches.
+"""
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import importlib
+import importlib.util
+import pkgutil
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Mapping
+
+from lgssm_ppl.model import ModelConfig
+
+__all__ = [
+    "DataConfig",
+    "TrainConfig",
+    "RunConfig",
+    "apply_overrides",
+    "parse_overrides",
+    "config_keys",
+    "load_recipe",
+    "recipe_names",
+    "diff_configs",
+]
+
+
+def _check(condition: bool, message: str) -> None:
+    if not condition:
+        raise ValueError(message)
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """Which episodes a run trains on and how they are cut into training windows.
+
+    Attributes:
+        task: ``TASKS`` plugin the episodes are collected from ("pendulum", "ur10").
+        episodes: episodes collected when the data directory is empty.
+        frames: frames ``T`` per collected episode (``T - 1`` controls).
+        window: frames per training window (``window <= frames``).
+        stride: frames between the starts of consecutive windows of one episode.
+        val_fraction: fraction of the episodes held out for validation (split by episode).
+        split_seed: seed of the episode split into train and validation.
+        collect_seed: seed of the first collected episode (episode ``i`` uses ``collect_seed + i``).
+        image_size: rendered side in pixels; must equal ``model.image_size``.
+    """
+
+    task: str = "pendulum"
+    episodes: int = 2048
+    frames: int = 32
+    window: int = 16
+    stride: int = 1
+    val_fraction: float = 0.1
+    split_seed: int = 0
+    collect_seed: int = 0
+    image_size: int = 64
+
+    def __post_init__(self):
+        _check(self.episodes >= 2, f"data.episodes must be >= 2 (train and val), got {self.episodes}")
+        _check(self.frames >= 2, f"data.frames must be >= 2, got {self.frames}")
+        _check(
+            2 <= self.window <= self.frames,
+            f"data.window must be in [2, data.frames={self.frames}], got {self.window}",
+        )
+        _check(self.stride >= 1, f"data.stride must be >= 1, got {self.stride}")
+        _check(
+            0.0 < self.val_fraction < 1.0,
+            f"data.val_fraction must be in (0, 1), got {self.val_fraction}",
+        )
+        _check(self.image_size >= 8, f"data.image_size must be >= 8, got {self.image_size}")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation: Pyro SVI with Adam on the negative ELBO (eq. 8) per sequence.
+
+    The global batch of ``batch_size`` windows is split into micro-batches of
+    ``micro_batch_size`` windows, spread evenly over the processes of a ``torchrun`` job; each
+    micro-batch draws its ELBO sample from a seed derived from ``(seed, step, micro-batch)``, so
+    one process and several give the same result for the same config.
+
+    Attributes:
+        seed: fixes initialisation, data order and every ELBO sample.
+        max_steps: optimiser steps of the whole run.
+        max_time_s: wall-clock budget in seconds (0: none); the run stops and checkpoints when
+            it is spent, and ``--resume`` continues it.
+        batch_size: global batch, in windows.
+        micro_batch_size: windows per forward pass; 0 means ``batch_size / world_size``.
+        lr: Adam learning rate.
+        clip_norm: gradient-norm bound, applied to each network separately
+            (encoder, decoder, dynamics, everything else).
+        dynamics_warmup_steps: steps during which the dynamics network (the mixing network that
+            weights the base matrices) is frozen, so the encoder, decoder and base matrices
+            settle first (the authors' two-phase schedule); 0 trains everything from the start.
+        kl_anneal_steps: steps over which the KL weight rises linearly from ``kl_anneal_start``
+            to 1 (0: no annealing).
+        kl_anneal_start: KL weight at step 0 when annealing.
+        log_every: steps between training-curve records (and progress-bar ELBO terms).
+        eval_every: steps between validation ELBOs.
+        val_size: validation windows evaluated each time (a fixed subset).
+        checkpoint_every: steps between checkpoints (one is always written at the end).
+        keep_checkpoints: also keep ``checkpoint_step%06d.pt`` for every checkpoint.
+        calibrate: measure ``L̄_train`` (eq. 13) over the training set at the end.
+        num_workers: DataLoader worker processes.
+    """
+
+    seed: int = 0
+    max_steps: int = 10_000
+    max_time_s: float = 0.0
+    batch_size: int = 64
+    micro_batch_size: int = 0
+    lr: float = 3e-4
+    clip_norm: float = 0.5
+    dynamics_warmup_steps: int = 0
+    kl_anneal_steps: int = 0
+    kl_anneal_start: float = 1.0
+    log_every: int = 10
+    eval_every: int = 500
+    val_size: int = 256
+    checkpoint_every: int = 500
+    keep_checkpoints: bool = False
+    calibrate: bool = True
+    num_workers: int = 0
+
+    def __post_init__(self):
+        for name in ("max_steps", "batch_size", "log_every", "eval_every", "checkpoint_every", "val_size"):
+            _check(getattr(self, name) >= 1, f"train.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("micro_batch_size", "dynamics_warmup_steps", "kl_anneal_steps", "num_workers"):
+            _check(getattr(self, name) >= 0, f"train.{name} must be >= 0, got {getattr(self, name)}")
+        _check(self.max_time_s >= 0, f"train.max_time_s must be >= 0, got {self.max_time_s}")
+        _check(self.lr > 0, f"train.lr must be > 0, got {self.lr}")
+        _check(self.clip_norm > 0, f"train.clip_norm must be > 0, got {self.clip_norm}")
+        _check(
+            0.0 <= self.kl_anneal_start <= 1.0,
+            f"train.kl_anneal_start must be in [0, 1], got {self.kl_anneal_start}",
+        )
+        _check(
+            self.micro_batch_size == 0 or self.batch_size % self.micro_batch_size == 0,
+            f"train.batch_size={self.batch_size} must be a multiple of "
+            f"train.micro_batch_size={self.micro_batch_size}",
+        )
+
+    def kl_scale(self, step: int) -> float:
+        """KL weight at optimiser step ``step`` (0-based)."""
+        if self.kl_anneal_steps == 0:
+            return 1.0
+        frac = min(1.0, step / self.kl_anneal_steps)
+        return self.kl_anneal_start + (1.0 - self.kl_anneal_start) * frac
+
+
+# Keys that may change when a run is resumed: they decide how long it runs and what it
+# records, never what a step computes.
+RESUMABLE_KEYS = frozenset(
+    {
+        "name",
+        "train.max_steps",
+        "train.max_time_s",
+        "train.log_every",
+        "train.eval_every",
+        "train.val_size",
+        "train.checkpoint_every",
+        "train.keep_checkpoints",
+        "train.calibrate",
+        "train.num_workers",
+        "data.episodes",
+        "data.collect_seed",
+    }
+)
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Everything a training run depends on: its name, model, data and optimisation."""
+
+    name: str = "run"
+    model: ModelConfig = field(default_factory=ModelConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    def __post_init__(self):
+        _check(
+            self.data.image_size == self.model.image_size,
+            f"data.image_size={self.data.image_size} differs from "
+            f"model.image_size={self.model.image_size}; set both to the same value",
+        )
+
+    def to_dict(self) -> dict:
+        """Plain nested dict (str, int, float, bool, lists) for checkpoints and logs."""
+        return {
+            "name": self.name,
+            "model": _plain(self.model.to_dict()),
+            "data": _plain(dataclasses.asdict(self.data)),
+            "train": _plain(dataclasses.asdict(self.train)),
+        }
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "RunConfig":
+        """Inverse of :meth:`to_dict`; an unknown key is a ``ValueError`` naming it."""
+        unknown = set(d) - {"name", "model", "data", "train"}
+        _check(not unknown, f"unknown run config key(s): {', '.join(sorted(unknown))}")
+        return cls(
+            name=d.get("name", "run"),
+            model=ModelConfig.from_dict(dict(d.get("model", {}))),
+            data=_dataclass_from_dict(DataConfig, d.get("data", {}), "data"),
+            train=_dataclass_from_dict(TrainConfig, d.get("train", {}), "train"),
+        )
+
+    def override(self, *overrides: str, **values: Any) -> "RunConfig":
+        """A copy with ``"key=value"`` strings and/or ``**{"key": value}`` applied."""
+        return apply_overrides(self, {**parse_overrides(overrides), **values})
+
+
+def _plain(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, (tuple, list)):
+        return [_plain(v) for v in value]
+    return value
+
+
+def _dataclass_from_dict(cls, d: Mapping[str, Any], prefix: str):
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(d) - names
+    if unknown:
+        raise ValueError(
+            f"unknown {prefix} config key(s): {', '.join(sorted(unknown))}; "
+            f"known: {', '.join(sorted(names))}"
+        )
+    hints = typing.get_type_hints(cls)
+    return cls(**{k: _coerce(v, hints[k], f"{prefix}.{k}") for k, v in d.items()})
+
+
+# ---------------------------------------------------------------------------------------------
+# Overrides
+
+
+def config_keys(config: Any, prefix: str = "") -> dict[str, Any]:
+    """Every leaf field of a nested frozen dataclass as ``{"dotted.key": type}``."""
+    keys: dict[str, Any] = {}
+    hints = typing.get_type_hints(type(config))
+    for f in dataclasses.fields(config):
+        value = getattr(config, f.name)
+        key = f"{prefix}{f.name}"
+        if dataclasses.is_dataclass(value):
+            keys.update(config_keys(value, key + "."))
+        else:
+            keys[key] = hints[f.name]
+    return keys
+
+
+def parse_overrides(items: Iterable[str]) -> dict[str, str]:
+    """``["model.z_dim=4", "train.lr=1e-3"]`` -> ``{"model.z_dim": "4", "train.lr": "1e-3"}``."""
+    out: dict[str, str] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise ValueError(f"override {item!r} is not of the form key=value (e.g. train.lr=1e-3)")
+        out[key] = value.strip()
+    return out
+
+
+def _unknown_key_message(key: str, known: Iterable[str]) -> str:
+    known = sorted(known)
+    leaf = key.rsplit(".", 1)[-1]
+    close = difflib.get_close_matches(key, known, n=4, cutoff=0.6)
+    close += [k for k in known if k.rsplit(".", 1)[-1] == leaf and k not in close]
+    hint = f" Did you mean: {', '.join(close)}?" if close else ""
+    return f"unknown config key {key!r}.{hint} Known keys: {', '.join(known)}"
+
+
+def apply_overrides(config: Any, overrides: Mapping[str, Any]) -> Any:
+    """A copy of the nested frozen dataclass ``config`` with ``{"a.b": value}`` applied.
+
+    String values are parsed as the field's declared type (``int``, ``float``, ``bool``,
+    ``str``, ``tuple`` written ``32,64`` or ``(32, 64)``, ``X | None`` with ``none``);
+    other values are type-checked as they are. Each sub-config's own validation runs again.
+
+    Raises:
+        ValueError: an unknown key (close matches listed), a value of the wrong type, or a
+            value the config rejects.
+    """
+    known = config_keys(config)
+    grouped: dict[str, dict[str, Any]] = {}
+    for key, value in overrides.items():
+        if key not in known:
+            raise ValueError(_unknown_key_message(key, known))
+        head, _, rest = key.partition(".")
+        grouped.setdefault(head, {})[rest] = value
+    changes = {}
+    hints = typing.get_type_hints(type(config))
+    for head, sub in grouped.items():
+        if "" in sub:
+            changes[head] = _coerce(sub[""], hints[head], head)
+        else:
+            changes[head] = _apply_nested(getattr(config, head), sub, head + ".")
+    return dataclasses.replace(config, **changes)
+
+
+def _apply_nested(config: Any, overrides: Mapping[str, Any], prefix: str) -> Any:
+    changes = {}
+    hints = typing.get_type_hints(type(config))
+    nested: dict[str, dict[str, Any]] = {}
+    for key, value in overrides.items():
+        head, _, rest = key.partition(".")
+        if rest:
+            nested.setdefault(head, {})[rest] = value
+        else:
+            changes[head] = _coerce(value, hints[head], prefix + head)
+    for head, sub in nested.items():
+        changes[head] = _apply_nested(getattr(config, head), sub, f"{prefix}{head}.")
+    return dataclasses.replace(config, **changes)
+
+
+def _literal(value: Any) -> Any:
+    """An untyped tuple item: int if it reads as one, else float, else the string."""
+    if not isinstance(value, str):
+        return value
+    for parse in (int, float):
+        try:
+            return parse(value)
+        except ValueError:
+            pass
+    return value
+
+
+_TRUE = {"true", "1", "yes", "on"}
+_FALSE = {"false", "0", "no", "off"}
+
+
+def _coerce(value: Any, tp: Any, key: str) -> Any:
+    """``value`` as type ``tp`` (parsing strings); a ``ValueError`` naming ``key`` otherwise."""
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        if type(None) in args and (value is None or (isinstance(value, str) and value.lower() in ("none", "null"))):
+            return None
+        inner = [a for a in args if a is not type(None)]
+        errors = []
+        for a in inner:
+            try:
+                return _coerce(value, a, key)
+            except ValueError as err:
+                errors.append(str(err))
+        raise ValueError("; ".join(errors))
+    if origin is tuple or tp is tuple:
+        if isinstance(value, str):
+            text = value.strip().strip("()[]")
+            items = [s.strip() for s in text.split(",") if s.strip()]
+        elif isinstance(value, (tuple, list)):
+            items = list(value)
+        else:
+            raise ValueError(f"{key} expects a tuple (e.g. 32,64), got {value!r}")
+        if args and args[-1] is Ellipsis:
+            return tuple(_coerce(v, args[0], key) for v in items)
+        if args:
+            if len(items) != len(args):
+                raise ValueError(f"{key} expects {len(args)} values, got {len(items)}: {value!r}")
+            return tuple(_coerce(v, a, key) for v, a in zip(items, args))
+        return tuple(_literal(v) for v in items)
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.lower() in _TRUE | _FALSE:
+            return value.lower() in _TRUE
+        raise ValueError(f"{key} expects a bool (true/false), got {value!r}")
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, (int, str)):
+            raise ValueError(f"{key} expects an int, got {value!r}")
+        try:
+            return int(value.replace("_", "")) if isinstance(value, str) else value
+        except ValueError:
+            raise ValueError(f"{key} expects an int, got {value!r}") from None
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float, str)):
+            raise ValueError(f"{key} expects a float, got {value!r}")
+        try:
+            return float(value)
+        except ValueError:
+            raise ValueError(f"{key} expects a float, got {value!r}") from None
+    if tp is str:
+        if not isinstance(value, str):
+            raise ValueError(f"{key} expects a string, got {value!r}")
+        return value
+    if isinstance(tp, type) and isinstance(value, tp):
+        return value
+    raise ValueError(f"{key}: cannot set a value of type {tp!r} from {value!r}")
+
+
+def diff_configs(a: Mapping[str, Any], b: Mapping[str, Any], prefix: str = "") -> dict[str, tuple]:
+    """``{"dotted.key": (a_value, b_value)}`` for every leaf where two config dicts differ."""
+    out: dict[str, tuple] = {}
+    for key in sorted(set(a) | set(b)):
+        va, vb = a.get(key, "<missing>"), b.get(key, "<missing>")
+        if isinstance(va, Mapping) and isinstance(vb, Mapping):
+            out.update(diff_configs(va, vb, f"{prefix}{key}."))
+        elif _plain(va) != _plain(vb):
+            out[f"{prefix}{key}"] = (va, vb)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Recipes
+
+
+def recipe_names() -> list[str]:
+    """Names of the recipes shipped in ``lgssm_ppl.recipes``."""
+    import lgssm_ppl.recipes as package
+
+    return sorted(m.name for m in pkgutil.iter_modules(package.__path__) if not m.name.startswith("_"))
+
+
+def load_recipe(name_or_path: str, overrides: Iterable[str] | Mapping[str, Any] = ()) -> RunConfig:
+    """The ``CONFIG`` of a recipe given by name (``"pendulum"``) or file path, overrides applied.
+
+    Raises:
+        ValueError: no such recipe, or the file defines no ``RunConfig`` named ``CONFIG``.
+    """
+    path = Path(name_or_path)
+    if path.suffix == ".py":
+        if not path.is_file():
+            raise FileNotFoundError(f"recipe file {str(path)!r} does not exist")
+        spec = importlib.util.spec_from_file_location(f"_lgssm_recipe_{path.stem}", path)
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+    else:
+        names = recipe_names()
+        if name_or_path not in names:
+            close = difflib.get_close_matches(name_or_path, names, n=3)
+            hint = f" Did you mean {', '.join(close)}?" if close else ""
+            raise ValueError(
+                f"unknown recipe {name_or_path!r}.{hint} Known recipes: {', '.join(names)}; "
+                f"or pass the path of a .py file that defines CONFIG"
+            )
+        module = importlib.import_module(f"lgssm_ppl.recipes.{name_or_path}")
+    config = getattr(module, "CONFIG", None)
+    if not isinstance(config, RunConfig):
+        raise ValueError(
+            f"recipe {name_or_path!r} must define CONFIG = RunConfig(...), found {type(config).__name__}"
+        )
+    if not isinstance(overrides, Mapping):
+        overrides = parse_overrides(overrides)
+    return apply_overrides(config, overrides)

@@ -1,0 +1,839 @@
+"""Pyro SVI training: the loop, checkpoints, resume, α calibration, ``torchrun`` and curves.
+
+Objective (eq. 8): maximise, per sequence, the ELBO
+
+    E_q(a|x) [ log p(x | a) + log p(a | u) - log q(a | x) ]
+
+with ``log p(a | u)`` the exact Kalman marginal (eq. 9), estimated by Pyro's ``Trace_ELBO`` from
+one reparameterised sample of ``a``. Adam minimises the negative ELBO averaged over the global
+batch; gradient norms are clipped per network.
+
+Determinism: the data order of epoch ``e`` is a permutation seeded by ``(seed, e)`` and the ELBO
+sample of micro-batch ``m`` at step ``s`` by ``(seed, s, m)``, so a run resumed from a checkpoint
+repeats, step for step, the run that was never interrupted, and a ``torchrun`` job with the same
+micro-batches repeats the single-process run.
+
+Command line (:mod:`lgssm_ppl.train_cli`): ``lgssm train RECIPE [--data DIR] [--out DIR]
+[--resume] [--device cpu|cuda] [key=value ...]`` and ``lgssm calibrate CKPT [--data DIR]``.
+"""
+from __future__ import annotations
+
+import contextlib
+import datetime
+import hashlib
+import json
+import math
+import os
+import platform
+import random
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterator, Mapping, Sequence
+
+import numpy as np
+import torch
+import torch.distributed as torch_dist
+from torch import nn
+
+from lgssm_ppl.config import RESUMABLE_KEYS, RunConfig, diff_configs
+
+__all__ = [
+    "ELBOLoss",
+    "train",
+    "calibrate",
+    "load_checkpoint",
+    "save_checkpoint",
+    "measure_L_train",
+    "read_curves",
+    "CHECKPOINT_NAME",
+]
+
+CHECKPOINT_NAME = "checkpoint.pt"
+CURVES_NAME = "metrics.jsonl"
+PLOT_NAME = "curves.png"
+_FORMAT = "lgssm-ppl checkpoint"
+_FORMAT_VERSION = 1
+
+
+# ---------------------------------------------------------------------------------------------
+# The objective as a module, so DistributedDataParallel can wrap it
+
+
+class ELBOLoss(nn.Module):
+    """``forward(x, u, kl_scale) -> -ELBO`` summed over the batch (eq. 8), by ``Trace_ELBO``.
+
+    Args:
+        model: a :class:`~lgssm_ppl.model.LatentDynamicsModel`; its ``model`` and ``guide`` are
+            the Pyro program pair.
+
+    ``forward`` takes ``x (B, T, C, H, W)`` in [0, 1] and ``u (B, T-1, Du)`` and returns a scalar.
+    """
+
+    def __init__(self, model: nn.Module):
+        super().__init__()
+        self.model = model
+        import pyro.infer
+
+        self.elbo = pyro.infer.Trace_ELBO()
+
+    def forward(self, x: torch.Tensor, u: torch.Tensor, kl_scale: float = 1.0) -> torch.Tensor:
+        return self.elbo.differentiable_loss(self.model.model, self.model.guide, x, u, kl_scale=kl_scale)
+
+
+# ---------------------------------------------------------------------------------------------
+# Seeds, processes, small helpers
+
+
+def _derived_seed(*parts: Any) -> int:
+    """A 63-bit seed that is a fixed function of ``parts`` (stable across processes and runs)."""
+    digest = hashlib.sha256(":".join(map(str, parts)).encode()).digest()
+    return int.from_bytes(digest[:8], "little") >> 1
+
+
+@dataclass(frozen=True)
+class _Process:
+    rank: int
+    world_size: int
+    device: torch.device
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+    @property
+    def distributed(self) -> bool:
+        return self.world_size > 1
+
+
+def _setup_process(device: str) -> _Process:
+    """This process's rank and device; joins the ``torchrun`` process group when launched by it."""
+    if device not in ("cpu", "cuda") and not device.startswith("cuda:"):
+        raise ValueError(f"--device must be cpu or cuda, got {device!r}")
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError("--device cuda was requested but no CUDA GPU is available; use --device cpu")
+    world_size = int(os.environ.get("WORLD_SIZE", "1"))
+    if world_size == 1:
+        return _Process(0, 1, torch.device(device))
+    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+    if device.startswith("cuda"):
+        torch.cuda.set_device(local_rank)
+        dev = torch.device("cuda", local_rank)
+    else:
+        dev = torch.device("cpu")
+    if not torch_dist.is_initialized():
+        # Collection on rank 0 can take long; the others wait at a barrier meanwhile.
+        torch_dist.init_process_group(
+            backend="nccl" if dev.type == "cuda" else "gloo", timeout=datetime.timedelta(hours=6)
+        )
+    return _Process(torch_dist.get_rank(), torch_dist.get_world_size(), dev)
+
+
+def _barrier(proc: _Process) -> None:
+    if proc.distributed:
+        torch_dist.barrier()
+
+
+def _atomic_write_bytes(path: Path, write) -> None:
+    """Call ``write(file)`` on a temp file beside ``path``, fsync it, then rename it to ``path``."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def _versions() -> dict[str, str]:
+    import pyro
+
+    from lgssm_ppl import __version__
+
+    return {
+        "lgssm_ppl": __version__,
+        "torch": torch.__version__,
+        "pyro": pyro.__version__,
+        "numpy": np.__version__,
+        "python": platform.python_version(),
+    }
+
+
+# ---------------------------------------------------------------------------------------------
+# Data
+
+
+def _episode_files(root: Path) -> list[Path]:
+    return sorted(root.glob("*.mcap")) if root.is_dir() else []
+
+
+def _ensure_episodes(config: RunConfig, root: Path, progress: bool) -> None:
+    """Collect ``data.episodes`` episodes of ``data.task`` into ``root`` if it holds none."""
+    if _episode_files(root):
+        return
+    from lgssm_ppl import rollout
+
+    d = config.data
+    print(
+        f"lgssm train: {root} holds no episodes; collecting {d.episodes} {d.task!r} episodes "
+        f"of {d.frames} frames",
+        file=sys.stderr,
+    )
+    rollout.collect(
+        d.task, d.episodes, root, seed=d.collect_seed, n_frames=d.frames,
+        task_options={"image_size": d.image_size}, progress=progress,
+    )
+
+
+def _data_fingerprint(root: Path) -> dict[str, Any]:
+    """SHA-256 over the episode files' names and bytes, so a checkpoint names its data."""
+    h = hashlib.sha256()
+    files = _episode_files(root)
+    for path in files:
+        h.update(path.name.encode())
+        with open(path, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+    return {"root": str(root.resolve()), "files": len(files), "sha256": h.hexdigest()}
+
+
+def _datasets(config: RunConfig, root: Path):
+    from lgssm_ppl.dataset import EpisodeDataset
+
+    d = config.data
+    kw = dict(window=d.window, stride=d.stride, val_fraction=d.val_fraction, seed=d.split_seed)
+    train_set = EpisodeDataset(root, split="train", **kw)
+    val_set = EpisodeDataset(root, split="val", **kw)
+    if len(train_set) < config.train.batch_size:
+        raise ValueError(
+            f"the training split of {root} has {len(train_set)} windows, fewer than "
+            f"train.batch_size={config.train.batch_size}; collect more episodes (data.episodes) "
+            f"or lower train.batch_size"
+        )
+    if len(val_set) == 0:
+        raise ValueError(f"the validation split of {root} is empty; raise data.val_fraction or data.episodes")
+    sample = train_set[0]
+    du = sample["u"].shape[-1]
+    if du != config.model.u_dim or tuple(sample["x"].shape[-3:]) != (
+        config.model.channels, config.model.image_size, config.model.image_size
+    ):
+        raise ValueError(
+            f"episodes in {root} have images {tuple(sample['x'].shape[-3:])} and controls of "
+            f"dimension {du}, but the model expects images "
+            f"{(config.model.channels, config.model.image_size, config.model.image_size)} and "
+            f"model.u_dim={config.model.u_dim}; point --data at episodes of the recipe's task"
+        )
+    return train_set, val_set
+
+
+def _stack(items) -> tuple[torch.Tensor, torch.Tensor]:
+    x = torch.stack([torch.as_tensor(it["x"], dtype=torch.float32) for it in items])  # (B, T, C, H, W)
+    u = torch.stack([torch.as_tensor(it["u"], dtype=torch.float32) for it in items])  # (B, T-1, Du)
+    return x, u
+
+
+def _collate(dataset, indices: Sequence[int]) -> tuple[torch.Tensor, torch.Tensor]:
+    return _stack([dataset[int(i)] for i in indices])
+
+
+class _MicroBatches(torch.utils.data.Sampler):
+    """This rank's micro-batches, in order, from step ``start`` to the end of its epoch.
+
+    Step ``s`` of epoch ``e`` takes windows ``perm_e[i B : (i+1) B]`` (``i = s mod steps_per_epoch``,
+    ``perm_e`` seeded by ``(seed, e)``), cuts them into micro-batches ``m = 0, 1, ...`` of
+    ``micro`` windows, and gives rank ``r`` those with ``m mod world_size = r``.
+    """
+
+    def __init__(self, n: int, batch: int, micro: int, seed: int, start: int, rank: int, world: int):
+        self.n, self.batch, self.micro = n, batch, micro
+        self.steps_per_epoch = n // batch
+        self.epoch, first = divmod(start, self.steps_per_epoch)
+        self.first, self.rank, self.world = first, rank, world
+        g = torch.Generator().manual_seed(_derived_seed(seed, "epoch", self.epoch))
+        self.perm = torch.randperm(n, generator=g)
+
+    def __iter__(self) -> Iterator[list[int]]:
+        for i in range(self.first, self.steps_per_epoch):
+            batch = self.perm[i * self.batch:(i + 1) * self.batch]
+            for m in range(self.rank, self.batch // self.micro, self.world):
+                yield batch[m * self.micro:(m + 1) * self.micro].tolist()
+
+    def __len__(self) -> int:
+        return (self.steps_per_epoch - self.first) * (self.batch // self.micro // self.world)
+
+
+def _micro_batches(config: RunConfig, train_set, proc: _Process, start: int):
+    """``(epoch, loader)`` of this rank's micro-batches for the epoch that contains ``start``."""
+    t = config.train
+    sampler = _MicroBatches(len(train_set), t.batch_size, _micro_size(config, proc), t.seed, start,
+                            proc.rank, proc.world_size)
+    loader = torch.utils.data.DataLoader(
+        train_set, batch_sampler=sampler, num_workers=t.num_workers,
+        collate_fn=_stack,
+    )
+    return sampler.epoch, loader
+
+
+def _micro_size(config: RunConfig, proc: _Process) -> int:
+    t = config.train
+    micro = t.micro_batch_size or t.batch_size // proc.world_size
+    if micro == 0 or t.batch_size % micro or (t.batch_size // micro) % proc.world_size:
+        raise ValueError(
+            f"train.batch_size={t.batch_size} cannot be split into micro-batches of "
+            f"{t.micro_batch_size or 'batch_size/world_size'} windows spread evenly over "
+            f"{proc.world_size} processes; choose train.micro_batch_size so that "
+            f"batch_size/micro_batch_size is a multiple of the process count"
+        )
+    return micro
+
+
+# ---------------------------------------------------------------------------------------------
+# Parameters: per-network clipping and the two-phase schedule
+
+
+def _network_params(model: nn.Module) -> dict[str, list[nn.Parameter]]:
+    """Parameters grouped by network (encoder, decoder, dynamics, rest) for per-network clipping."""
+    groups: dict[str, list[nn.Parameter]] = {}
+    seen: set[int] = set()
+    for name in ("encoder", "decoder", "dynamics"):
+        params = [p for p in getattr(model, name).parameters() if p.requires_grad]
+        groups[name] = params
+        seen.update(id(p) for p in params)
+    groups["rest"] = [p for p in model.parameters() if p.requires_grad and id(p) not in seen]
+    return {k: v for k, v in groups.items() if v}
+
+
+def _mixing_network_params(model: nn.Module) -> list[nn.Parameter]:
+    """The dynamics network's own parameters: everything in ``model.dynamics`` except the base
+    matrices and noise parameters every dynamics plugin shares (``LinearGaussianDynamics``)."""
+    from lgssm_ppl.dynamics import LinearGaussianDynamics
+
+    with torch.device("meta"):  # names only; a meta build draws nothing from the RNG
+        shared = {n for n, _ in LinearGaussianDynamics(model.config).named_parameters()}
+    return [p for n, p in model.dynamics.named_parameters() if n not in shared]
+
+
+# ---------------------------------------------------------------------------------------------
+# Checkpoints
+
+
+def _rng_state() -> dict[str, Any]:
+    """Every RNG state as tensors and plain numbers (loadable with ``weights_only=True``)."""
+    np_name, np_keys, np_pos, np_has_gauss, np_gauss = np.random.get_state()
+    py_version, py_state, py_gauss = random.getstate()
+    state = {
+        "torch": torch.get_rng_state(),
+        "numpy": {"keys": torch.from_numpy(np_keys.astype(np.int64)), "pos": int(np_pos),
+                  "has_gauss": int(np_has_gauss), "cached_gaussian": float(np_gauss)},
+        "python": {"version": py_version, "state": torch.tensor(py_state, dtype=torch.int64),
+                   "gauss_next": py_gauss},
+    }
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def _set_rng_state(state: Mapping[str, Any]) -> None:
+    torch.set_rng_state(state["torch"])
+    n = state["numpy"]
+    np.random.set_state(("MT19937", n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"],
+                         n["cached_gaussian"]))
+    p = state["python"]
+    random.setstate((p["version"], tuple(p["state"].tolist()), p["gauss_next"]))
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def save_checkpoint(path: str | os.PathLike, model: nn.Module, config: RunConfig, *,
+                    optimizer: torch.optim.Optimizer | None = None, **meta: Any) -> Path:
+    """Write a checkpoint atomically (temp file, fsync, ``os.replace``).
+
+    Holds ``model`` (state dict), ``optimizer`` (state dict or None), ``config`` (the full
+    :meth:`RunConfig.to_dict`), ``versions``, ``rng`` and the extra ``meta`` entries (``step``,
+    ``epoch``, ``L_train``, ``data``, ...). Everything is tensors, plain numbers, strings, lists
+    and dicts, so it loads with ``torch.load(path, weights_only=True)``.
+    """
+    state = {
+        "format": _FORMAT,
+        "format_version": _FORMAT_VERSION,
+        "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+        "optimizer": optimizer.state_dict() if optimizer is not None else None,
+        "config": config.to_dict(),
+        "versions": _versions(),
+        "rng": _rng_state(),
+        "saved_at": time.time(),
+        **meta,
+    }
+    path = Path(path)
+    _atomic_write_bytes(path, lambda f: torch.save(state, f))
+    return path
+
+
+def _read_checkpoint(path: str | os.PathLike, map_location="cpu") -> dict[str, Any]:
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint {str(path)!r} does not exist")
+    try:
+        state = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as err:  # corrupt, truncated or foreign files
+        raise ValueError(f"{path} is not a readable lgssm-ppl checkpoint ({type(err).__name__}: {err})") from None
+    if not isinstance(state, dict) or state.get("format") != _FORMAT:
+        raise ValueError(f"{path} is not an lgssm-ppl checkpoint (no {_FORMAT!r} format marker)")
+    if state.get("format_version") != _FORMAT_VERSION:
+        raise ValueError(
+            f"{path} has checkpoint format version {state.get('format_version')}, this lgssm-ppl "
+            f"reads version {_FORMAT_VERSION}"
+        )
+    return state
+
+
+def _load_model_state(model: nn.Module, state: Mapping[str, torch.Tensor], path) -> None:
+    own = model.state_dict()
+    missing = sorted(set(own) - set(state))
+    unexpected = sorted(set(state) - set(own))
+    shapes = sorted(k for k in set(own) & set(state) if own[k].shape != state[k].shape)
+    if missing or unexpected or shapes:
+        parts = []
+        if shapes:
+            parts.append("shapes differ for " + ", ".join(
+                f"{k} (checkpoint {tuple(state[k].shape)}, model {tuple(own[k].shape)})" for k in shapes[:6]))
+        if missing:
+            parts.append(f"missing from the checkpoint: {', '.join(missing[:6])}")
+        if unexpected:
+            parts.append(f"not in the model: {', '.join(unexpected[:6])}")
+        raise ValueError(f"checkpoint {path} does not fit this model: {'; '.join(parts)}")
+    model.load_state_dict(state)
+
+
+def _check_compatible(saved: Mapping[str, Any], config: RunConfig, path, allowed=RESUMABLE_KEYS) -> None:
+    diff = {k: v for k, v in diff_configs(saved, config.to_dict()).items() if k not in allowed}
+    if diff:
+        lines = ", ".join(f"{k}: checkpoint {a!r} vs requested {b!r}" for k, a, b in
+                          ((k, *v) for k, v in diff.items()))
+        raise ValueError(
+            f"checkpoint {path} was trained with a different config ({lines}); "
+            f"resume with the checkpoint's values or start a new run with another --out"
+        )
+
+
+def load_checkpoint(path: str | os.PathLike, map_location="cpu",
+                    config: RunConfig | None = None) -> tuple[nn.Module, dict[str, Any]]:
+    """The trained model and its metadata, read with ``weights_only=True``.
+
+    Args:
+        path: a checkpoint written by :func:`train` / :func:`save_checkpoint`.
+        map_location: device for the tensors (``"cpu"``, ``"cuda"``).
+        config: if given, the model config the caller expects; a checkpoint whose model config
+            differs is a ``ValueError`` naming the keys that differ.
+
+    Returns:
+        ``(model, meta)``: a :class:`~lgssm_ppl.model.LatentDynamicsModel` in eval mode on
+        ``map_location``, and ``meta`` with ``config`` (a :class:`RunConfig`), ``step``,
+        ``epoch``, ``L_train`` (float or None), ``data``, ``versions``, ``metrics`` and ``path``.
+    """
+    from lgssm_ppl.model import LatentDynamicsModel
+
+    state = _read_checkpoint(path, map_location)
+    run_config = RunConfig.from_dict(state["config"])
+    if config is not None:
+        diff = diff_configs(state["config"]["model"], config.to_dict()["model"], "model.")
+        if diff:
+            raise ValueError(
+                f"checkpoint {path} holds a model with a different config: "
+                + ", ".join(f"{k}: checkpoint {a!r} vs expected {b!r}" for k, (a, b) in diff.items())
+            )
+    model = LatentDynamicsModel(run_config.model)
+    _load_model_state(model, state["model"], path)
+    model.to(map_location).eval()
+    meta = {k: v for k, v in state.items() if k not in ("model", "optimizer", "rng")}
+    meta["config"] = run_config
+    meta["path"] = str(path)
+    return model, meta
+
+
+# ---------------------------------------------------------------------------------------------
+# α calibration (eq. 13)
+
+
+@torch.no_grad()
+def measure_L_train(model: nn.Module, dataset, batch_size: int = 32, device="cpu",
+                    progress: bool = True) -> float:
+    """``L̄_train``: the mean over every frame of ``dataset`` of ``L_k = ||x_k - x̂_k(a_k)||²``
+    with ``a_k`` the encoder mean (``model.reconstruction_error``, eq. 13).
+
+    Args:
+        dataset: items with ``x (T, C, H, W)``; pass non-overlapping windows so that each frame
+            counts once.
+    """
+    from tqdm.auto import tqdm
+
+    was_training = model.training
+    model.eval()
+    total, count = 0.0, 0
+    starts = range(0, len(dataset), batch_size)
+    for start in tqdm(starts, desc="L_train", unit="batch", disable=not progress, leave=False):
+        idx = range(start, min(start + batch_size, len(dataset)))
+        x, _ = _collate(dataset, idx)
+        L = model.reconstruction_error(x.to(device))  # (B, T)
+        total += float(L.double().sum())
+        count += L.numel()
+    model.train(was_training)
+    if count == 0:
+        raise ValueError("cannot calibrate L_train on an empty training split")
+    return total / count
+
+
+def _calibration_set(config: RunConfig, root: Path):
+    from lgssm_ppl.dataset import EpisodeDataset
+
+    d = config.data
+    # Non-overlapping windows of the same training episodes: each frame counted once.
+    return EpisodeDataset(root, window=d.window, stride=d.window, split="train",
+                          val_fraction=d.val_fraction, seed=d.split_seed)
+
+
+def calibrate(checkpoint: str | os.PathLike, data_dir: str | os.PathLike | None = None,
+              device: str = "cpu", progress: bool = True) -> float:
+    """Recompute ``L̄_train`` over the checkpoint's training split and rewrite it atomically.
+
+    Args:
+        checkpoint: path of a checkpoint.
+        data_dir: episodes directory; defaults to the one recorded in the checkpoint.
+
+    Returns:
+        the new ``L̄_train``.
+    """
+    path = Path(checkpoint)
+    state = _read_checkpoint(path)
+    model, meta = load_checkpoint(path, map_location=device)
+    root = Path(data_dir) if data_dir is not None else Path(meta.get("data", {}).get("root", ""))
+    if not _episode_files(root):
+        raise FileNotFoundError(f"no episodes (*.mcap) in {str(root)!r}; pass --data DIR")
+    L_train = measure_L_train(model, _calibration_set(meta["config"], root), device=device, progress=progress)
+    state["L_train"] = L_train
+    _atomic_write_bytes(path, lambda f: torch.save(state, f))
+    return L_train
+
+
+# ---------------------------------------------------------------------------------------------
+# Curves
+
+
+def _append_record(path: Path, record: Mapping[str, Any]) -> None:
+    # One line per record, appended and flushed: a crash can only tear the last line,
+    # which read_curves skips.
+    with open(path, "a") as f:
+        f.write(json.dumps(record) + "\n")
+        f.flush()
+
+
+def read_curves(path: str | os.PathLike) -> list[dict[str, Any]]:
+    """The records of a run's ``metrics.jsonl`` (a torn last line is skipped)."""
+    records = []
+    path = Path(path)
+    if path.is_dir():
+        path = path / CURVES_NAME
+    if not path.is_file():
+        return records
+    for line in path.read_text().splitlines():
+        with contextlib.suppress(json.JSONDecodeError):
+            records.append(json.loads(line))
+    return records
+
+
+def _truncate_curves(path: Path, step: int) -> None:
+    """Keep only the records up to ``step`` (those a resumed run will not write again)."""
+    kept = [r for r in read_curves(path) if r.get("step", 0) <= step]
+    text = "".join(json.dumps(r) + "\n" for r in kept)
+    _atomic_write_bytes(path, lambda f: f.write(text.encode()))
+
+
+def _plot_curves(records: Sequence[Mapping[str, Any]], path: Path, warmup: int) -> None:
+    """Three panels against the optimiser step: -ELBO, reconstruction term and KL term, each
+    for training (every ``log_every`` steps) and validation (every ``eval_every``)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = (("loss", "negative ELBO per sequence"), ("recon", "reconstruction  -log p(x | a)"),
+              ("kl", "KL  log q(a | x) - log p(a | u)"))
+    fig, axes = plt.subplots(1, len(panels), figsize=(14, 4))
+    last = max((r["step"] for r in records), default=0)
+    for ax, (key, title) in zip(axes, panels):
+        values = []
+        for split, style in (("train", "-"), ("val", "o-")):
+            pts = [(r["step"], r[key]) for r in records if r.get("split") == split and key in r]
+            if pts:
+                ax.plot(*zip(*pts), style, label=split, lw=1, ms=3)
+                values += [v for _, v in pts]
+        if len(values) > 10:
+            # The first steps' values dwarf the rest; keep the axis on where training goes.
+            lo, hi = np.min(values), np.quantile(values, 0.95)
+            pad = 0.05 * (hi - lo) or 1.0
+            ax.set_ylim(lo - pad, hi + pad)
+        if 0 < warmup <= last:
+            ax.axvline(warmup, color="grey", ls=":", lw=1, label="dynamics network joins")
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("optimiser step")
+        ax.set_ylabel("nats per sequence")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".png")
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=100)
+        os.replace(tmp, path)
+    finally:
+        plt.close(fig)
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+
+
+def _terms(model: nn.Module, x: torch.Tensor, u: torch.Tensor, kl_scale: float) -> dict[str, float]:
+    """Per-sequence ELBO parts for the progress bar and the curves: ``recon = -log p(x|a)`` and
+    ``kl = log q(a|x) - log p(a|u)`` (one-sample estimates, ``model.loss_terms``)."""
+    with torch.no_grad():
+        t = model.loss_terms(x, u, kl_scale=kl_scale)
+    return {"recon": -float(t["recon"]), "kl": float(t["kl"])}
+
+
+@torch.no_grad()
+def _validate(model: nn.Module, loss: ELBOLoss, val_set, config: RunConfig, device) -> dict[str, float]:
+    """Negative ELBO per sequence (and its parts) over a fixed subset of the validation windows,
+    with fixed ELBO samples, so that evaluations at different steps are comparable."""
+    t = config.train
+    g = torch.Generator().manual_seed(_derived_seed(t.seed, "val"))
+    subset = torch.randperm(len(val_set), generator=g)[: t.val_size].tolist()
+    micro = t.micro_batch_size or t.batch_size
+    was_training = model.training
+    model.eval()
+    sums = {"loss": 0.0, "recon": 0.0, "kl": 0.0}
+    for m, start in enumerate(range(0, len(subset), micro)):
+        idx = subset[start:start + micro]
+        x, u = _collate(val_set, idx)
+        x, u = x.to(device), u.to(device)
+        torch.manual_seed(_derived_seed(t.seed, "val", m))
+        sums["loss"] += float(loss(x, u))
+        torch.manual_seed(_derived_seed(t.seed, "val-terms", m))
+        for k, v in _terms(model, x, u, 1.0).items():
+            sums[k] += v * len(idx)
+    model.train(was_training)
+    return {k: v / len(subset) for k, v in sums.items()}
+
+
+# ---------------------------------------------------------------------------------------------
+# The training loop
+
+
+def _param_spread(model: nn.Module, proc: _Process) -> float:
+    """Largest difference of any parameter between ranks (0 when DDP keeps them in step)."""
+    flat = torch.cat([p.detach().reshape(-1).double() for p in model.parameters()])
+    hi, lo = flat.clone(), flat.clone()
+    if proc.distributed:
+        torch_dist.all_reduce(hi, op=torch_dist.ReduceOp.MAX)
+        torch_dist.all_reduce(lo, op=torch_dist.ReduceOp.MIN)
+    return float((hi - lo).max())
+
+
+def train(config: RunConfig, data_dir: str | os.PathLike | None = None,
+          out_dir: str | os.PathLike | None = None, *, resume: bool = False, device: str = "cpu",
+          progress: bool = True) -> dict[str, Any]:
+    """Train ``config`` with Pyro SVI; collect the episodes first if ``data_dir`` has none.
+
+    Runs unchanged under ``torchrun --nproc_per_node N`` (DistributedDataParallel; gloo on CPU,
+    nccl on CUDA): every rank takes its share of each global batch, rank 0 writes checkpoints,
+    curves and the progress bar.
+
+    Args:
+        config: the run (see :mod:`lgssm_ppl.config` and ``recipes/``).
+        data_dir: episodes directory; default ``<out_dir>/episodes``.
+        out_dir: run directory; default ``logs/<config.name>``. Receives ``checkpoint.pt``
+            (and ``checkpoint_step%06d.pt`` with ``train.keep_checkpoints``), ``metrics.jsonl``
+            (one JSON record per line: ``split`` "train"/"val", ``step``, ``epoch``, ``loss`` =
+            -ELBO per sequence, ``recon``, ``kl``, ...) and ``curves.png``.
+        resume: continue from ``<out_dir>/checkpoint.pt``; without it an existing checkpoint is
+            an error (nothing is overwritten by accident).
+        device: ``"cpu"`` or ``"cuda"``.
+        progress: show the tqdm bar (rank 0 only).
+
+    Returns:
+        summary dict: ``checkpoint`` (path), ``step``, ``epoch``, ``L_train``, ``val`` (last
+        validation record), ``seconds``, ``seconds_per_step`` (this invocation), ``world_size``.
+    """
+    from tqdm.auto import tqdm
+
+    from lgssm_ppl.model import LatentDynamicsModel
+
+    import pyro
+
+    t0 = time.perf_counter()
+    # The model registers its parameters with pyro.module; a fresh store keeps a previous
+    # run's tensors in this process from lingering there.
+    pyro.clear_param_store()
+    proc = _setup_process(device)
+    t = config.train
+    out = Path(out_dir) if out_dir is not None else Path("logs") / config.name
+    root = Path(data_dir) if data_dir is not None else out / "episodes"
+    ckpt_path = out / CHECKPOINT_NAME
+    curves_path = out / CURVES_NAME
+
+    if proc.main:
+        out.mkdir(parents=True, exist_ok=True)
+        if ckpt_path.exists() and not resume:
+            raise ValueError(f"{ckpt_path} exists; pass --resume to continue that run, or choose another --out")
+        _ensure_episodes(config, root, progress)
+    _barrier(proc)
+    train_set, val_set = _datasets(config, root)
+    micro = _micro_size(config, proc)
+    steps_per_epoch = len(train_set) // t.batch_size
+
+    torch.manual_seed(t.seed)
+    model = LatentDynamicsModel(config.model).to(proc.device)
+    optimizer = torch.optim.Adam(model.parameters(), lr=t.lr)
+    step, saved = 0, None
+    if resume:
+        if not ckpt_path.is_file():
+            raise FileNotFoundError(f"--resume: no checkpoint at {ckpt_path}")
+        saved = _read_checkpoint(ckpt_path, map_location=proc.device)
+        _check_compatible(saved["config"], config, ckpt_path)
+        _load_model_state(model, saved["model"], ckpt_path)
+        optimizer.load_state_dict(saved["optimizer"])
+        _set_rng_state({**saved["rng"], "torch": saved["rng"]["torch"].cpu()})
+        step = int(saved["step"])
+    data_info = _data_fingerprint(root) if proc.main else None
+    if saved is not None and proc.main and saved["data"]["sha256"] != data_info["sha256"]:
+        raise ValueError(
+            f"--resume: the episodes in {root} differ from those {ckpt_path} was trained on "
+            f"({saved['data']['root']}, {saved['data']['files']} files); resume with the same data"
+        )
+    if proc.main:
+        if resume:
+            _truncate_curves(curves_path, step)
+        elif curves_path.exists():
+            curves_path.unlink()  # a run that died before its first checkpoint left nothing to keep
+        _append_record(curves_path, {"split": "meta", "step": step, "config": config.to_dict(),
+                                     "world_size": proc.world_size, "resumed": resume})
+
+    loss_module = ELBOLoss(model)
+    if proc.distributed:
+        ddp = nn.parallel.DistributedDataParallel(
+            loss_module, device_ids=[proc.device.index] if proc.device.type == "cuda" else None
+        )
+    else:
+        ddp = loss_module
+    groups = _network_params(model)
+    mixing = _mixing_network_params(model)
+    parts_per_rank = t.batch_size // micro // proc.world_size
+    # Each micro-batch's summed -ELBO times world/batch: DDP's gradient average over ranks
+    # then equals the gradient of the mean -ELBO per sequence over the global batch.
+    scale = proc.world_size / t.batch_size
+
+    bar = tqdm(total=t.max_steps, initial=step, desc=f"train {config.name}", unit="step",
+               disable=not (progress and proc.main), dynamic_ncols=True)
+    last_val, start_step, stopped_early = None, step, False
+    last_ckpt_step = step if resume else -1
+
+    def checkpoint(L_train=None):
+        spread = _param_spread(model, proc)
+        if spread != 0.0:
+            raise RuntimeError(f"parameters differ between ranks by up to {spread:g}; DDP lost sync")
+        if proc.main:
+            meta = dict(step=step, epoch=step // steps_per_epoch, L_train=L_train, data=data_info,
+                        metrics={"val": last_val}, steps_per_epoch=steps_per_epoch,
+                        distributed={"world_size": proc.world_size, "param_spread": spread})
+            save_checkpoint(ckpt_path, model, config, optimizer=optimizer, **meta)
+            if t.keep_checkpoints:
+                save_checkpoint(out / f"checkpoint_step{step:06d}.pt", model, config, optimizer=optimizer, **meta)
+            _plot_curves(read_curves(curves_path), out / PLOT_NAME, t.dynamics_warmup_steps)
+        _barrier(proc)
+
+    model.train()
+    while step < t.max_steps:
+        epoch, loader = _micro_batches(config, train_set, proc, step)
+        batches = iter(loader)
+        for _ in range(step % steps_per_epoch, steps_per_epoch):
+            kl_scale = t.kl_scale(step)
+            optimizer.zero_grad(set_to_none=True)
+            local = torch.zeros((), dtype=torch.float64, device=proc.device)
+            for j in range(parts_per_rank):
+                x, u = next(batches)
+                x, u = x.to(proc.device, non_blocking=True), u.to(proc.device, non_blocking=True)
+                m = proc.rank + j * proc.world_size  # this micro-batch's index in the global batch
+                torch.manual_seed(_derived_seed(t.seed, "elbo", step, m))
+                sync = j == parts_per_rank - 1 or not proc.distributed
+                with contextlib.nullcontext() if sync else ddp.no_sync():
+                    loss = ddp(x, u, kl_scale) * scale
+                    loss.backward()
+                local += loss.detach().double()
+            if not torch.isfinite(local):
+                raise ValueError(
+                    f"the ELBO became {float(local)} at step {step}; lower train.lr or check the data "
+                    f"(last good checkpoint: {ckpt_path if last_ckpt_step >= 0 else 'none'})"
+                )
+            if proc.distributed:
+                torch_dist.all_reduce(local)
+                local /= proc.world_size
+            if step < t.dynamics_warmup_steps:
+                # Phase one: the mixing network stays at its initial weights.
+                for p in mixing:
+                    p.grad = None
+            norms = {f"grad_{name}": float(torch.nn.utils.clip_grad_norm_(params, t.clip_norm))
+                     for name, params in groups.items() if any(p.grad is not None for p in params)}
+            optimizer.step()
+            step += 1
+            bar.update(1)
+
+            if proc.main and (step % t.log_every == 0 or step == t.max_steps):
+                torch.manual_seed(_derived_seed(t.seed, "terms", step))
+                terms = _terms(model, x, u, kl_scale)
+                record = {"split": "train", "step": step, "epoch": epoch, "loss": float(local),
+                          **terms, "kl_scale": kl_scale, **norms,
+                          "time": time.perf_counter() - t0}
+                _append_record(curves_path, record)
+                bar.set_postfix(loss=f"{float(local):.1f}", recon=f"{terms['recon']:.1f}",
+                                kl=f"{terms['kl']:.1f}", refresh=False)
+            if proc.main and (step % t.eval_every == 0 or step == t.max_steps):
+                last_val = {"split": "val", "step": step, "epoch": epoch,
+                            **_validate(model, loss_module, val_set, config, proc.device),
+                            "time": time.perf_counter() - t0}
+                _append_record(curves_path, last_val)
+                bar.write(f"step {step}: val -ELBO {last_val['loss']:.2f} "
+                          f"(recon {last_val['recon']:.2f}, kl {last_val['kl']:.2f})")
+            over_time = t.max_time_s > 0 and time.perf_counter() - t0 > t.max_time_s
+            if proc.distributed:
+                flag = torch.tensor(float(over_time), device=proc.device)
+                torch_dist.all_reduce(flag, op=torch_dist.ReduceOp.MAX)
+                over_time = bool(flag)
+            if step % t.checkpoint_every == 0 and step < t.max_steps and not over_time:
+                checkpoint()
+                last_ckpt_step = step
+            if over_time or step >= t.max_steps:
+                stopped_early = over_time and step < t.max_steps
+                break
+        if stopped_early:
+            break
+    bar.close()
+
+    L_train = None
+    if t.calibrate and proc.main and not stopped_early:
+        L_train = measure_L_train(model, _calibration_set(config, root), batch_size=micro,
+                                  device=proc.device, progress=progress)
+    checkpoint(L_train)
+    seconds = time.perf_counter() - t0
+    done = step - start_step
+    return {
+        "checkpoint": str(ckpt_path), "step": step, "epoch": step // steps_per_epoch,
+        "L_train": L_train, "val": last_val, "seconds": seconds,
+        "seconds_per_step": seconds / done if done else math.nan,
+        "world_size": proc.world_size, "stopped_early": stopped_early, "rank": proc.rank,
+    }

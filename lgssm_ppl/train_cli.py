@@ -1,0 +1,87 @@
+"""``lgssm train`` and ``lgssm calibrate``: the command line of :mod:`lgssm_ppl.train`.
+
+Kept apart from the training module so that ``lgssm --help`` does not import torch and Pyro.
+"""
+from __future__ import annotations
+
+import argparse
+
+
+class _OverridesParser(argparse.ArgumentParser):
+    """argparse stops collecting positionals at the first option; this parser also takes the
+    ``key=value`` overrides that follow the options (``lgssm train smoke --out X train.lr=1e-3``)."""
+
+    def parse_known_args(self, args=None, namespace=None):
+        ns, extras = super().parse_known_args(args, namespace)
+        overrides = [a for a in extras if "=" in a and not a.startswith("-")]
+        ns.overrides = [*getattr(ns, "overrides", []), *overrides]
+        return ns, [a for a in extras if a not in overrides]
+
+
+def _run_train(args: argparse.Namespace) -> int:
+    import torch.distributed as torch_dist
+
+    from lgssm_ppl.config import load_recipe
+    from lgssm_ppl.train import train
+
+    config = load_recipe(args.recipe, args.overrides)
+    try:
+        summary = train(config, args.data, args.out, resume=args.resume, device=args.device,
+                        progress=not args.no_progress)
+    finally:
+        if torch_dist.is_initialized():
+            torch_dist.destroy_process_group()
+    if summary["rank"] == 0:
+        val = summary["val"] or {}
+        L_train = summary["L_train"]
+        print(
+            f"trained {config.name}: step {summary['step']} (epoch {summary['epoch']}), "
+            f"{summary['seconds_per_step']:.3f} s/step, "
+            f"val -ELBO {val.get('loss', float('nan')):.3f}, "
+            f"L_train {'not measured' if L_train is None else f'{L_train:.6g}'}, "
+            f"checkpoint {summary['checkpoint']}"
+        )
+    return 0
+
+
+def _run_calibrate(args: argparse.Namespace) -> int:
+    from lgssm_ppl.train import calibrate
+
+    L_train = calibrate(args.checkpoint, args.data, device=args.device, progress=not args.no_progress)
+    print(f"L_train = {L_train:.6g} written to {args.checkpoint}")
+    return 0
+
+
+def add_cli(subparsers) -> None:
+    """Add ``lgssm train`` and ``lgssm calibrate``."""
+    p = subparsers.add_parser(
+        "train",
+        help="train a recipe with Pyro SVI (collects the data first if needed)",
+        description="Train a recipe with Pyro SVI; runs unchanged under torchrun --nproc_per_node N. "
+        "RECIPE is a name from recipes/ (pendulum, ur10, smoke, ...) or the path of a .py file "
+        "defining CONFIG.",
+    )
+    # add_parser builds a plain ArgumentParser; this one also accepts trailing overrides.
+    p.__class__ = _OverridesParser
+    p.add_argument("recipe", help="recipe name or path to a recipe .py file")
+    p.add_argument("overrides", nargs="*", metavar="key=value",
+                   help="config overrides, e.g. model.z_dim=4 train.lr=1e-3 train.max_steps=100")
+    p.add_argument("--data", default=None, help="episodes directory (default OUT/episodes); "
+                   "collected first when it holds no episodes")
+    p.add_argument("--out", default=None, help="run directory (default logs/<recipe name>)")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
+    p.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_run_train)
+
+    c = subparsers.add_parser(
+        "calibrate",
+        help="recompute L_train (eq. 13) for a checkpoint",
+        description="Measure L_train, the mean squared reconstruction error over the training "
+        "split (eq. 13), and write it into the checkpoint atomically.",
+    )
+    c.add_argument("checkpoint", help="checkpoint .pt file")
+    c.add_argument("--data", default=None, help="episodes directory (default: the checkpoint's)")
+    c.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
+    c.add_argument("--no-progress", action="store_true", help="no progress bar")
+    c.set_defaults(func=_run_calibrate)
