@@ -56,6 +56,31 @@ def naive_plan(z0, zg, linearize, cfg):
     return u, cfg.max_iters
 
 
+RECEDING_STEPS = 6
+
+
+def receding_horizon(mpc, problems):
+    """(plan s, QPs) of the later plans in short closed loops on each problem's own model.
+
+    After the first plan, each step applies ``u_1``, moves the state with the model, and plans
+    again from the previous plan shifted by one step, as the controller does.
+    """
+    out = []
+    for z0, zg, A, B in problems:
+        lin = make_linearize(A, B)
+        mpc.reset()
+        z = z0
+        for step in range(RECEDING_STEPS):
+            t0 = time.perf_counter()
+            plan = mpc.plan(z, zg, lin)
+            dt = time.perf_counter() - t0
+            if step:
+                out.append((dt, plan.iterations))
+            A_k, B_k = lin(z, plan.u)
+            z = A_k[0] @ z + B_k[0] @ plan.u[0]
+    return out
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--problems", type=int, default=40, help="random problems to cycle through")
@@ -124,6 +149,10 @@ def main():
         r_plan = med("naive cvxpy", 2, True) / med(name, 2, True)
         print(f"{name:<18}{len(times[name]):>7}{1e3 * med(name, 1):>10.3f}"
               f"{1e3 * med(name, 2):>10.3f}{med(name, 3):>10.1f}{r_solve:>15.1f}{r_plan:>14.1f}")
+    receding = np.array(receding_horizon(mpcs["osqp"], problems))  # (plans, 2)
+    print(f"{'osqp, receding':<18}{len(receding):>7}{'':>10}"
+          f"{1e3 * np.median(receding[:, 0]):>10.3f}{np.median(receding[:, 1]):>10.1f}"
+          f"   (plans 2-{RECEDING_STEPS} of closed loops, warm-started from the shifted plan)")
     gaps = {name: max(float(np.max(np.abs(a - b)))
                       for a, b in zip(u_first[name], u_first["naive cvxpy"]))
             for name in ("osqp direct", "cvxpy Parameters")}
