@@ -431,12 +431,9 @@ def _load(ckpt: str | os.PathLike, task_name: str):
 
 
 def _checkpoint_task(meta: dict) -> Optional[str]:
-    config = meta.get("config")
-    if isinstance(config, dict):
-        data = config.get("data")
-        if isinstance(data, dict):
-            return data.get("task")
-    return meta.get("task")
+    """The task a checkpoint's run config collected its data from (``meta["config"]`` is a
+    :class:`lgssm_ppl.config.RunConfig`)."""
+    return getattr(getattr(meta.get("config"), "data", None), "task", None)
 
 
 def _goal_state(task, goal) -> np.ndarray:

@@ -1,0 +1,317 @@
+"""Closed-loop latent MPC (lgssm_ppl/control.py) on the real pendulum task, real MCAP logs,
+real OSQP solves, with small randomly initialised models (the smoke recipe's sizes)."""
+import dataclasses
+import hashlib
+import warnings
+
+import numpy as np
+import pytest
+import torch
+from filterpy.kalman import KalmanFilter
+
+from lgssm_ppl import kalman
+from lgssm_ppl.cli import main
+from lgssm_ppl.control import (MPCPolicy, cost_spec, filter_step, goal_images, mpc_config_for,
+                               run_control_experiment, tracking_cost)
+from lgssm_ppl.mcap_log import read_episode
+from lgssm_ppl.model import LatentDynamicsModel
+from lgssm_ppl.mpc import LatentMPC
+from lgssm_ppl.plugins import TASKS
+from lgssm_ppl.recipes.smoke import CONFIG as SMOKE
+from lgssm_ppl.rollout import run_episode
+from lgssm_ppl.tasks.base import ActionClipWarning
+from lgssm_ppl.tasks.corruptions import Corruption
+from lgssm_ppl.train import save_checkpoint
+
+L_TRAIN = 40.0
+
+
+def _model(dynamics="gru_filtered", seed=0):
+    torch.manual_seed(seed)
+    return LatentDynamicsModel(dataclasses.replace(SMOKE.model, dynamics=dynamics))
+
+
+@pytest.fixture(scope="module")
+def task():
+    t = TASKS.create("pendulum", image_size=SMOKE.model.image_size)
+    yield t
+    t.close()
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    path = tmp_path_factory.mktemp("ckpt") / "checkpoint.pt"
+    save_checkpoint(path, _model(), SMOKE, step=0, epoch=0, L_train=L_TRAIN)
+    return path
+
+
+def _policy(task, model=None, horizon=3, **kw):
+    model = _model() if model is None else model
+    config = kw.pop("config", None) or mpc_config_for(task, horizon=horizon)
+    policy = MPCPolicy(model, L_TRAIN, config, **kw)
+    policy.set_goal(goal_images(task, task.goal_state(), 3))
+    return policy
+
+
+def _episode(task, policy, tmp_path, n_frames=7, seed=0, corruption=None, name="ep.mcap"):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ActionClipWarning)  # a control outside the bounds fails
+        rollout = run_episode(task, policy, n_frames, tmp_path / name, seed, corruption,
+                              start_state=np.array([2.5, 0.0]))
+    return rollout, read_episode(rollout.path)
+
+
+def _payloads(ep, topic):
+    return [p for _, p in ep.topics[topic]]
+
+
+def _measurements(model, ep):
+    """Encoder means and eq.-13 weights of the frames the policy saw, recomputed from the log."""
+    x = torch.as_tensor(ep.images[:-1, None].astype(np.float32) / 255.0)
+    with torch.no_grad():
+        return model.encode(x)[0], model.alpha(x, L_TRAIN)
+
+
+# --------------------------------------------------------------------------- episodes and logs
+
+
+def test_cli_episode_logs_every_topic(checkpoint, tmp_path, capsys):
+    """``lgssm control`` writes an MCAP per episode that reads back with all topics, the
+    checkpoint's hash and settings, and prints the tracking cost of the logged ground truth."""
+    rc = main(["control", str(checkpoint), "--task", "pendulum", "--steps", "5", "--horizon", "3",
+               "--corrupt", "N_o=1,D=2", "--out", str(tmp_path), "--seed", "3"])
+    assert rc == 0
+    ep = read_episode(tmp_path / "control" / "episode_00000.mcap")
+    assert ep.complete and ep.n_frames == 6 and ep.actions.shape == (5, 1)
+    assert ep.clean_images is not None and (ep.images != ep.clean_images).any()
+    for topic in ("/latent", "/alpha", "/mpc/plan"):
+        assert [p["step"] for p in _payloads(ep, topic)] == list(range(5)), topic
+    plan = _payloads(ep, "/mpc/plan")[0]
+    assert np.shape(plan["u"]) == (3, 1) and np.shape(plan["z"]) == (4, SMOKE.model.z_dim)
+    assert plan["reason"] in ("converged", "max_iters") and plan["iterations"] >= 1
+    assert plan["timing_ms"]["step"] > 0 and plan["qp_time_s"] > 0
+    meta = ep.metadata
+    assert meta["checkpoint_sha256"] == hashlib.sha256(checkpoint.read_bytes()).hexdigest()
+    assert meta["use_alpha"] is True and meta["corruption"]["N_o"] == 1
+    assert meta["mpc_config"]["horizon"] == 3 and meta["mpc_config"]["backend"] == "osqp"
+    dims, periodic = cost_spec("pendulum", meta["state_names"])
+    cost = float(tracking_cost(ep.states, meta["goal_state"], dims, periodic))
+    out = capsys.readouterr().out
+    assert f"{cost:.4f}" in out and "episode_00000.mcap" in out
+
+
+def test_controls_within_bounds_when_active(task, tmp_path):
+    """Tight bounds (a quarter of the torque range) are active, yet no applied or planned
+    control leaves them (the rollout would warn on a clip)."""
+    config = mpc_config_for(task, horizon=3, u_min=[-0.25], u_max=[0.25], R_mpc=1e-4)
+    _, ep = _episode(task, _policy(task, config=config), tmp_path, n_frames=9)
+    planned = np.array([p["u"] for p in _payloads(ep, "/mpc/plan")])
+    assert np.all(np.abs(ep.actions) <= 0.25) and np.all(np.abs(planned) <= 0.25)
+    assert np.isclose(np.abs(planned).max(), 0.25)  # the bound was active
+
+
+def test_bounds_wider_than_task_rejected(task):
+    policy = _policy(task, config=mpc_config_for(task, horizon=3, u_min=[-5.0], u_max=[5.0]))
+    with pytest.raises(ValueError, match="exceed the task"):
+        policy.reset(task)
+
+
+@pytest.mark.parametrize("dynamics", ["gru_filtered", "gru_measurement", "constant"])
+@pytest.mark.parametrize("use_alpha", [True, False], ids=["alpha", "no_alpha"])
+def test_incremental_filter_equals_model_filter(task, tmp_path, dynamics, use_alpha):
+    """The policy's one-step-per-frame filter equals ``model.filter`` over the logged frames,
+    applied controls and weights (frames 0..T-2, the ones the policy acted on)."""
+    model = _model(dynamics)
+    corruption = Corruption(kind="obstruction", N_o=1, D=2)
+    _, ep = _episode(task, _policy(task, model, use_alpha=use_alpha), tmp_path, n_frames=8,
+                     corruption=corruption)
+    a, alpha = _measurements(model, ep)
+    logged_alpha = torch.tensor([p["alpha"] for p in _payloads(ep, "/alpha")])
+    assert torch.allclose(logged_alpha, alpha if use_alpha else torch.ones_like(alpha), rtol=1e-5)
+    u = torch.as_tensor(ep.actions[:-1], dtype=torch.float32)
+    with torch.no_grad():
+        post = model.filter(a[None], u[None], logged_alpha[None])
+    means = torch.tensor([p["mean"] for p in _payloads(ep, "/latent")])
+    cov_diag = torch.tensor([p["cov_diag"] for p in _payloads(ep, "/latent")])
+    assert torch.allclose(means, post.means[0], rtol=1e-4, atol=1e-5)
+    assert torch.allclose(cov_diag, post.covs[0].diagonal(dim1=-2, dim2=-1), rtol=1e-4,
+                          atol=1e-6)
+
+
+def test_constant_dynamics_matches_filterpy(task, tmp_path):
+    """With constant dynamics the latents and the goal latent are an ordinary Kalman filter:
+    compare with filterpy on the same measurements, controls and R / alpha."""
+    model = _model("constant")
+    policy = _policy(task, model)
+    _, ep = _episode(task, policy, tmp_path, n_frames=7)
+    d = model.dynamics
+    A, B, C = (M[0].double().detach().numpy() for M in (d.A_bases, d.B_bases, d.C_bases))
+
+    def filterpy_means(a, alpha, u):
+        kf = KalmanFilter(dim_x=A.shape[0], dim_z=C.shape[0], dim_u=B.shape[1])
+        kf.F, kf.B, kf.H, kf.Q = A, B, C, d.Q.double().numpy()
+        kf.x, kf.P = np.zeros(A.shape[0]), d.init_cov.double().numpy()
+        out = []
+        for k in range(len(a)):
+            if k:
+                kf.predict(u=u[k - 1])
+            kf.update(a[k], R=d.R.double().numpy() / alpha[k])
+            out.append(kf.x.copy())
+        return np.array(out)
+
+    a, alpha = _measurements(model, ep)
+    ref = filterpy_means(a.double().numpy(), alpha.double().numpy(), ep.actions)
+    means = np.array([p["mean"] for p in _payloads(ep, "/latent")])
+    np.testing.assert_allclose(means, ref, rtol=1e-3, atol=1e-4)
+    # goal latent: the goal images filtered with zero controls
+    x_goal = torch.as_tensor(goal_images(task, task.goal_state(), 3))
+    with torch.no_grad():
+        a_g, alpha_g = model.encode(x_goal)[0], model.alpha(x_goal, L_TRAIN)
+    ref_goal = filterpy_means(a_g.double().numpy(), alpha_g.double().numpy(), np.zeros((2, 1)))
+    np.testing.assert_allclose(policy.z_goal, ref_goal[-1], rtol=1e-3, atol=1e-4)
+
+
+@pytest.mark.parametrize("batch_shape", [(1,), (4,), (3, 2)], ids=str)
+def test_alpha_zero_leaves_prediction(batch_shape):
+    """A frame with alpha = 0 does not move the state: the result is the prediction alone,
+    while alpha = 1 moves it."""
+    torch.manual_seed(1)
+    d = _model().dynamics
+    Dz, Da, Du = d.z_dim, d.a_dim, d.u_dim
+    with torch.no_grad():
+        s = filter_step(d, None, torch.randn(*batch_shape, Da), None, None)
+        u, a = torch.randn(*batch_shape, Du), 5 * torch.randn(*batch_shape, Da)
+        A, B, _, _ = d.step(s.mean, s.a, u, s.h)
+        pred_mean, pred_cov = kalman.predict_step(s.mean, s.cov, A, B, u, d.Q)
+        skipped = filter_step(d, s, a, u, torch.zeros(batch_shape))
+        used = filter_step(d, s, a, u, torch.ones(batch_shape))
+    assert skipped.mean.shape == (*batch_shape, Dz)
+    torch.testing.assert_close(skipped.mean, pred_mean)
+    torch.testing.assert_close(skipped.cov, pred_cov)
+    assert (used.mean - pred_mean).abs().amax() > 1e-3
+
+
+def test_no_alpha_same_schedule(task, tmp_path):
+    """With and without alpha under one seed see the same corrupted frames; only the weights
+    differ (1 without, eq. 13 with, the score still logged)."""
+    corruption = Corruption(kind="drop", N_o=1, D=2)
+    model = _model()
+    r1, with_ = _episode(task, _policy(task, model), tmp_path, 8, 5, corruption, "with.mcap")
+    r0, without = _episode(task, _policy(task, model, use_alpha=False), tmp_path, 8, 5,
+                           corruption, "without.mcap")
+    np.testing.assert_array_equal(r1.corrupted, r0.corrupted)
+    assert r1.corrupted.sum() == 2
+    np.testing.assert_array_equal(with_.images[0], without.images[0])
+    a0 = [p for p in _payloads(without, "/alpha")]
+    assert all(p["alpha"] == 1.0 and p["used"] is False for p in a0)
+    assert all(p["score"] > 0 for p in a0)
+    a1 = np.array([p["alpha"] for p in _payloads(with_, "/alpha")])
+    dropped = r1.corrupted[:-1]
+    assert a1[dropped].max() < a1[~dropped].min()  # black frames are novel: smaller weight
+
+
+def test_action_repeat_holds_plan(task, tmp_path):
+    """action_repeat = 2: a plan every 2 frames, its first control held for both."""
+    config = mpc_config_for(task, horizon=2, action_repeat=2)
+    _, ep = _episode(task, _policy(task, config=config), tmp_path, n_frames=7)
+    plans = _payloads(ep, "/mpc/plan")
+    assert [p["step"] for p in plans] == [0, 2, 4]
+    np.testing.assert_array_equal(ep.actions[0::2], ep.actions[1::2])
+    np.testing.assert_allclose(ep.actions[0::2, 0], [p["u"][0][0] for p in plans])
+
+
+def test_history_delays_first_plan(task, tmp_path):
+    _, ep = _episode(task, _policy(task, history=3), tmp_path, n_frames=6)
+    assert [p["step"] for p in _payloads(ep, "/mpc/plan")][0] == 2
+    np.testing.assert_array_equal(ep.actions[:2], 0.0)
+
+
+def test_solver_failure_is_logged_fallback(task):
+    """A QP the solver fails on (OSQP capped at one iteration: status "maximum iterations
+    reached") gives a logged fallback: zeros before any plan, then the last plan shifted."""
+    config = mpc_config_for(task, horizon=3)
+    failing = LatentMPC(SMOKE.model.z_dim, 1, dataclasses.replace(config, solver_max_iter=1))
+    policy = _policy(task, config=config)
+    task.reset(state=np.array([2.5, 0.0]))
+    policy.reset(task)
+    good = policy.mpc
+    policy.mpc = failing
+    with pytest.warns(RuntimeWarning, match="MPC solve failed"):
+        u0, extra0 = policy.act(0, task.observe(), task.observe())
+    assert extra0["/mpc/plan"]["reason"] == "solver_error" and u0.tolist() == [0.0]
+    assert "status" in extra0["/mpc/plan"]["error"]
+    policy.mpc = good
+    task.step(u0)
+    u1, extra1 = policy.act(1, task.observe(), task.observe())
+    assert extra1["/mpc/plan"]["reason"] in ("converged", "max_iters")
+    policy.mpc = failing
+    task.step(u1)
+    with pytest.warns(RuntimeWarning, match="MPC solve failed"):
+        u2, extra2 = policy.act(2, task.observe(), task.observe())
+    previous = np.asarray(extra1["/mpc/plan"]["u"])
+    np.testing.assert_array_equal(extra2["/mpc/plan"]["u"], np.concatenate([previous[1:],
+                                                                             previous[-1:]]))
+    np.testing.assert_array_equal(u2, previous[1])
+
+
+def test_bad_inputs(task):
+    policy = MPCPolicy(_model(), L_TRAIN, mpc_config_for(task, horizon=3))
+    with pytest.raises(ValueError, match="no goal"):
+        policy.reset(task)
+    policy.set_goal(goal_images(task, task.goal_state(), 2))
+    policy.reset(task)
+    x = task.observe()
+    with pytest.raises(ValueError, match="expected finite"):
+        policy.act(0, np.full_like(x, np.nan), x)
+    with pytest.raises(ValueError, match="expected \\(T, 1, 64, 64\\)"):
+        policy.act(0, x[:, :32], x)
+    with pytest.raises(ValueError, match="uint8"):
+        policy.act(0, (x * 255).astype(np.uint8), x)
+    with pytest.raises(ValueError, match="needs L_train"):
+        MPCPolicy(_model(), None, mpc_config_for(task, horizon=3))
+
+
+def test_checkpoint_of_other_task_rejected(checkpoint, capsys):
+    assert main(["control", str(checkpoint), "--task", "ur10"]) == 2
+    assert "trained on task 'pendulum'" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------- experiment, cost
+
+
+def test_control_experiment_pairs_runs(checkpoint, tmp_path):
+    rows = run_control_experiment(checkpoint, "pendulum", trials=np.array([[2.5, 0.0]]),
+                                  occlusion_classes=[(1, 2)], repeats=2, out_dir=tmp_path,
+                                  steps=4, seed=1, mpc_overrides={"horizon": 3}, progress=False)
+    assert len(rows) == 4 and [r["use_alpha"] for r in rows] == [True, False, True, False]
+    assert rows[0]["seed"] == rows[1]["seed"] != rows[2]["seed"]
+    eps = [read_episode(r["path"]) for r in rows]
+    for i in (0, 2):
+        assert eps[i].metadata["use_alpha"] and not eps[i + 1].metadata["use_alpha"]
+        np.testing.assert_array_equal(eps[i].images[0], eps[i + 1].images[0])
+        labels = [[p["kind"], p["rect"]] for p in _payloads(eps[i], "/camera/corruption")]
+        assert labels == [[p["kind"], p["rect"]] for p in _payloads(eps[i + 1],
+                                                                    "/camera/corruption")]
+    for r, ep in zip(rows, eps):
+        assert r["cost"] == pytest.approx(float(tracking_cost(ep.states, [0.0, 0.0], [0], [0])))
+    assert (tmp_path / "control" / "experiment.json").exists()
+
+
+def test_tracking_cost_against_loop():
+    rng = np.random.default_rng(0)
+    states, goal = rng.normal(size=(3, 7, 4)), rng.normal(size=(3, 4))
+    ref = np.array([sum(np.sum((goal[b, :2] - states[b, k, :2]) ** 2) for k in range(7))
+                    for b in range(3)])
+    np.testing.assert_allclose(tracking_cost(states, goal, dims=[0, 1]), ref)
+    assert cost_spec("ur10", ("shoulder_lift_angle", "elbow_angle", "shoulder_lift_velocity",
+                              "elbow_velocity")) == ([0, 1], [])
+
+
+def test_tracking_cost_wraps_angles():
+    dims, periodic = cost_spec("pendulum", ("angle", "angular_velocity"))
+    assert (dims, periodic) == ([0], [0])
+    states = np.array([[np.pi - 0.1, 3.0], [-np.pi + 0.1, 0.0]])
+    cost = tracking_cost(states, [-np.pi + 0.05, 0.0], dims, periodic)
+    assert float(cost) == pytest.approx(0.15 ** 2 + 0.05 ** 2)
+    with pytest.raises(ValueError, match="same Ds"):
+        tracking_cost(states, [0.0], dims)
