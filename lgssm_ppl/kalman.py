@@ -268,7 +268,8 @@ def _predict(m: Tensor, P: Tensor, A: Tensor, Bu: Optional[Tensor], Q: Tensor):
 def _update(m: Tensor, P: Tensor, a: Tensor, C: Tensor, R: Tensor, alpha: Optional[Tensor],
             eye_z: Tensor, eye_a: Tensor):
     """``m (N, Dz, 1)``, ``P (N, Dz, Dz)``, ``a (N, Da, 1)``, ``C (N, Da, Dz)``,
-    ``R (N, Da, Da)``, ``alpha (N, 1, 1)`` or None. Returns the filtered ``m, P``, the residual
+    ``R (N, Da, Da)``, ``alpha (N, 1, 1)`` or None. Returns the filtered ``m, P`` (``P``
+    symmetric up to rounding: callers symmetrise what they hand out), the residual
     ``r = a - C m``, ``L^{-1}`` for the Cholesky factor ``L`` of ``S' = alpha C P C^T + R``,
     the gain ``K (N, Dz, Da)`` and the Cholesky ``info`` (nonzero where ``S'`` failed)."""
     CP = torch.bmm(C, P)
@@ -289,7 +290,7 @@ def _update(m: Tensor, P: Tensor, a: Tensor, C: Tensor, R: Tensor, alpha: Option
     # K (R / alpha) K^T = K R Kt^T needs no division by alpha
     J = torch.baddbmm(eye_z, K, C, alpha=-1.0)
     P = torch.baddbmm(torch.bmm(torch.bmm(K, R), Kt.mT), torch.bmm(J, P), J.mT)
-    return m, _sym(P), r, L_inv, K, info
+    return m, P, r, L_inv, K, info
 
 
 def _check_info(info: Tensor, where: str) -> None:
@@ -359,7 +360,7 @@ def update_step(mean: Tensor, cov: Tensor, a: Tensor, C: Tensor, R: Tensor,
                                       _eye(Dz, m.shape[0], m), _eye(Da, m.shape[0], m))
     _check_info(info, "update_step")
     ll = _log_lik(r, L_inv, None if al is None else al[:, 0, 0])
-    return m.reshape(*batch, Dz), P.reshape(*batch, Dz, Dz), ll.reshape(batch)
+    return m.reshape(*batch, Dz), _sym(P).reshape(*batch, Dz, Dz), ll.reshape(batch)
 
 
 # ----------------------------------------------------------------------------- sequences
@@ -418,7 +419,10 @@ def _forward(p: LGSSMParams, a: Tensor, u: Optional[Tensor], alpha: Optional[Ten
     # the log-likelihood terms of all steps at once, outside the sequential loop
     ll = _log_lik(torch.stack(rs, 1), torch.stack(Ls, 1),
                   None if alpha is None else _flat(alpha, f.batch, 1))
-    stack = [torch.stack(x, 1) for x in (ms, Ps, pm, pP)]
+    # covariances are symmetrised once, outside the loop: inside it the asymmetry stays at
+    # rounding level and the Cholesky factorisations read one triangle only
+    stack = [torch.stack(ms, 1), _sym(torch.stack(Ps, 1)), torch.stack(pm, 1),
+             _sym(torch.stack(pP, 1))]
     return f, ll.sum(-1), stack
 
 
@@ -460,7 +464,7 @@ def _backward_conditionals(f: _Flat, ms: Tensor, Ps: Tensor, pm: Tensor):
     # b_k = m_k - G_k m^-_{k+1}
     b = torch.baddbmm(mf, G, pm[:, 1:].reshape(n, Dz, 1), alpha=-1.0)
     shape = (N, T - 1, Dz)
-    return b.reshape(*shape, 1), G.reshape(*shape, Dz), Sigma.reshape(*shape, Dz)
+    return b.reshape(*shape, 1), G.reshape(*shape, Dz), _sym(Sigma).reshape(*shape, Dz)
 
 
 def smooth(params: LGSSMParams, filtered: Filtered, u: Optional[Tensor] = None) -> Smoothed:
@@ -580,8 +584,8 @@ def to_gaussian_hmm(params: LGSSMParams, u: Optional[Tensor] = None, T: Optional
     if u is not None:
         loc = (p.B @ u.unsqueeze(-1)).squeeze(-1).expand(*batch, T - 1, Dz)
     trans_mat = torch.cat([A.new_zeros(()).expand(*batch, 1, Dz, Dz), A.mT], -3)
-    trans_loc = torch.cat([p.init_mean.expand(*batch, 1, Dz), loc], -2)
-    trans_cov = torch.cat([p.init_cov.expand(*batch, 1, Dz, Dz),
+    trans_loc = torch.cat([p.init_mean.unsqueeze(-2).expand(*batch, 1, Dz), loc], -2)
+    trans_cov = torch.cat([p.init_cov.unsqueeze(-3).expand(*batch, 1, Dz, Dz),
                            p.Q.unsqueeze(-3).expand(*batch, T - 1, Dz, Dz)], -3)
     obs_mat = p.C.mT.expand(*batch, T, Dz, Da)
     obs_cov = p.R.expand(*batch, T, Da, Da)

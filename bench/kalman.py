@@ -1,0 +1,156 @@
+"""Benchmark of ``lgssm_ppl.kalman.filter`` against filterpy and Pyro's GaussianHMM.
+
+For two problem shapes (the pendulum model's and a larger one) and several sequence lengths T,
+on random time-varying systems (per-step A, B, C, R), float32, one thread, it prints ms per call
+of
+
+- ``filter`` forward (no autograd) and forward+backward (``log_marginal.sum().backward()`` to
+  A, B, C, R, Q and the initial state),
+- a filterpy ``KalmanFilter.predict/update`` loop over the batch (forward; float64 NumPy),
+- Pyro ``GaussianHMM.log_prob`` on the same inputs, built by ``kalman.to_gaussian_hmm``
+  (construction included, as for ``filter`` whose input validation is included),
+
+and the speed-ups. Methods are timed round-robin in one process so load from other processes hits
+them alike; each figure is a median. The three log-marginals are checked to agree first.
+
+    python bench/kalman.py              # all rows, about 1-2 minutes
+    python bench/kalman.py --T 16 64    # chosen lengths
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import numpy as np
+import torch
+from filterpy.kalman import KalmanFilter
+
+from lgssm_ppl import kalman
+
+SHAPES = {  # name: (B, nominal T, Dz, Da, Du)
+    "pendulum": (32, 32, 3, 2, 1),
+    "large": (32, 15, 10, 4, 2),
+}
+
+
+def make_problem(B, T, Dz, Da, Du, seed=0):
+    g = torch.Generator().manual_seed(seed)
+
+    def spd(*shape, n):
+        X = torch.randn(*shape, n, n, generator=g)
+        return X @ X.mT / n + 0.5 * torch.eye(n)
+
+    # spectral radius below 1 so long sequences stay well scaled
+    A = torch.randn(B, T - 1, Dz, Dz, generator=g) * (0.9 / Dz ** 0.5)
+    params = kalman.LGSSMParams(
+        A=A, B=torch.randn(B, T - 1, Dz, Du, generator=g), C=torch.randn(B, T, Da, Dz, generator=g),
+        Q=spd(n=Dz) * 0.1, R=spd(B, T, n=Da), init_mean=torch.zeros(Dz), init_cov=torch.eye(Dz))
+    a = torch.randn(B, T, Da, generator=g)
+    u = torch.randn(B, T - 1, Du, generator=g)
+    return params, a, u
+
+
+def filterpy_loop(params, a, u):
+    """log p(a) per sequence with filterpy, looping over the batch and time."""
+    P = [x.double().numpy() for x in params]
+    A, Bm, C, Q, R, m0, P0 = P
+    a, u = a.double().numpy(), u.double().numpy()
+    Bn, T, Da = a.shape
+    Dz, Du = m0.shape[-1], u.shape[-1]
+    out = np.empty(Bn)
+    for b in range(Bn):
+        kf = KalmanFilter(dim_x=Dz, dim_z=Da, dim_u=Du)
+        kf.x = m0[:, None].copy()
+        kf.P = P0.copy()
+        kf.Q = Q
+        total = 0.0
+        for k in range(T):
+            if k:
+                kf.predict(u=u[b, k - 1][:, None], B=Bm[b, k - 1], F=A[b, k - 1])
+            kf.update(a[b, k][:, None], R=R[b, k], H=C[b, k])
+            total += kf.log_likelihood
+        out[b] = total
+    return out
+
+
+def with_grad(params, a, u):
+    leaves = kalman.LGSSMParams(*(x.detach().clone().requires_grad_() for x in params))
+    return leaves, a, u
+
+
+def ours_fwd(params, a, u):
+    with torch.no_grad():
+        return kalman.filter(params, a, u).log_marginal
+
+
+def ours_fwd_bwd(params, a, u):
+    kalman.filter(params, a, u).log_marginal.sum().backward()
+
+
+def hmm_fwd(params, a, u):
+    with torch.no_grad():
+        return kalman.to_gaussian_hmm(params, u).log_prob(a)
+
+
+def hmm_fwd_bwd(params, a, u):
+    kalman.to_gaussian_hmm(params, u).log_prob(a).sum().backward()
+
+
+def time_round_robin(fns, budget_s):
+    """Median seconds per call of each fn, calling them in turn until ``budget_s`` is spent
+    (at least 3 rounds; 1 when one round exceeds the budget)."""
+    for fn in fns:  # warm-up
+        fn()
+    times = [[] for _ in fns]
+    start = time.perf_counter()
+    rounds = 0
+    while rounds < 3 or time.perf_counter() - start < budget_s:
+        for i, fn in enumerate(fns):
+            t = time.perf_counter()
+            fn()
+            times[i].append(time.perf_counter() - t)
+        rounds += 1
+        if rounds == 1 and time.perf_counter() - start > budget_s:
+            break
+        if rounds >= 50:
+            break
+    return [statistics.median(t) for t in times]
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--T", type=int, nargs="+", default=None,
+                        help="sequence lengths (default: each shape's nominal T, 16, 64, 256, 1024)")
+    parser.add_argument("--budget", type=float, default=1.5,
+                        help="seconds of timing per row (default 1.5)")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    print(f"torch {torch.__version__}, float32, 1 thread; ms per call, median; "
+          "speed-up = filterpy / ours (forward), HMM/ours = GaussianHMM / ours (fwd+bwd)\n")
+    print("| shape (B, Dz, Da, Du) | T | filterpy fwd | ours fwd | speed-up | ours fwd+bwd "
+          "| HMM fwd | HMM fwd+bwd | HMM/ours fwd+bwd |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for name, (B, T0, Dz, Da, Du) in SHAPES.items():
+        for T in args.T or [T0, 16, 64, 256, 1024]:
+            params, a, u = make_problem(B, T, Dz, Da, Du)
+            ref = filterpy_loop(params, a, u)
+            ours = ours_fwd(params, a, u).double().numpy()
+            hmm = hmm_fwd(params, a, u).double().numpy()
+            scale = np.abs(ref).max()
+            if max(np.abs(ours - ref).max(), np.abs(hmm - ref).max()) > 1e-3 * scale:
+                raise SystemExit(f"{name} T={T}: log-marginals disagree (filterpy {ref[:3]}, "
+                                 f"ours {ours[:3]}, GaussianHMM {hmm[:3]})")
+            g = with_grad(params, a, u)
+            # filterpy is about 100 us per step: one call per round at long T
+            t_fp, t_f, t_fb, t_h, t_hb = time_round_robin([
+                lambda: filterpy_loop(params, a, u), lambda: ours_fwd(params, a, u),
+                lambda: ours_fwd_bwd(*g), lambda: hmm_fwd(params, a, u),
+                lambda: hmm_fwd_bwd(*g)], args.budget)
+            print(f"| {name} ({B}, {Dz}, {Da}, {Du}) | {T} | {t_fp * 1e3:.1f} | {t_f * 1e3:.2f} "
+                  f"| {t_fp / t_f:.0f}x | {t_fb * 1e3:.2f} | {t_h * 1e3:.2f} | {t_hb * 1e3:.2f} "
+                  f"| {t_hb / t_fb:.2f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
