@@ -269,7 +269,17 @@ def _linear_system_data(n, T, seed):
     return (gy[..., :, None] * gx[..., None, :]).unsqueeze(-3), u
 
 
+@pytest.fixture
+def one_thread():
+    """Tiny tensors: extra threads only add contention on shared CPUs."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 @pytest.mark.slow
+@pytest.mark.usefixtures("one_thread")
 def test_svi_learns_dynamics_that_predict_ten_steps_ahead():
     """SVI on a known 2-D linear system (rotation by 0.3 rad/step): filtering 10 frames and
     predicting 10 more with the true controls must reconstruct frame 20 with less than half
@@ -282,10 +292,11 @@ def test_svi_learns_dynamics_that_predict_ten_steps_ahead():
                       Q_init=0.01, R_init=0.05, init_cov=1.0)
     m = LatentDynamicsModel(cfg)
     x, u = _linear_system_data(256, 12, seed=0)
+    # 300 steps: the error at frame 20 is ~0.45 there (untrained 5.7, mean image 2.7)
     svi = SVI(m.model, m.guide, pyro.optim.ClippedAdam({"lr": 1e-2, "clip_norm": 10.0}),
               Trace_ELBO())
     g = torch.Generator().manual_seed(1)
-    for step in range(600):
+    for step in range(300):
         idx = torch.randint(0, 256, (32,), generator=g)
         svi.step(x[idx], u[idx])
     xt, ut = _linear_system_data(128, 20, seed=7)
