@@ -220,7 +220,9 @@ class MPCPolicy:
         a, _ = self.model.encode(x)
         L = score = None
         if self.L_train is not None:
-            L = self.model.reconstruction_error(x)
+            # L_k = ||x_k - x_hat_k(a_k)||_F^2 (eq. 13) as model.reconstruction_error computes it,
+            # reusing a_k rather than running the encoder a second time
+            L = (x - self.model.decode(a)).square().sum((-3, -2, -1))
             score = self.model.novelty(L, self.L_train)
         weight = score if self.use_alpha else torch.ones(x.shape[0], dtype=a.dtype)
         return a, weight, L, score
@@ -503,10 +505,15 @@ class _Recorder:
 
 
 def _run_one(task, recorder: _Recorder, goal: np.ndarray, goal_frames: int, steps: int,
-             path: str, seed: int, corruption, start_state, metadata: dict) -> dict:
+             path: str, seed: int, corruption, start_state, checkpoint: tuple[str, str],
+             extra: dict) -> dict:
+    """One logged episode from ``start_state`` to ``goal``; its summary row.
+    ``checkpoint`` is ``(path, sha256)``, ``extra`` more metadata keys."""
     from lgssm_ppl.rollout import run_episode
 
     recorder.policy.set_goal(goal_images(task, goal, goal_frames))
+    metadata = _episode_metadata(recorder.policy, checkpoint[1], checkpoint[0], goal,
+                                 goal_frames, extra)
     # steps controls: steps + 1 frames (the last frame shows where the last control led)
     rollout = run_episode(task, recorder, steps + 1, path, seed, corruption,
                           start_state=start_state, metadata=metadata)
@@ -551,11 +558,9 @@ def run_control(ckpt: str | os.PathLike, task_name: str, out_dir: str | os.PathL
         for i in tqdm(range(episodes), desc=f"control {task_name}", unit="ep",
                       disable=not progress):
             start = None if starts is None else starts[i % len(starts)]
-            meta = _episode_metadata(policy, ckpt_hash, ckpt, goal, goal_frames,
-                                     {"episode": i, "trial": None if starts is None else
-                                      i % len(starts)})
+            meta = {"episode": i, "trial": None if starts is None else i % len(starts)}
             row = _run_one(task, recorder, goal, goal_frames, steps, episode_path(out, i),
-                           seed + i, corruption, start, meta)
+                           seed + i, corruption, start, (os.fspath(ckpt), ckpt_hash), meta)
             rows.append({"episode": i, "start": None if start is None else start.tolist(), **row})
     finally:
         task.close()
@@ -624,10 +629,9 @@ def run_control_experiment(ckpt: str | os.PathLike, task: str = "ur10",
             for flag, recorder in recorders.items():
                 label = "with" if flag else "without"
                 path = os.path.join(out, f"trial{t}_No{N_o}_D{D}_rep{r}_{label}.mcap")
-                meta = _episode_metadata(recorder.policy, ckpt_hash, ckpt, goal, goal_frames,
-                                         {"trial": t, "repeat": r, "experiment": "control"})
+                meta = {"trial": t, "repeat": r, "experiment": "control"}
                 row = _run_one(env, recorder, goal, goal_frames, steps, path, run_seed,
-                               corruption, trials[t], meta)
+                               corruption, trials[t], (os.fspath(ckpt), ckpt_hash), meta)
                 rows.append({"trial": t, "N_o": int(N_o), "D": int(D), "repeat": r,
                              "seed": run_seed, "use_alpha": flag, **row})
                 bar.update(1)

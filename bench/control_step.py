@@ -1,0 +1,77 @@
+"""One whole closed-loop control step on CPU for the UR10 shape (section IV-B).
+
+A step of :class:`lgssm_ppl.control.MPCPolicy`: encode the 64x64 image, alpha (decode and
+reconstruction error, eq. 13), one filter update with the GRU dynamics, and a re-linearised
+eq.-14 plan (horizon T = 9, direct OSQP backend). The model is the UR10 recipe's (Dz=10, Da=4,
+Du=2, the paper's network sizes), randomly initialised; the images are real UR10 renders along
+the closed-loop trajectory. Target: under 10 ms per step. One thread, as on a robot's spare
+core. Run: ``python bench/control_step.py [--steps 40] [--repeats 2]``.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+
+import numpy as np
+import torch
+
+
+def _measure(policy, task, steps: int) -> dict[str, np.ndarray]:
+    """Run ``steps`` control steps from the first start configuration; per-step timings (ms)."""
+    task.reset(state=task.start_configurations()[0])
+    policy.reset(task)
+    rows = {"step": [], "measure": [], "filter": [], "plan": [], "iterations": []}
+    for k in range(steps):
+        x = task.observe()
+        t0 = time.perf_counter()
+        u, extra = policy.act(k, x, x)
+        rows["step"].append(1e3 * (time.perf_counter() - t0))
+        timing = extra["/mpc/plan"]["timing_ms"]
+        for key in ("measure", "filter", "plan"):
+            rows[key].append(timing[key])
+        rows["iterations"].append(extra["/mpc/plan"]["iterations"])
+        task.step(u)
+    # the first steps pay for lazy initialisation (allocator, OSQP workspace): drop them
+    return {key: np.asarray(v[3:], float) for key, v in rows.items()}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=40, help="control steps per run")
+    parser.add_argument("--repeats", type=int, default=2, help="runs per configuration")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+
+    from lgssm_ppl.control import MPCPolicy, goal_images, mpc_config_for
+    from lgssm_ppl.model import LatentDynamicsModel
+    from lgssm_ppl.plugins import TASKS
+    from lgssm_ppl.recipes.ur10 import CONFIG
+
+    task = TASKS.create("ur10")
+    configs = [("alpha, conv bf16", True, True), ("alpha, conv fp32", True, False),
+               ("no alpha, conv fp32", False, False)]
+    print(f"UR10 shape Dz={CONFIG.model.z_dim} Da={CONFIG.model.a_dim} Du={CONFIG.model.u_dim}, "
+          f"T=9, osqp backend, {args.steps - 3} timed steps x {args.repeats} runs, 1 thread")
+    header = (f"{'configuration':<22} {'step ms':>8} {'p90':>6} {'measure':>8} {'filter':>7} "
+              f"{'plan':>6} {'iters':>6}")
+    print(header)
+    try:
+        for label, use_alpha, bf16 in configs:
+            torch.manual_seed(0)
+            model = LatentDynamicsModel(dataclasses.replace(CONFIG.model, conv_bf16=bf16))
+            # without alpha and without L_train the decoder is not run at all
+            policy = MPCPolicy(model, 100.0 if use_alpha else None, mpc_config_for(task, horizon=9),
+                               use_alpha=use_alpha)
+            policy.set_goal(goal_images(task, task.goal_state(), 3))
+            runs = [_measure(policy, task, args.steps) for _ in range(args.repeats)]
+            t = {key: np.concatenate([r[key] for r in runs]) for key in runs[0]}
+            print(f"{label:<22} {np.median(t['step']):>8.2f} {np.percentile(t['step'], 90):>6.2f} "
+                  f"{np.median(t['measure']):>8.2f} {np.median(t['filter']):>7.2f} "
+                  f"{np.median(t['plan']):>6.2f} {np.median(t['iterations']):>6.1f}")
+    finally:
+        task.close()
+
+
+if __name__ == "__main__":
+    main()
