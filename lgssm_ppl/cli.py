@@ -16,6 +16,7 @@ from lgssm_ppl.plugins import UnknownPluginError
 
 # Modules contributing subcommands, in the order `lgssm --help` lists them.
 COMMAND_MODULES = (
+    "lgssm_ppl.demo",
     "lgssm_ppl.replay",
     "lgssm_ppl.rollout",
     "lgssm_ppl.train_cli",

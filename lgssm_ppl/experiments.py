@@ -37,6 +37,11 @@ __all__ = [
     "latent_structure",
     "OODResult",
     "ood_detection",
+    "control_costs",
+    "record_prediction",
+    "record_latent_structure",
+    "record_ood",
+    "record_control",
 ]
 
 
@@ -201,7 +206,8 @@ class PredictionConfig:
         horizon: predicted frames (20 in the paper); episodes need ``n_init + horizon`` frames.
         corruptions: ``(frame, kind)`` pairs, frames numbered from 1 as in the paper's figure
             (default: noise on frame 2, an obstruction on frame 4).
-        noise_std: std of the pixel noise (``None``: the corruptions module's default).
+        options: extra :class:`~lgssm_ppl.tasks.corruptions.Corruption` settings as
+            ``(key, value)`` pairs, e.g. ``(("noise_std", 0.5), ("max_side", 23))``.
         level: confidence level of the intervals.
         ci: "t" or "bootstrap".
         seed: seed of the corruptions.
@@ -211,7 +217,7 @@ class PredictionConfig:
     n_init: int = 4
     horizon: int = 20
     corruptions: tuple = ((2, "noise"), (4, "obstruction"))
-    noise_std: float | None = None
+    options: tuple = ()
     level: float = 0.95
     ci: str = "t"
     seed: int = 0
@@ -223,6 +229,7 @@ class PredictionConfig:
         if self.n_init < 1 or self.horizon < 1:
             raise ValueError(f"need n_init >= 1 and horizon >= 1, got {self.n_init}, {self.horizon}")
         object.__setattr__(self, "corruptions", tuple((int(f), str(k)) for f, k in self.corruptions))
+        object.__setattr__(self, "options", tuple(sorted(dict(self.options).items())))
         for frame, kind in self.corruptions:
             if not 1 <= frame <= self.n_init:
                 raise ValueError(f"corrupted frame {frame} is not one of the initial frames 1..{self.n_init}")
@@ -243,7 +250,7 @@ class PredictionConfig:
         return tuple(out)
 
     def corruption_options(self) -> dict:
-        return {} if self.noise_std is None else {"noise_std": self.noise_std}
+        return dict(self.options)
 
 
 @dataclass
@@ -408,7 +415,7 @@ class LatentStructure:
 
 def latent_structure(model, L_train: float, episodes: Sequence, n_init: int = 4, horizon: int = 20,
                      n_obstructed: int = 2, max_frames: int = 40, seed: int = 0, batch_size: int = 16,
-                     progress: bool = True) -> LatentStructure:
+                     options: dict | None = None, progress: bool = True) -> LatentStructure:
     """Smoothed latents, predicted latents under obstructed initialisations, and measurements.
 
     * Smoothing: each clean episode is filtered with α = 1 and smoothed with the RTS equations
@@ -417,6 +424,9 @@ def latent_structure(model, L_train: float, episodes: Sequence, n_init: int = 4,
       per episode, get an obstruction; the latent mean is rolled out ``horizon`` steps.
     * Measurements (fig. 3): up to ``max_frames`` frames, clean, obstructed and noisy, each
       encoded to ``a_k`` with covariance ``R_k = R / α_k`` (eq. 12).
+
+    ``options`` are extra :class:`~lgssm_ppl.tasks.corruptions.Corruption` settings (e.g. the
+    obstruction size for small frames).
     """
     import torch
     from tqdm import tqdm
@@ -434,7 +444,8 @@ def latent_structure(model, L_train: float, episodes: Sequence, n_init: int = 4,
     u_all = torch.from_numpy(np.stack([ep.actions[: T - 1] for ep in episodes]).astype(np.float32))
     states = np.stack([ep.states[:T] for ep in episodes])
     obstructed = np.stack([corrupt_frames(x[:n_init], {int(k): "obstruction" for k in
-                                                       rng.choice(n_init, n_obstructed, replace=False)}, rng)
+                                                       rng.choice(n_init, n_obstructed, replace=False)}, rng,
+                                           options)
                            for x in clean])
     z_s, z_pred = [], {"clean initialisation": [], "obstructed, without α": [], "obstructed, with α": []}
     model.eval()
@@ -461,7 +472,8 @@ def latent_structure(model, L_train: float, episodes: Sequence, n_init: int = 4,
         R = model.dynamics.R.detach().double().numpy()
         measurements = {}
         for label, kind in (("clean", None), ("obstructed", "obstruction"), ("noisy", "noise")):
-            frames = base if kind is None else corrupt_frames(base, {j: kind for j in range(len(base))}, rng)
+            frames = base if kind is None else corrupt_frames(base, {j: kind for j in range(len(base))}, rng,
+                                                              options)
             x = _frames_tensor(frames[:, None])  # (F, 1, 1, H, W): F sequences of one frame
             a, _ = model.encode(x)
             alpha = model.alpha(x, L_train)[:, 0].double().numpy()
@@ -495,11 +507,13 @@ class OODResult:
 
 
 def ood_detection(model, L_train: float, episodes: Sequence, kinds: Sequence[str] = ("noise", "obstruction", "drop"),
-                  seed: int = 0, batch_size: int = 16, progress: bool = True) -> OODResult:
+                  seed: int = 0, batch_size: int = 16, options: dict | None = None,
+                  progress: bool = True) -> OODResult:
     """ROC AUC of α (eq. 13) as a detector of corrupted frames, per corruption kind.
 
     Every frame of every episode is scored clean and once per kind with that corruption
     applied (each frame its own rectangle / noise draw); the clean frames are the positives.
+    ``options``: extra :class:`~lgssm_ppl.tasks.corruptions.Corruption` settings.
     """
     import torch
     from tqdm import tqdm
@@ -509,7 +523,7 @@ def ood_detection(model, L_train: float, episodes: Sequence, kinds: Sequence[str
     rng = np.random.default_rng(seed)
     versions = {"clean": [_clean(ep) for ep in episodes]}
     for kind in kinds:
-        versions[kind] = [Corruption(kind=kind, N_o=None).apply(_clean(ep), rng)[0] for ep in episodes]
+        versions[kind] = [Corruption(kind=kind, N_o=None, **(options or {})).apply(_clean(ep), rng)[0] for ep in episodes]
     alpha = {k: [] for k in versions}
     model.eval()
     with torch.no_grad():
@@ -519,3 +533,155 @@ def ood_detection(model, L_train: float, episodes: Sequence, kinds: Sequence[str
                 alpha[k].append(model.alpha(x[:, None], L_train)[:, 0].double().numpy())
     alpha = {k: np.concatenate(v) for k, v in alpha.items()}
     return OODResult(alpha, {k: roc_auc(alpha["clean"], alpha[k]) for k in kinds})
+
+
+# -------------------------------------------------------------------------------- control
+
+
+def control_costs(episodes: Sequence) -> dict:
+    """Tracking costs of closed-loop control logs (section IV-B), from the logged ground truth.
+
+    Args:
+        episodes: control-log :class:`~lgssm_ppl.mcap_log.Episode` s (metadata with
+            ``goal_state``, ``use_alpha``, ``trial`` and the ``corruption`` schedule).
+
+    Returns:
+        ``(trial, "N_o=…, D=…", use_alpha) -> [cost, ...]`` over the repeats.
+    """
+    from lgssm_ppl.replay import tracking_cost_from_log
+
+    costs: dict = {}
+    for ep in episodes:
+        m = ep.metadata
+        cost = tracking_cost_from_log(ep)
+        if cost is None or "use_alpha" not in m:
+            raise ValueError(f"{ep.path} is not a control log (no goal_state / use_alpha in its metadata)")
+        c = m.get("corruption") or {}
+        label = "clean" if not c else f"N_o={c.get('N_o')}, D={c.get('D')}"
+        costs.setdefault((int(m.get("trial", 0)), label, bool(m["use_alpha"])), []).append(cost)
+    return costs
+
+
+# ------------------------------------------------------------------- figures and sections
+
+
+def record_prediction(result: PredictionResult, run_dir, order: int = 10):
+    """Draw the prediction strip and MSE curves into ``RUN_DIR/figures`` and write the
+    ``prediction`` report section (table of mean MSE with intervals, and the ratios)."""
+    from pathlib import Path
+
+    from lgssm_ppl import plots
+    from lgssm_ppl.report import write_section
+
+    c = result.config
+    run_dir = Path(run_dir)
+    corrupted = [f - 1 for f, _ in c.corruptions]
+    what = ", ".join(f"frame {f} {k}" for f, k in c.corruptions) or "no corruption"
+    ex = result.example
+    plots.plot_prediction_strip(
+        ex["inputs"], {"with α": ex["corrupted, with α"], "without α": ex["corrupted, without α"]},
+        c.n_init, run_dir / "figures" / "prediction_strip.png", corrupted=corrupted,
+        title=f"Top: ground truth (inputs: {what}); middle: with α; bottom: without α")
+    intervals = result.intervals()
+    steps = np.arange(1, c.horizon + 1)
+    plots.plot_mse_curves(steps, {k: intervals[k] for k in CONDITIONS}, run_dir / "figures" / "prediction_mse.png",
+                          title=f"Prediction MSE over {len(result.episodes)} episodes ({what})", level=c.level)
+    summary = result.summary()
+    rows = [[k, summary[k]["mse"], summary[k]["low"], summary[k]["high"], float(result.alpha[k].mean())]
+            for k in CONDITIONS]
+    pick = sorted({1, *range(5, c.horizon + 1, 5), c.horizon})
+    step_rows = [[int(s)] + [float(intervals[k].mean[s - 1]) for k in CONDITIONS] for s in pick]
+    text = (f"{c.n_init} initial frames ({what}) filtered, then {c.horizon} steps predicted with the logged "
+            f"controls and decoded; per-pixel MSE against the clean ground truth over {len(result.episodes)} "
+            f"validation episodes, {c.level:.0%} {'Student-t' if c.ci == 't' else 'bootstrap'} intervals. "
+            f"Without α the corrupted initialisation is **{summary['ratio without/with α']:.2f}x** worse than "
+            f"with α; with α it is **{summary['ratio with α/clean']:.2f}x** the clean-initialisation MSE.")
+    return write_section(
+        run_dir, "prediction", "Prediction from corrupted initial frames (IV-A1)", order=order, text=text,
+        tables=[{"caption": "Mean 20-step MSE per initialisation", "columns":
+                 ["initialisation", "MSE", "CI low", "CI high", "mean α of initial frames"], "rows": rows},
+                {"caption": "Per-step MSE", "columns": ["step", *CONDITIONS], "rows": step_rows}],
+        figures=[{"path": "figures/prediction_strip.png", "caption": "Prediction strip (cf. the paper's fig. 5)"},
+                 {"path": "figures/prediction_mse.png", "caption": "Per-step MSE with confidence bands"}],
+        data={"config": dataclasses.asdict(c), "summary": summary,
+              "per_step": {k: {"mean": v.mean, "low": v.low, "high": v.high} for k, v in intervals.items()},
+              "episodes": result.episodes})
+
+
+def record_latent_structure(ls: LatentStructure, run_dir, order: int = 20):
+    """Draw the three latent figures and write the ``latent`` report section."""
+    from pathlib import Path
+
+    from lgssm_ppl import plots
+    from lgssm_ppl.report import write_section
+
+    run_dir = Path(run_dir)
+    names = [n.replace("_", " ") for n in ls.state_names]
+    units = ["(rad)" if "angle" in n or n.startswith("q") else "" for n in names]
+    colours = {f"{n} {u}".strip(): ls.states_smooth[:, i] for i, (n, u) in enumerate(zip(names, units))}
+    plots.plot_latent_space(ls.z_smooth, colours, run_dir / "figures" / "latent_space.png",
+                            title="RTS-smoothed latent means of clean episodes")
+    angle = ls.states_pred[:, 0]
+    plots.plot_predicted_latents({k: (v, angle) for k, v in ls.z_pred.items()},
+                                 run_dir / "figures" / "predicted_latents.png",
+                                 title=f"Predicted latents, coloured by ground-truth {names[0]}")
+    plots.plot_measurements(ls.measurements, run_dir / "figures" / "measurements.png")
+    rows = [[k, float(np.mean(np.trace(cov, axis1=1, axis2=2))), float(np.median(np.trace(cov, axis1=1, axis2=2)))]
+            for k, (_, cov) in ls.measurements.items()]
+    return write_section(
+        run_dir, "latent", "Latent structure (IV-A)", order=order,
+        text="Smoothed latent space coloured by the ground truth, latents predicted from clean and "
+             "obstructed initialisations, and measurements with their covariances R/α.",
+        tables=[{"caption": "Measurement covariance size tr(R/α)", "columns": ["frames", "mean", "median"],
+                 "rows": rows}],
+        figures=[{"path": "figures/latent_space.png", "caption": "Smoothed latent space (cf. fig. 2)"},
+                 {"path": "figures/predicted_latents.png", "caption": "Predicted latents (cf. fig. 4)"},
+                 {"path": "figures/measurements.png", "caption": "Measurements and covariances (cf. fig. 3)"}],
+        data={"points": int(len(ls.z_smooth))})
+
+
+def record_ood(ood: OODResult, run_dir, order: int = 30):
+    """Draw the α histograms and write the ``ood`` report section (AUC per corruption)."""
+    from pathlib import Path
+
+    from lgssm_ppl import plots
+    from lgssm_ppl.report import write_section
+
+    run_dir = Path(run_dir)
+    plots.plot_alpha_histograms(ood.alpha, run_dir / "figures" / "alpha_hist.png", aucs=ood.auc)
+    rows = [[k, float(ood.auc[k]), float(np.median(ood.alpha[k])), int(ood.alpha[k].size)] for k in ood.auc]
+    return write_section(
+        run_dir, "ood", "α as an out-of-distribution detector", order=order,
+        text=f"ROC AUC of α separating clean frames (median α {np.median(ood.alpha['clean']):.3g}) from "
+             "corrupted ones (Mann–Whitney statistic, ties counted ½).",
+        tables=[{"caption": "ROC AUC per corruption", "columns": ["corruption", "AUC", "median α", "frames"],
+                 "rows": rows}],
+        figures=[{"path": "figures/alpha_hist.png", "caption": "α per frame condition"}],
+        data={"auc": ood.auc})
+
+
+def record_control(costs: dict, run_dir, order: int = 40):
+    """Draw the tracking-cost box plots and write the ``control`` report section."""
+    from pathlib import Path
+
+    from lgssm_ppl import plots
+    from lgssm_ppl.report import write_section
+
+    run_dir = Path(run_dir)
+    plots.plot_tracking_costs(costs, run_dir / "figures" / "tracking_costs.png")
+    rows = []
+    for cls in sorted({k[1] for k in costs}):
+        w = [v for k, vs in costs.items() if k[1] == cls and k[2] for v in vs]
+        wo = [v for k, vs in costs.items() if k[1] == cls and not k[2] for v in vs]
+        rows.append([cls, len(w), float(np.mean(w)) if w else None, float(np.std(w)) if w else None,
+                     float(np.mean(wo)) if wo else None, float(np.std(wo)) if wo else None,
+                     (bool(np.mean(w) < np.mean(wo)) if w and wo else None)])
+    return write_section(
+        run_dir, "control", "Closed-loop control under occlusions (IV-B)", order=order,
+        text="Cumulative squared joint tracking error from the logged ground truth, per occlusion class, "
+             "with and without α under the same seeds.",
+        tables=[{"caption": "Tracking cost per occlusion class", "columns":
+                 ["occlusion class", "runs", "with α mean", "with α sd", "without α mean", "without α sd",
+                  "with α lower"], "rows": rows}],
+        figures=[{"path": "figures/tracking_costs.png", "caption": "Tracking costs (cf. fig. 6)"}],
+        data={"costs": [[t, c, a, v] for (t, c, a), v in costs.items()]})

@@ -72,35 +72,33 @@ def _goal(metadata: dict):
 def tracking_cost_from_log(episode) -> float | None:
     """``Σ_k ||q_goal - q_k||²`` over the logged frames (section IV-B), ``None`` without a goal.
 
-    ``q`` are the joint positions: the leading entries of ``/state`` named like the goal
-    (``len(goal)`` entries when the goal is a full state, the positions otherwise).
+    ``q`` are the position entries of ``/state`` (:func:`lgssm_ppl.control.cost_spec`), wrapped
+    angles compared the short way round, exactly as the control run scored itself.
     """
+    from lgssm_ppl.control import cost_spec, tracking_cost
+
     goal = _goal(episode.metadata)
     if goal is None:
         return None
-    try:
-        from lgssm_ppl.control import tracking_cost
-    except ImportError:
-        tracking_cost = None
-    if tracking_cost is not None:
-        return float(tracking_cost(episode.states, goal))
-    q = episode.states[:, : goal.shape[-1]]
-    return float(np.square(q - goal).sum())
+    names = episode.metadata.get("state_names", [f"s{i}" for i in range(episode.states.shape[-1])])
+    dims, periodic = cost_spec(str(episode.metadata.get("task")), names)
+    return float(tracking_cost(episode.states, goal, dims, periodic))
 
 
-def _logged_series(episode, topic: str, T: int, width: int | None) -> np.ndarray | None:
-    """``(T, width)`` of a logged per-frame topic (payload ``value`` or ``mean``), ``None`` if absent."""
+def _logged_series(episode, topic: str, T: int, width: int, keys: Sequence[str]) -> np.ndarray | None:
+    """``(T, width)`` of a logged per-frame topic, read from the first of ``keys`` a payload
+    has (NaN where a frame has none); ``None`` when the topic is absent."""
     msgs = episode.topics.get(topic)
     if not msgs:
         return None
-    out = np.full((T, width or 1), np.nan)
+    out = np.full((T, width), np.nan)
     for _, p in msgs:
         k = int(p.get("step", -1))
-        v = p.get("value", p.get("mean", p.get("alpha")))
+        v = next((p[key] for key in keys if p.get(key) is not None), None)
         if 0 <= k < T and v is not None:
             v = np.ravel(np.asarray(v, dtype=np.float64))
-            if width is None or v.size == out.shape[1]:
-                out[k, : v.size] = v
+            if v.size == width:
+                out[k] = v
     return out
 
 
@@ -170,12 +168,13 @@ def replay_episode(model, L_train: float | None, episode, use_alpha: bool = True
         "alpha_logged_maxdiff": None,
         "latent_logged_maxdiff": None,
     }
-    logged_alpha = _logged_series(episode, ALPHA_TOPIC, T, 1)
+    # the controller logs its novelty score (the α it would use) whether or not it used it
+    logged_alpha = _logged_series(episode, ALPHA_TOPIC, T, 1, ("score", "alpha", "value"))
     if logged_alpha is not None and alpha_all is not None:
         have = ~np.isnan(logged_alpha[:, 0])
         if have.any():
             out["alpha_logged_maxdiff"] = float(np.abs(logged_alpha[have, 0] - alpha_np[have]).max())
-    logged_z = _logged_series(episode, LATENT_TOPIC, T, c.z_dim)
+    logged_z = _logged_series(episode, LATENT_TOPIC, T, c.z_dim, ("mean", "value"))
     if logged_z is not None:
         have = ~np.isnan(logged_z).any(axis=1)
         if have.any():

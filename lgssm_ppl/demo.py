@@ -1,0 +1,236 @@
+"""``lgssm demo``: the whole pipeline on a laptop CPU, from simulator to report, in ~10 minutes.
+
+1. collect pendulum exploration episodes (training), held-out clean validation episodes, and
+   validation episodes with logged obstructions (MCAP, ``/camera/image_clean`` alongside);
+2. train a demo-sized model (the ``pendulum`` recipe, shrunk: :func:`demo_config`) for a fixed
+   wall-clock budget, then calibrate ``L̄_train`` (eq. 13);
+3. run the prediction experiment (section IV-A1: noise on frame 2, an obstruction on frame 4)
+   with and without α, the latent-structure figures and the OOD AUC of α;
+4. replay the obstructed logs offline with and without α;
+5. write every figure, ``results/*.json`` and ``report.md`` under ``logs/demo-<time>/``.
+
+``--quick`` is the same pipeline at CI size (< 3 minutes on 2 cores).
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+__all__ = ["DemoSettings", "FULL", "QUICK", "demo_config", "run_demo", "DEMO_FILES"]
+
+
+@dataclass(frozen=True)
+class DemoSettings:
+    """Sizes of one demo run.
+
+    Attributes:
+        train_episodes: exploration episodes to train on (32 frames each).
+        val_episodes: held-out clean episodes for the experiments.
+        corrupted_episodes: held-out episodes logged with obstructions, for the replay.
+        train_seconds: wall-clock training budget (the run checkpoints when it is spent).
+        max_steps: upper bound on optimiser steps.
+        workers: collection processes.
+    """
+
+    train_episodes: int
+    val_episodes: int
+    corrupted_episodes: int
+    train_seconds: float
+    max_steps: int
+    workers: int = 2
+
+
+# ~1.5 min collection, 6.5 min training, ~1 min experiments on 2 cores.
+FULL = DemoSettings(train_episodes=384, val_episodes=48, corrupted_episodes=8, train_seconds=390.0,
+                    max_steps=20_000)
+QUICK = DemoSettings(train_episodes=24, val_episodes=8, corrupted_episodes=3, train_seconds=35.0,
+                     max_steps=400)
+
+# Files every demo run writes, relative to its folder (the test checks them all).
+DEMO_FILES = (
+    "checkpoint.pt",
+    "metrics.jsonl",
+    "curves.png",
+    "figures/prediction_strip.png",
+    "figures/prediction_mse.png",
+    "figures/latent_space.png",
+    "figures/predicted_latents.png",
+    "figures/measurements.png",
+    "figures/alpha_hist.png",
+    "results/demo.json",
+    "results/prediction.json",
+    "results/latent.json",
+    "results/ood.json",
+    "results/replay.json",
+    "results/replay-no-alpha.json",
+    "report.md",
+)
+_VAL_SEED, _CORRUPT_SEED = 1_000_000, 2_000_000
+_FRAMES = 32  # n_init 4 + horizon 20 fits, as in the paper's pendulum episodes
+# The released code's rectangles (sides 12-47 px, offsets 0-23 px on 64-px frames) halved for
+# the demo's 32-px frames, so an obstruction covers the same fraction of the view.
+_SMALL_OBSTRUCTION = {"min_side": 6, "max_side": 23, "max_offset": 11}
+
+
+def demo_config(settings: DemoSettings, name: str = "demo"):
+    """The ``pendulum`` recipe shrunk to train visibly within minutes on a CPU.
+
+    The paper's conv nets need 64x64 frames and ~1 s per step on 2 cores; 32x32 frames with the
+    fully connected encoder/decoder keep the pendulum's bob visible at a fraction of the cost,
+    so the few minutes go to the dynamics. Windows of 8 frames (4 initial + 4 predicted in the
+    KL's sense), 8 base matrices, a 32-unit GRU, and a larger learning rate for the short run.
+    """
+    from lgssm_ppl.config import load_recipe
+
+    return load_recipe("pendulum", [
+        f"name={name}",
+        "model.image_size=32", "data.image_size=32",
+        "model.encoder=mlp", "model.decoder=mlp",
+        "model.num_bases=8", "model.rnn_hidden=32",
+        "model.conv_bf16=false",
+        f"data.episodes={settings.train_episodes}", f"data.frames={_FRAMES}",
+        "data.window=8", "data.stride=4", "data.val_fraction=0.1",
+        "train.batch_size=32", "train.lr=2e-3",
+        f"train.max_steps={settings.max_steps}", f"train.max_time_s={settings.train_seconds}",
+        # the dynamics network joins after the first quarter of the budget's likely steps
+        f"train.dynamics_warmup_steps={max(1, settings.max_steps // 40)}",
+        "train.kl_anneal_steps=50", "train.kl_anneal_start=0.1",
+        "train.eval_every=100", "train.val_size=64", "train.checkpoint_every=100", "train.log_every=10",
+    ])
+
+
+def _collect(task: str, n: int, out: Path, seed: int, workers: int, corruption=None, image_size: int = 32):
+    from lgssm_ppl.rollout import collect
+
+    return collect(task, n, out, seed=seed, workers=min(workers, n), n_frames=_FRAMES,
+                   corruption=corruption, task_options={"image_size": image_size})
+
+
+def run_demo(out_dir=None, settings: DemoSettings = FULL, seed: int = 0, progress: bool = True) -> dict:
+    """Run the demo pipeline (module docstring) into ``out_dir`` (default ``logs/demo-<time>``).
+
+    Returns:
+        ``{"out_dir", "seconds", "prediction": summary, "auc": {...}, "replay": {...}}``.
+    """
+    import torch
+
+    from lgssm_ppl import experiments as ex
+    from lgssm_ppl.replay import replay, write_replay_section
+    from lgssm_ppl.report import write_report, write_section
+    from lgssm_ppl.tasks.corruptions import Corruption
+    from lgssm_ppl.train import calibrate, load_checkpoint, train
+
+    t0 = time.perf_counter()
+    out = Path(out_dir) if out_dir is not None else Path("logs") / time.strftime("demo-%Y%m%d-%H%M%S")
+    if (out / "checkpoint.pt").exists():
+        raise ValueError(f"{out} already holds a demo run; choose another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    config = demo_config(settings, name=out.name)
+    size = config.model.image_size
+    say = print if progress else (lambda *a, **k: None)
+    say(f"lgssm demo: writing to {out}")
+
+    # 1. data: training episodes in the layout `lgssm train` expects, held-out ones beside them
+    _collect("pendulum", settings.train_episodes, out / "episodes", config.data.collect_seed,
+             settings.workers, image_size=size)
+    _collect("pendulum", settings.val_episodes, out / "validation", _VAL_SEED + seed, settings.workers,
+             image_size=size)
+    obstruction = Corruption(kind="obstruction", N_o=3, D=2, first=2, **_SMALL_OBSTRUCTION)
+    _collect("pendulum", settings.corrupted_episodes, out / "corrupted", _CORRUPT_SEED + seed,
+             settings.workers, corruption=obstruction, image_size=size)
+    t_data = time.perf_counter() - t0
+
+    # 2. train and calibrate α
+    summary = train(config, data_dir=out / "episodes", out_dir=out, progress=progress)
+    t_train = time.perf_counter() - t0 - t_data
+    if summary["L_train"] is None:
+        # a run stopped by its time budget is resumable and so left uncalibrated
+        calibrate(summary["checkpoint"], out / "episodes", progress=progress)
+    model, meta = load_checkpoint(summary["checkpoint"])
+    L_train = meta["L_train"]
+
+    # 3. experiments on the held-out episodes (obstructions scaled to the 32-px frames)
+    torch.manual_seed(seed)
+    val = ex.load_episodes([out / "validation"], progress=progress)
+    pconf = ex.PredictionConfig(seed=seed, options=tuple(_SMALL_OBSTRUCTION.items()))
+    prediction = ex.run_prediction_experiment(model, L_train, val, pconf, progress=progress)
+    ex.record_prediction(prediction, out)
+    ex.record_latent_structure(ex.latent_structure(model, L_train, val, seed=seed, options=_SMALL_OBSTRUCTION,
+                                                   progress=progress), out)
+    ood = ex.ood_detection(model, L_train, val, seed=seed, options=_SMALL_OBSTRUCTION, progress=progress)
+    ex.record_ood(ood, out)
+
+    # 4. offline replay of the obstructed logs, with and without α
+    replays = {}
+    for use_alpha, name in ((True, "replay"), (False, "replay-no-alpha")):
+        r = replay([out / "corrupted"], summary["checkpoint"], use_alpha=use_alpha, progress=progress)
+        write_replay_section(r, out / "results" / f"{name}.json")
+        replays[name] = r["summary"]
+    seconds = time.perf_counter() - t0
+    result = {
+        "out_dir": str(out),
+        "seconds": seconds,
+        "timings_s": {"collect": t_data, "train": t_train, "experiments": seconds - t_data - t_train},
+        "train": {"steps": summary["step"], "L_train": L_train, "val": summary["val"]},
+        "settings": dataclasses.asdict(settings),
+        "prediction": prediction.summary(),
+        "auc": ood.auc,
+        "replay": {k: {"filtered_mse": v["filtered_mse"], "filtered_mse_corrupted": v["filtered_mse_corrupted"]}
+                   for k, v in replays.items()},
+    }
+    write_section(out, "demo", "Demo run", order=0, text=_demo_text(result),
+                  tables=[_headline_table(result)], data=result)
+    write_report(out)
+    return result
+
+
+def _headline_table(result: dict) -> dict:
+    p, auc, rp = result["prediction"], result["auc"], result["replay"]
+    rows = [[f"20-step prediction MSE, {k}", p[k]["mse"], f"[{p[k]['low']:.4g}, {p[k]['high']:.4g}]"]
+            for k in ("corrupted, with α", "corrupted, without α", "clean, without α")]
+    rows += [["ratio without α / with α (corrupted)", p["ratio without/with α"], ""],
+             ["ratio with α / clean", p["ratio with α/clean"], ""]]
+    rows += [[f"ROC AUC of α, clean vs {k}", v, ""] for k, v in auc.items()]
+    rows += [[f"replay of obstructed logs: filtered MSE on corrupted frames, {'with' if k == 'replay' else 'without'} α",
+              v["filtered_mse_corrupted"], ""] for k, v in rp.items()]
+    return {"caption": "Demo headline numbers (95% CI over validation episodes)",
+            "columns": ["measure", "value", "95% CI"], "rows": rows}
+
+
+def _demo_text(result: dict) -> str:
+    s, t = result["settings"], result["timings_s"]
+    return (f"{s['train_episodes']} training episodes, {result['train']['steps']} optimiser steps "
+            f"({t['train']:.0f} s), L̄_train = {result['train']['L_train']:.4g}; experiments on "
+            f"{s['val_episodes']} held-out episodes. Wall time {result['seconds']:.0f} s "
+            f"(collect {t['collect']:.0f} s, train {t['train']:.0f} s, experiments {t['experiments']:.0f} s). "
+            "Go further: `lgssm train pendulum` for the paper's recipe.")
+
+
+def _run(args: argparse.Namespace) -> int:
+    from lgssm_ppl.report import markdown_table
+
+    result = run_demo(args.out, QUICK if args.quick else FULL, seed=args.seed)
+    table = _headline_table(result)
+    print()
+    print(markdown_table(table["columns"], table["rows"]))
+    out = Path(result["out_dir"])
+    print(f"\ndemo finished in {result['seconds']:.0f} s; report: {out / 'report.md'}")
+    print(f"figures: {out / 'figures'} (e.g. {out / 'figures' / 'prediction_strip.png'})")
+    print(json.dumps({"out_dir": str(out)}))
+    return 0
+
+
+def add_cli(subparsers) -> None:
+    p = subparsers.add_parser(
+        "demo", help="collect, train, calibrate α, predict with/without α, write logs, plots and a report",
+        description="The whole pipeline on the pendulum in ~10 minutes on a CPU (--quick: ~2 minutes), "
+                    "writing MCAP logs, figures and report.md under logs/demo-<time>/.",
+    )
+    p.add_argument("--out", default=None, metavar="DIR", help="run folder (default logs/demo-<time>)")
+    p.add_argument("--quick", action="store_true", help="CI-sized run (< 3 minutes)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the held-out episodes and corruptions")
+    p.set_defaults(func=_run)
