@@ -24,11 +24,13 @@ from lgssm_ppl.tasks.corruptions import Corruption
 from lgssm_ppl.train import save_checkpoint
 
 L_TRAIN = 40.0
+# bf16 autocast of the conv nets is several times slower than fp32 on CPUs without bf16 units
+RUN = dataclasses.replace(SMOKE, model=dataclasses.replace(SMOKE.model, conv_bf16=False))
 
 
 def _model(dynamics="gru_filtered", seed=0):
     torch.manual_seed(seed)
-    return LatentDynamicsModel(dataclasses.replace(SMOKE.model, dynamics=dynamics))
+    return LatentDynamicsModel(dataclasses.replace(RUN.model, dynamics=dynamics))
 
 
 @pytest.fixture(scope="module")
@@ -41,7 +43,7 @@ def task():
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
     path = tmp_path_factory.mktemp("ckpt") / "checkpoint.pt"
-    save_checkpoint(path, _model(), SMOKE, step=0, epoch=0, L_train=L_TRAIN)
+    save_checkpoint(path, _model(), RUN, step=0, epoch=0, L_train=L_TRAIN)
     return path
 
 
@@ -315,3 +317,61 @@ def test_tracking_cost_wraps_angles():
     assert float(cost) == pytest.approx(0.15 ** 2 + 0.05 ** 2)
     with pytest.raises(ValueError, match="same Ds"):
         tracking_cost(states, [0.0], dims)
+
+
+# --------------------------------------------------------------------------- closed loop
+
+
+class _PixelRegression(torch.nn.Module):
+    """A linear encoder ``a = W^T vec(x) + b`` fitted by ridge regression from UR10 renders to
+    the joint angles: a known measurement model, so the loop's behaviour is predictable."""
+
+    def __init__(self, task, n=300, seed=0):
+        from lgssm_ppl.tasks.ur10 import WORKSPACE_HIGH, WORKSPACE_LOW
+
+        super().__init__()
+        q = np.random.default_rng(seed).uniform(WORKSPACE_LOW, WORKSPACE_HIGH, size=(n, 2))
+        X = []
+        for qi in q:
+            task.reset(state=np.r_[qi, 0.0, 0.0])
+            X.append(task.observe().ravel())
+        X = np.asarray(X, np.float64)
+        mx, mq = X.mean(0), q.mean(0)
+        Xc = X - mx
+        # dual ridge solution W = Xc^T (Xc Xc^T + lam I)^{-1} (q - mq), n << pixels
+        K = Xc @ Xc.T
+        W = Xc.T @ np.linalg.solve(K + 1e-2 * np.trace(K) / n * np.eye(n), q - mq)
+        self.W = torch.nn.Parameter(torch.tensor(W, dtype=torch.float32))
+        self.b = torch.nn.Parameter(torch.tensor(mq - mx @ W, dtype=torch.float32))
+
+    def forward(self, x):
+        a = x.flatten(-3) @ self.W + self.b
+        return a, torch.full_like(a, 1e-2)
+
+
+def test_closed_loop_reaches_goal_ur10(tmp_path):
+    """UR10 from pixels with a known latent system: z = (q2, q3) measured by a pixel
+    regression, z_{k+1} = z_k + 0.5 s * u_k (velocity commands held 0.5 s). From start
+    configurations around the goal the loop reaches the goal image's pose and stays there."""
+    task = TASKS.create("ur10")
+    try:
+        config = dataclasses.replace(RUN.model, z_dim=2, a_dim=2, u_dim=2, dynamics="constant",
+                                     encoder="mlp", decoder="mlp", Q_init=1e-4, R_init=1e-3)
+        model = LatentDynamicsModel(config, encoder=_PixelRegression(task, n=200))
+        with torch.no_grad():
+            d = model.dynamics
+            d.A_bases[0], d.B_bases[0] = torch.eye(2), task.control_period * torch.eye(2)
+            d.C_bases[0] = torch.eye(2)
+        policy = MPCPolicy(model, None, mpc_config_for(task), use_alpha=False)
+        goal = task.goal_state()
+        dims, _ = cost_spec("ur10", task.state_names)
+        for i, start in enumerate(task.start_configurations()[::2]):
+            policy.set_goal(goal_images(task, goal, 3))
+            with warnings.catch_warnings():
+                warnings.simplefilter("error", ActionClipWarning)
+                r = run_episode(task, policy, 25, tmp_path / f"{i}.mcap", i, start_state=start)
+            idle = float(tracking_cost(np.repeat(start[None], 25, 0), goal, dims))
+            assert float(tracking_cost(r.states, goal, dims)) < 0.2 * idle
+            assert np.abs(r.states[-5:, :2] - goal[:2]).max() < 0.03
+    finally:
+        task.close()
