@@ -240,7 +240,7 @@ def _batch_shape(p: LGSSMParams, *extra: torch.Size) -> torch.Size:
 def _flat(x: Tensor, batch: torch.Size, event: int) -> Tensor:
     """``x (*b, *event)`` broadcast to ``batch`` and flattened to ``(N, *event)``."""
     tail = x.shape[x.dim() - event:]
-    return x.expand(*batch, *tail).reshape(-1, *tail)
+    return x.expand((*batch, *tail)).reshape(-1, *tail)
 
 
 def _steps(M: Tensor, n: int) -> Sequence[Tensor]:

@@ -374,7 +374,8 @@ def test_single_step_functions_shapes(batch_shape):
     p, a, u = system(batch_shape, seed=15)
     m, P = kalman.predict_step(p.init_mean, p.init_cov, p.A[..., 0, :, :], None, None, p.Q)
     assert m.shape == (*batch_shape, 3) and P.shape == (*batch_shape, 3, 3)
-    m, P, ll = kalman.update_step(m, P, a[..., 0, :], p.C[..., 0, :, :], p.R[..., 0, :, :])
+    alpha = torch.full(batch_shape, 0.5, dtype=F64)  # 0-d when unbatched
+    m, P, ll = kalman.update_step(m, P, a[..., 0, :], p.C[..., 0, :, :], p.R[..., 0, :, :], alpha)
     assert m.shape == (*batch_shape, 3) and P.shape == (*batch_shape, 3, 3)
     assert ll.shape == batch_shape
 
