@@ -5,7 +5,8 @@ reconstruction error, eq. 13), one filter update with the GRU dynamics, and a re
 eq.-14 plan (horizon T = 9, direct OSQP backend). The model is the UR10 recipe's (Dz=10, Da=4,
 Du=2, the paper's network sizes), randomly initialised; the images are real UR10 renders along
 the closed-loop trajectory. Target: under 10 ms per step. One thread, as on a robot's spare
-core. Run: ``python bench/control_step.py [--steps 40] [--repeats 2]``.
+core. Columns: median wall time per step and its 90th percentile, median CPU time of the
+thread, and the medians of the step's parts (wall ms) and of the plan's QP solves. Run: ``python bench/control_step.py [--steps 40] [--repeats 2]``.
 """
 from __future__ import annotations
 
@@ -21,12 +22,13 @@ def _measure(policy, task, steps: int) -> dict[str, np.ndarray]:
     """Run ``steps`` control steps from the first start configuration; per-step timings (ms)."""
     task.reset(state=task.start_configurations()[0])
     policy.reset(task)
-    rows = {"step": [], "measure": [], "filter": [], "plan": [], "iterations": []}
+    rows = {"step": [], "cpu": [], "measure": [], "filter": [], "plan": [], "iterations": []}
     for k in range(steps):
         x = task.observe()
-        t0 = time.perf_counter()
+        c0, t0 = time.thread_time(), time.perf_counter()
         u, extra = policy.act(k, x, x)
         rows["step"].append(1e3 * (time.perf_counter() - t0))
+        rows["cpu"].append(1e3 * (time.thread_time() - c0))
         timing = extra["/mpc/plan"]["timing_ms"]
         for key in ("measure", "filter", "plan"):
             rows[key].append(timing[key])
@@ -53,8 +55,9 @@ def main() -> None:
                ("no alpha, conv fp32", False, False)]
     print(f"UR10 shape Dz={CONFIG.model.z_dim} Da={CONFIG.model.a_dim} Du={CONFIG.model.u_dim}, "
           f"T=9, osqp backend, {args.steps - 3} timed steps x {args.repeats} runs, 1 thread")
-    header = (f"{'configuration':<22} {'step ms':>8} {'p90':>6} {'measure':>8} {'filter':>7} "
-              f"{'plan':>6} {'iters':>6}")
+    # On a shared machine wall time includes waiting for a core; the thread's CPU time does not.
+    header = (f"{'configuration':<22} {'step ms':>8} {'p90':>6} {'cpu ms':>7} {'measure':>8} "
+              f"{'filter':>7} {'plan':>6} {'iters':>6}")
     print(header)
     try:
         for label, use_alpha, bf16 in configs:
@@ -67,7 +70,7 @@ def main() -> None:
             runs = [_measure(policy, task, args.steps) for _ in range(args.repeats)]
             t = {key: np.concatenate([r[key] for r in runs]) for key in runs[0]}
             print(f"{label:<22} {np.median(t['step']):>8.2f} {np.percentile(t['step'], 90):>6.2f} "
-                  f"{np.median(t['measure']):>8.2f} {np.median(t['filter']):>7.2f} "
+                  f"{np.median(t['cpu']):>7.2f} {np.median(t['measure']):>8.2f} {np.median(t['filter']):>7.2f} "
                   f"{np.median(t['plan']):>6.2f} {np.median(t['iterations']):>6.1f}")
     finally:
         task.close()
