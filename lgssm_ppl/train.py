@@ -56,6 +56,7 @@ CURVES_NAME = "metrics.jsonl"
 PLOT_NAME = "curves.png"
 _FORMAT = "lgssm-ppl checkpoint"
 _FORMAT_VERSION = 1
+_PLOT_INTERVAL_S = 60.0
 
 
 # ---------------------------------------------------------------------------------------------
@@ -157,11 +158,12 @@ def _versions() -> dict[str, str]:
 
     from lgssm_ppl import __version__
 
+    # str(): torch.__version__ is a TorchVersion, which weights_only loading refuses.
     return {
-        "lgssm_ppl": __version__,
-        "torch": torch.__version__,
-        "pyro": pyro.__version__,
-        "numpy": np.__version__,
+        "lgssm_ppl": str(__version__),
+        "torch": str(torch.__version__),
+        "pyro": str(pyro.__version__),
+        "numpy": str(np.__version__),
         "python": platform.python_version(),
     }
 
@@ -743,7 +745,9 @@ def train(config: RunConfig, data_dir: str | os.PathLike | None = None,
     last_val, start_step, stopped_early = None, step, False
     last_ckpt_step = step if resume else -1
 
-    def checkpoint(L_train=None):
+    last_plot = [-math.inf]
+
+    def checkpoint(L_train=None, final=False):
         spread = _param_spread(model, proc)
         if spread != 0.0:
             raise RuntimeError(f"parameters differ between ranks by up to {spread:g}; DDP lost sync")
@@ -754,7 +758,10 @@ def train(config: RunConfig, data_dir: str | os.PathLike | None = None,
             save_checkpoint(ckpt_path, model, config, optimizer=optimizer, **meta)
             if t.keep_checkpoints:
                 save_checkpoint(out / f"checkpoint_step{step:06d}.pt", model, config, optimizer=optimizer, **meta)
-            _plot_curves(read_curves(curves_path), out / PLOT_NAME, t.dynamics_warmup_steps)
+            # Drawing takes about a second: at the end, and at most once a minute before.
+            if final or time.perf_counter() - last_plot[0] > _PLOT_INTERVAL_S:
+                _plot_curves(read_curves(curves_path), out / PLOT_NAME, t.dynamics_warmup_steps)
+                last_plot[0] = time.perf_counter()
         _barrier(proc)
 
     model.train()
@@ -828,7 +835,7 @@ def train(config: RunConfig, data_dir: str | os.PathLike | None = None,
     if t.calibrate and proc.main and not stopped_early:
         L_train = measure_L_train(model, _calibration_set(config, root), batch_size=micro,
                                   device=proc.device, progress=progress)
-    checkpoint(L_train)
+    checkpoint(L_train, final=True)
     seconds = time.perf_counter() - t0
     done = step - start_step
     return {

@@ -1,0 +1,193 @@
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from lgssm_ppl.cli import main as cli_main
+from lgssm_ppl.config import load_recipe
+from lgssm_ppl.dataset import EpisodeDataset
+from lgssm_ppl.model import LatentDynamicsModel
+from lgssm_ppl.train import (_mixing_network_params, _read_checkpoint, load_checkpoint,
+                             read_curves, save_checkpoint, train)
+
+# Keep every step's own checkpoint so the two phases can be inspected.
+CONFIG = load_recipe("smoke", ["train.keep_checkpoints=true"])
+ENV = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+
+
+class _Arbitrary:
+    """Any class: unpickling it would run code a checkpoint must not be able to run."""
+
+
+def _params(model):
+    return {k: v.clone() for k, v in model.state_dict().items()}
+
+
+@pytest.fixture(scope="module")
+def straight(tmp_path_factory):
+    """The smoke recipe end to end through the library: collect (empty data dir), train,
+    checkpoint, calibrate; one uninterrupted run."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # the machine is shared; one intra-op thread is the fastest here
+    root = tmp_path_factory.mktemp("smoke")
+    data, out = root / "episodes", root / "run"
+    t0 = time.perf_counter()
+    summary = train(CONFIG, data, out, progress=False)
+    summary["wall"] = time.perf_counter() - t0
+    yield {"data": data, "out": out, "summary": summary}
+    torch.set_num_threads(threads)
+
+
+def test_smoke_end_to_end(straight):
+    out, s = straight["out"], straight["summary"]
+    assert len(list(straight["data"].glob("*.mcap"))) == CONFIG.data.episodes  # collected first
+    assert s["step"] == CONFIG.train.max_steps and s["epoch"] == 10
+    assert sorted(p.name for p in out.glob("checkpoint*.pt")) == [
+        "checkpoint.pt", "checkpoint_step000010.pt", "checkpoint_step000020.pt",
+        "checkpoint_step000030.pt"]
+    assert (out / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    records = read_curves(out)
+    train_r = [r for r in records if r["split"] == "train"]
+    val_r = [r for r in records if r["split"] == "val"]
+    assert [r["step"] for r in train_r] == list(range(1, 31))
+    assert [r["step"] for r in val_r] == [10, 20, 30]
+    assert all(np.isfinite([r["loss"], r["recon"], r["kl"]]).all() for r in train_r + val_r)
+    # SVI makes progress, on training and held-out windows
+    assert train_r[-1]["loss"] < train_r[0]["loss"] - 50
+    assert val_r[-1]["loss"] < val_r[0]["loss"]
+    # KL annealing from 0.1 to 1 over the first 10 steps
+    assert train_r[0]["kl_scale"] == pytest.approx(0.1) and train_r[-1]["kl_scale"] == 1.0
+    # per-network clipping: the norms logged are the pre-clip norms of separate groups
+    assert {"grad_encoder", "grad_decoder", "grad_dynamics"} <= train_r[0].keys()
+
+
+def test_two_phase_schedule_freezes_the_mixing_network(straight):
+    torch.manual_seed(CONFIG.train.seed)
+    init = LatentDynamicsModel(CONFIG.model)
+    at10, _ = load_checkpoint(straight["out"] / "checkpoint_step000010.pt")
+    at30, _ = load_checkpoint(straight["out"] / "checkpoint.pt")
+    mixing_init, mixing_10, mixing_30 = (_mixing_network_params(m) for m in (init, at10, at30))
+    assert mixing_init and all(torch.equal(a, b) for a, b in zip(mixing_init, mixing_10))
+    assert not all(torch.equal(a, b) for a, b in zip(mixing_init, mixing_30))
+    # the rest, base matrices included, trains from the start
+    assert not torch.equal(init.dynamics.B_bases, at10.dynamics.B_bases)
+    assert not torch.equal(init.encoder.state_dict()[next(iter(init.encoder.state_dict()))],
+                           at10.encoder.state_dict()[next(iter(at10.encoder.state_dict()))])
+
+
+def test_checkpoint_loads_weights_only_and_holds_everything(straight):
+    path = straight["out"] / "checkpoint.pt"
+    state = torch.load(path, weights_only=True)
+    for key in ("model", "optimizer", "config", "step", "epoch", "rng", "versions", "L_train", "data"):
+        assert key in state
+    assert state["step"] == 30 and state["config"] == CONFIG.to_dict()
+    assert state["versions"]["torch"] == str(torch.__version__)
+    assert state["data"]["files"] == 8 and len(state["data"]["sha256"]) == 64
+    assert isinstance(state["rng"]["torch"], torch.Tensor)
+    model, meta = load_checkpoint(path)
+    assert meta["config"] == CONFIG and not model.training
+    for k, v in model.state_dict().items():
+        assert torch.equal(v, state["model"][k])
+
+
+def test_calibrate_recomputes_L_train(straight, capsys):
+    path = straight["out"] / "checkpoint.pt"
+    stored = _read_checkpoint(path)["L_train"]
+    # independent reference: whole training episodes at once, not the windows calibrate uses
+    model, _ = load_checkpoint(path)
+    episodes = EpisodeDataset(straight["data"], window=CONFIG.data.frames, stride=CONFIG.data.frames,
+                              split="train", val_fraction=CONFIG.data.val_fraction,
+                              seed=CONFIG.data.split_seed)
+    with torch.no_grad():
+        x = torch.stack([episodes[i]["x"] for i in range(len(episodes))])  # (6, 12, 1, 64, 64)
+        reference = (x - model.decode(model.encode(x)[0])).square().sum((-3, -2, -1)).double().mean()
+    assert stored == pytest.approx(float(reference), rel=1e-4)
+
+    broken = straight["out"].parent / "calibrate.pt"
+    shutil.copy(path, broken)
+    state = _read_checkpoint(broken)
+    state["L_train"] = None
+    torch.save(state, broken)
+    assert cli_main(["calibrate", str(broken), "--no-progress"]) == 0
+    assert "L_train = " in capsys.readouterr().out
+    assert _read_checkpoint(broken)["L_train"] == pytest.approx(stored, rel=1e-6)
+
+
+def test_resume_after_kill_matches_uninterrupted(straight, tmp_path):
+    """Kill a CLI run (SIGKILL) after its first checkpoint, resume it: same parameters and
+    curves as the run that was never interrupted."""
+    out = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "lgssm_ppl", "train", "smoke", "--data", str(straight["data"]),
+           "--out", str(out), "--no-progress"]
+    # same intra-op thread count as this process, so the kernels sum in the same order
+    env = {**ENV, "OMP_NUM_THREADS": str(torch.get_num_threads())}
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.time() + 90
+        while not (out / "checkpoint.pt").exists():
+            assert proc.poll() is None, proc.stderr.read().decode()
+            assert time.time() < deadline, "no checkpoint within 90 s"
+            time.sleep(0.02)
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    killed_at = _read_checkpoint(out / "checkpoint.pt")["step"]
+    assert 10 <= killed_at < 30
+    with pytest.raises(ValueError, match="--resume"):
+        train(CONFIG, straight["data"], out, progress=False)
+
+    summary = train(CONFIG, straight["data"], out, resume=True, progress=False)
+    assert summary["step"] == 30
+    resumed, _ = load_checkpoint(out / "checkpoint.pt")
+    uninterrupted, _ = load_checkpoint(straight["out"] / "checkpoint.pt")
+    a, b = _params(resumed), _params(uninterrupted)
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    strip = lambda rs: [(r["split"], r["step"], r["loss"]) for r in rs if r["split"] != "meta"]
+    assert strip(read_curves(out)) == strip(read_curves(straight["out"]))
+    assert _read_checkpoint(out / "checkpoint.pt")["L_train"] == _read_checkpoint(
+        straight["out"] / "checkpoint.pt")["L_train"]
+
+
+def test_incompatible_checkpoint_is_a_clear_error(straight, tmp_path):
+    out = tmp_path / "other"
+    out.mkdir()
+    shutil.copy(straight["out"] / "checkpoint.pt", out / "checkpoint.pt")
+    with pytest.raises(ValueError, match=r"model\.z_dim: checkpoint 3 vs requested 4"):
+        train(CONFIG.override("model.z_dim=4"), straight["data"], out, resume=True, progress=False)
+    with pytest.raises(ValueError, match=r"train\.lr"):
+        train(CONFIG.override("train.lr=1e-3"), straight["data"], out, resume=True, progress=False)
+    with pytest.raises(ValueError, match=r"model\.num_bases: checkpoint 3 vs expected 5"):
+        load_checkpoint(out / "checkpoint.pt", config=CONFIG.override("model.num_bases=5"))
+    with pytest.raises(FileNotFoundError):
+        train(CONFIG, straight["data"], tmp_path / "empty_run", resume=True, progress=False)
+
+
+def test_checkpoint_refuses_pickles_and_foreign_files(straight, tmp_path):
+    evil = tmp_path / "evil.pt"
+    torch.save({"format": "lgssm-ppl checkpoint", "format_version": 1, "payload": _Arbitrary()}, evil)
+    with pytest.raises(ValueError, match="not a readable lgssm-ppl checkpoint"):
+        load_checkpoint(evil)
+    foreign = tmp_path / "foreign.pt"
+    torch.save({"weights": torch.zeros(3)}, foreign)
+    with pytest.raises(ValueError, match="not an lgssm-ppl checkpoint"):
+        load_checkpoint(foreign)
+    truncated = tmp_path / "truncated.pt"
+    truncated.write_bytes((straight["out"] / "checkpoint.pt").read_bytes()[:1000])
+    with pytest.raises(ValueError, match="not a readable"):
+        load_checkpoint(truncated)
+    # a state that does not fit the architecture its config names
+    wrong = tmp_path / "wrong.pt"
+    small = LatentDynamicsModel(CONFIG.model.__class__(**{**CONFIG.model.to_dict(), "rnn_hidden": 8,
+                                                            "encoder_channels": (4, 8, 8, 8),
+                                                            "decoder_channels": (8, 8, 8)}))
+    save_checkpoint(wrong, small, CONFIG)
+    with pytest.raises(ValueError, match="shapes differ"):
+        load_checkpoint(wrong)
