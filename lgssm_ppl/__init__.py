@@ -33,6 +33,9 @@ _EXPORTS = {
     "MPCPolicy": "lgssm_ppl.control",
     "tracking_cost": "lgssm_ppl.control",
     "run_control_experiment": "lgssm_ppl.control",
+    "RunConfig": "lgssm_ppl.config", "DataConfig": "lgssm_ppl.config", "TrainConfig": "lgssm_ppl.config",
+    "load_recipe": "lgssm_ppl.config",
+    "train_model": "lgssm_ppl.train", "calibrate": "lgssm_ppl.train", "load_checkpoint": "lgssm_ppl.train",
 }
 
 __all__ = ["__version__", *_EXPORTS]

@@ -42,7 +42,7 @@ from lgssm_ppl.config import RESUMABLE_KEYS, RunConfig, diff_configs
 
 __all__ = [
     "ELBOLoss",
-    "train",
+    "train_model",
     "calibrate",
     "load_checkpoint",
     "save_checkpoint",
@@ -430,7 +430,7 @@ def load_checkpoint(path: str | os.PathLike, map_location="cpu",
     """The trained model and its metadata, read with ``weights_only=True``.
 
     Args:
-        path: a checkpoint written by :func:`train` / :func:`save_checkpoint`.
+        path: a checkpoint written by :func:`train_model` / :func:`save_checkpoint`.
         map_location: device for the tensors (``"cpu"``, ``"cuda"``).
         config: if given, the model config the caller expects; a checkpoint whose model config
             differs is a ``ValueError`` naming the keys that differ.
@@ -647,7 +647,7 @@ def _param_spread(model: nn.Module, proc: _Process) -> float:
     return float((hi - lo).max())
 
 
-def train(config: RunConfig, data_dir: str | os.PathLike | None = None,
+def train_model(config: RunConfig, data_dir: str | os.PathLike | None = None,
           out_dir: str | os.PathLike | None = None, *, resume: bool = False, device: str = "cpu",
           progress: bool = True) -> dict[str, Any]:
     """Train ``config`` with Pyro SVI; collect the episodes first if ``data_dir`` has none.

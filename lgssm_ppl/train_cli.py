@@ -22,11 +22,11 @@ def _run_train(args: argparse.Namespace) -> int:
     import torch.distributed as torch_dist
 
     from lgssm_ppl.config import load_recipe
-    from lgssm_ppl.train import train
+    from lgssm_ppl.train import train_model
 
     config = load_recipe(args.recipe, args.overrides)
     try:
-        summary = train(config, args.data, args.out, resume=args.resume, device=args.device,
+        summary = train_model(config, args.data, args.out, resume=args.resume, device=args.device,
                         progress=not args.no_progress)
     finally:
         if torch_dist.is_initialized():

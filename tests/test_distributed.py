@@ -10,7 +10,7 @@ import torch
 
 from lgssm_ppl.config import load_recipe
 from lgssm_ppl.rollout import collect
-from lgssm_ppl.train import load_checkpoint, read_curves, train
+from lgssm_ppl.train import load_checkpoint, read_curves, train_model
 
 # Two micro-batches of 4 per global batch of 8: one per rank under torchrun, both in turn
 # (gradient accumulation) in one process. Same windows and ELBO samples either way.
@@ -45,7 +45,7 @@ def test_two_process_torchrun_matches_one_process(tmp_path):
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        train(config, data, tmp_path / "single", progress=False)
+        train_model(config, data, tmp_path / "single", progress=False)
     finally:
         torch.set_num_threads(threads)
 

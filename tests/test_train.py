@@ -14,7 +14,7 @@ from lgssm_ppl.config import load_recipe
 from lgssm_ppl.dataset import EpisodeDataset
 from lgssm_ppl.model import LatentDynamicsModel
 from lgssm_ppl.train import (_mixing_network_params, _read_checkpoint, load_checkpoint,
-                             read_curves, save_checkpoint, train)
+                             read_curves, save_checkpoint, train_model)
 
 # Keep every step's own checkpoint so the two phases can be inspected.
 CONFIG = load_recipe("smoke", ["train.keep_checkpoints=true"])
@@ -38,7 +38,7 @@ def straight(tmp_path_factory):
     root = tmp_path_factory.mktemp("smoke")
     data, out = root / "episodes", root / "run"
     t0 = time.perf_counter()
-    summary = train(CONFIG, data, out, progress=False)
+    summary = train_model(CONFIG, data, out, progress=False)
     summary["wall"] = time.perf_counter() - t0
     yield {"data": data, "out": out, "summary": summary}
     torch.set_num_threads(threads)
@@ -140,9 +140,9 @@ def test_resume_after_kill_matches_uninterrupted(straight, tmp_path):
     killed_at = _read_checkpoint(out / "checkpoint.pt")["step"]
     assert 10 <= killed_at < 30
     with pytest.raises(ValueError, match="--resume"):
-        train(CONFIG, straight["data"], out, progress=False)
+        train_model(CONFIG, straight["data"], out, progress=False)
 
-    summary = train(CONFIG, straight["data"], out, resume=True, progress=False)
+    summary = train_model(CONFIG, straight["data"], out, resume=True, progress=False)
     assert summary["step"] == 30
     resumed, _ = load_checkpoint(out / "checkpoint.pt")
     uninterrupted, _ = load_checkpoint(straight["out"] / "checkpoint.pt")
@@ -161,13 +161,13 @@ def test_incompatible_checkpoint_is_a_clear_error(straight, tmp_path):
     out.mkdir()
     shutil.copy(straight["out"] / "checkpoint.pt", out / "checkpoint.pt")
     with pytest.raises(ValueError, match=r"model\.z_dim: checkpoint 3 vs requested 4"):
-        train(CONFIG.override("model.z_dim=4"), straight["data"], out, resume=True, progress=False)
+        train_model(CONFIG.override("model.z_dim=4"), straight["data"], out, resume=True, progress=False)
     with pytest.raises(ValueError, match=r"train\.lr"):
-        train(CONFIG.override("train.lr=1e-3"), straight["data"], out, resume=True, progress=False)
+        train_model(CONFIG.override("train.lr=1e-3"), straight["data"], out, resume=True, progress=False)
     with pytest.raises(ValueError, match=r"model\.num_bases: checkpoint 3 vs expected 5"):
         load_checkpoint(out / "checkpoint.pt", config=CONFIG.override("model.num_bases=5"))
     with pytest.raises(FileNotFoundError):
-        train(CONFIG, straight["data"], tmp_path / "empty_run", resume=True, progress=False)
+        train_model(CONFIG, straight["data"], tmp_path / "empty_run", resume=True, progress=False)
 
 
 def test_checkpoint_refuses_pickles_and_foreign_files(straight, tmp_path):
