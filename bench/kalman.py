@@ -97,11 +97,13 @@ def hmm_fwd_bwd(params, a, u):
     kalman.to_gaussian_hmm(params, u).log_prob(a).sum().backward()
 
 
-def time_round_robin(fns, budget_s):
+def time_round_robin(fns, budget_s, warm_up):
     """Median seconds per call of each fn, calling them in turn until ``budget_s`` is spent
-    (at least 3 rounds; 1 when one round exceeds the budget)."""
-    for fn in fns:  # warm-up
-        fn()
+    (at least 3 rounds; 1 when one round exceeds the budget). ``warm_up[i]``: call fn i once
+    untimed first (torch allocates and caches on first calls; filterpy has nothing to warm)."""
+    for fn, warm in zip(fns, warm_up):
+        if warm:
+            fn()
     times = [[] for _ in fns]
     start = time.perf_counter()
     rounds = 0
@@ -121,7 +123,7 @@ def time_round_robin(fns, budget_s):
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--T", type=int, nargs="+", default=None,
-                        help="sequence lengths (default: each shape's nominal T, 16, 64, 256, 1024)")
+                        help="sequence lengths (default: the shape's own T, 16, 64, 256, 1024)")
     parser.add_argument("--budget", type=float, default=1.5,
                         help="seconds of timing per row (default 1.5)")
     args = parser.parse_args()
@@ -142,11 +144,11 @@ def main():
                 raise SystemExit(f"{name} T={T}: log-marginals disagree (filterpy {ref[:3]}, "
                                  f"ours {ours[:3]}, GaussianHMM {hmm[:3]})")
             g = with_grad(params, a, u)
-            # filterpy is about 100 us per step: one call per round at long T
+            # filterpy costs about 100 us per step: at long T one round exceeds the budget
             t_fp, t_f, t_fb, t_h, t_hb = time_round_robin([
                 lambda: filterpy_loop(params, a, u), lambda: ours_fwd(params, a, u),
                 lambda: ours_fwd_bwd(*g), lambda: hmm_fwd(params, a, u),
-                lambda: hmm_fwd_bwd(*g)], args.budget)
+                lambda: hmm_fwd_bwd(*g)], args.budget, [False, True, True, True, True])
             print(f"| {name} ({B}, {Dz}, {Da}, {Du}) | {T} | {t_fp * 1e3:.1f} | {t_f * 1e3:.2f} "
                   f"| {t_fp / t_f:.0f}x | {t_fb * 1e3:.2f} | {t_h * 1e3:.2f} | {t_hb * 1e3:.2f} "
                   f"| {t_hb / t_fb:.2f} |", flush=True)

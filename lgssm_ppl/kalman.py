@@ -1,7 +1,7 @@
 """Batched, differentiable Kalman filtering, smoothing and posterior sampling.
 
-The linear-Gaussian state-space model (LGSSM) of the paper (eqs. 2-4, 9), with tempered
-measurements (eq. 12)::
+The linear-Gaussian state-space model (LGSSM) of the paper (eqs. 2-4, 9, numbered as in
+DESIGN.md), with tempered measurements (eq. 12)::
 
     z_1     ~ N(init_mean, init_cov)
     a_k     ~ N(C_k z_k, R_k / alpha_k)             k = 1..T
@@ -322,7 +322,7 @@ def _log_lik(r: Tensor, L_inv: Tensor, alpha: Optional[Tensor]) -> Tensor:
 
 def predict_step(mean: Tensor, cov: Tensor, A: Tensor, B: Optional[Tensor], u: Optional[Tensor],
                  Q: Tensor) -> tuple[Tensor, Tensor]:
-    """One time update ``p(z_{k+1} | a_{1:k}) = N(A m + B u, A P A^T + Q)`` (eq. 3).
+    """One time update ``p(z_{k+1} | a_{1:k}) = N(A m + B u, A P A^T + Q)`` (eq. 2).
 
     ``mean (*b, Dz)``, ``cov (*b, Dz, Dz)``, ``A (*b, Dz, Dz)``, ``B (*b, Dz, Du)`` or None,
     ``u (*b, Du)`` or None, ``Q (*b, Dz, Dz)``; the ``*b`` broadcast. Returns
@@ -342,7 +342,7 @@ def predict_step(mean: Tensor, cov: Tensor, A: Tensor, B: Optional[Tensor], u: O
 
 def update_step(mean: Tensor, cov: Tensor, a: Tensor, C: Tensor, R: Tensor,
                 alpha: Optional[Tensor] = None) -> tuple[Tensor, Tensor, Tensor]:
-    """One measurement update of ``N(mean, cov)`` with ``a ~ N(C z, R / alpha)`` (eqs. 9, 12).
+    """One measurement update of ``N(mean, cov)`` with ``a ~ N(C z, R / alpha)`` (eqs. 3, 12).
 
     ``mean (*b, Dz)``, ``cov (*b, Dz, Dz)``, ``a (*b, Da)``, ``C (*b, Da, Dz)``,
     ``R (*b, Da, Da)``, ``alpha (*b,)`` or ``None`` (= 1); the ``*b`` broadcast. Returns the

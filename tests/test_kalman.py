@@ -23,7 +23,8 @@ def system(batch=(), T=6, Dz=3, Da=2, Du=2, dtype=F64, seed=0, controls=True):
     """A random time-varying system with controls and per-step R_k."""
     g = torch.Generator().manual_seed(seed)
     r = lambda *s: torch.randn(*s, dtype=dtype, generator=g)  # noqa: E731
-    p = LGSSMParams(A=r(*batch, T - 1, Dz, Dz) * 0.6, B=r(*batch, T - 1, Dz, Du) if controls else None,
+    p = LGSSMParams(A=r(*batch, T - 1, Dz, Dz) * 0.6,
+                    B=r(*batch, T - 1, Dz, Du) if controls else None,
                     C=r(*batch, T, Da, Dz), Q=spd(*batch, n=Dz, dtype=dtype, g=g, scale=0.3),
                     R=spd(*batch, T, n=Da, dtype=dtype, g=g), init_mean=r(*batch, Dz),
                     init_cov=spd(*batch, n=Dz, dtype=dtype, g=g))
@@ -454,5 +455,6 @@ def test_bad_params_type_and_filtered_type():
         kalman.filter(tuple(p), a, u)
     with pytest.raises(ValueError, match="filtered: expected the Filtered"):
         kalman.smooth(p, (1, 2), u)
-    with pytest.raises(ValueError, match=r"params\.A: got shape \(5, 3, 3\), expected a time axis \(dim -3\) of length 1 or 3"):
+    with pytest.raises(ValueError, match=r"params\.A: got shape \(5, 3, 3\), expected a time "
+                       r"axis \(dim -3\) of length 1 or 3"):
         kalman.predict(p, p.init_mean, p.init_cov, u[:3])
