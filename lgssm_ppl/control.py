@@ -677,6 +677,11 @@ def format_table(rows: Sequence[dict]) -> str:
 def _cli_control(args: argparse.Namespace) -> int:
     from lgssm_ppl.tasks.corruptions import Corruption
 
+    if args.threads < 1:
+        raise ValueError(f"--threads: expected >= 1, got {args.threads}")
+    # Batch-one inference gains nothing from intra-op threads; extra threads only spin against
+    # the simulator and renderer (several times slower steps on a busy machine).
+    torch.set_num_threads(args.threads)
     corruption = Corruption.parse(args.corrupt) if args.corrupt else None
     overrides = {"backend": args.backend, "action_repeat": args.action_repeat,
                  "max_iters": args.max_iters}
@@ -732,4 +737,6 @@ def add_cli(subparsers) -> None:
     p.add_argument("--goal-frames", type=int, default=DEFAULT_GOAL_FRAMES,
                    help=f"goal images filtered for the goal latent, T_g (default "
                         f"{DEFAULT_GOAL_FRAMES})")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch threads (default 1: fastest for one image per step)")
     p.set_defaults(func=_cli_control)
