@@ -80,8 +80,12 @@ def _measurements(model, ep):
 def test_cli_episode_logs_every_topic(checkpoint, tmp_path, capsys):
     """``lgssm control`` writes an MCAP per episode that reads back with all topics, the
     checkpoint's hash and settings, and prints the tracking cost of the logged ground truth."""
-    rc = main(["control", str(checkpoint), "--task", "pendulum", "--steps", "5", "--horizon", "3",
-               "--corrupt", "N_o=1,D=2", "--out", str(tmp_path), "--seed", "3"])
+    threads = torch.get_num_threads()
+    try:
+        rc = main(["control", str(checkpoint), "--task", "pendulum", "--steps", "5", "--horizon",
+                   "3", "--corrupt", "N_o=1,D=2", "--out", str(tmp_path), "--seed", "3"])
+    finally:
+        torch.set_num_threads(threads)  # the command sets one thread for its process
     assert rc == 0
     ep = read_episode(tmp_path / "control" / "episode_00000.mcap")
     assert ep.complete and ep.n_frames == 6 and ep.actions.shape == (5, 1)
