@@ -122,7 +122,7 @@ def run_demo(out_dir=None, settings: DemoSettings = FULL, seed: int = 0, progres
     from lgssm_ppl.replay import replay, write_replay_section
     from lgssm_ppl.report import write_report, write_section
     from lgssm_ppl.tasks.corruptions import Corruption
-    from lgssm_ppl.train import calibrate, load_checkpoint, train
+    from lgssm_ppl.train import calibrate, load_checkpoint, train_model
 
     t0 = time.perf_counter()
     out = Path(out_dir) if out_dir is not None else Path("logs") / time.strftime("demo-%Y%m%d-%H%M%S")
@@ -145,7 +145,7 @@ def run_demo(out_dir=None, settings: DemoSettings = FULL, seed: int = 0, progres
     t_data = time.perf_counter() - t0
 
     # 2. train and calibrate α
-    summary = train(config, data_dir=out / "episodes", out_dir=out, progress=progress)
+    summary = train_model(config, data_dir=out / "episodes", out_dir=out, progress=progress)
     t_train = time.perf_counter() - t0 - t_data
     if summary["L_train"] is None:
         # a run stopped by its time budget is resumable and so left uncalibrated

@@ -594,8 +594,9 @@ def record_prediction(result: PredictionResult, run_dir, order: int = 10):
     text = (f"{c.n_init} initial frames ({what}) filtered, then {c.horizon} steps predicted with the logged "
             f"controls and decoded; per-pixel MSE against the clean ground truth over {len(result.episodes)} "
             f"validation episodes, {c.level:.0%} {'Student-t' if c.ci == 't' else 'bootstrap'} intervals. "
-            f"Without α the corrupted initialisation is **{summary['ratio without/with α']:.2f}x** worse than "
-            f"with α; with α it is **{summary['ratio with α/clean']:.2f}x** the clean-initialisation MSE.")
+            f"MSE ratio without α / with α from the corrupted initialisation: "
+            f"**{summary['ratio without/with α']:.2f}** (the paper's claim: >= 2); with α / clean initialisation: "
+            f"**{summary['ratio with α/clean']:.2f}** (claim: <= 1.5).")
     return write_section(
         run_dir, "prediction", "Prediction from corrupted initial frames (IV-A1)", order=order, text=text,
         tables=[{"caption": "Mean 20-step MSE per initialisation", "columns":

@@ -20,7 +20,7 @@ def tiny_run(root):
     """Train a tiny MLP model on 16-px pendulum frames for 30 steps (a few seconds)."""
     from lgssm_ppl.config import DataConfig, RunConfig, TrainConfig
     from lgssm_ppl.model import ModelConfig
-    from lgssm_ppl.train import train
+    from lgssm_ppl.train import train_model
 
     torch.set_num_threads(1)
     cfg = RunConfig(
@@ -31,7 +31,7 @@ def tiny_run(root):
         train=TrainConfig(max_steps=30, batch_size=8, lr=3e-3, log_every=10, eval_every=30,
                           checkpoint_every=30, val_size=8),
     )
-    return train(cfg, out_dir=root, progress=False)["checkpoint"]
+    return train_model(cfg, out_dir=root, progress=False)["checkpoint"]
 
 
 @pytest.fixture(scope="module")
