@@ -36,6 +36,12 @@ _EXPORTS = {
     "RunConfig": "lgssm_ppl.config", "DataConfig": "lgssm_ppl.config", "TrainConfig": "lgssm_ppl.config",
     "load_recipe": "lgssm_ppl.config",
     "train_model": "lgssm_ppl.train", "calibrate": "lgssm_ppl.train", "load_checkpoint": "lgssm_ppl.train",
+    "replay": "lgssm_ppl.replay", "replay_episode": "lgssm_ppl.replay",
+    "run_prediction_experiment": "lgssm_ppl.experiments", "PredictionConfig": "lgssm_ppl.experiments",
+    "latent_structure": "lgssm_ppl.experiments", "ood_detection": "lgssm_ppl.experiments",
+    "control_costs": "lgssm_ppl.experiments", "roc_auc": "lgssm_ppl.experiments", "mean_ci": "lgssm_ppl.experiments",
+    "write_report": "lgssm_ppl.report", "write_section": "lgssm_ppl.report",
+    "run_demo": "lgssm_ppl.demo",
 }
 
 __all__ = ["__version__", *_EXPORTS]
