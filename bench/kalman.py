@@ -15,6 +15,7 @@ them alike; each figure is a median. The three log-marginals are checked to agre
 
     python bench/kalman.py              # all rows, about 1-2 minutes
     python bench/kalman.py --T 16 64    # chosen lengths
+    python bench/kalman.py --clock cpu  # process CPU time, for a machine shared with others
 """
 from __future__ import annotations
 
@@ -97,10 +98,11 @@ def hmm_fwd_bwd(params, a, u):
     kalman.to_gaussian_hmm(params, u).log_prob(a).sum().backward()
 
 
-def time_round_robin(fns, budget_s, warm_up):
+def time_round_robin(fns, budget_s, warm_up, clock=time.perf_counter):
     """Median seconds per call of each fn, calling them in turn until ``budget_s`` is spent
     (at least 3 rounds; 1 when one round exceeds the budget). ``warm_up[i]``: call fn i once
-    untimed first (torch allocates and caches on first calls; filterpy has nothing to warm)."""
+    untimed first (torch allocates and caches on first calls; filterpy has nothing to warm).
+    ``clock`` times each call; the budget is always wall time."""
     for fn, warm in zip(fns, warm_up):
         if warm:
             fn()
@@ -109,9 +111,9 @@ def time_round_robin(fns, budget_s, warm_up):
     rounds = 0
     while rounds < 3 or time.perf_counter() - start < budget_s:
         for i, fn in enumerate(fns):
-            t = time.perf_counter()
+            t = clock()
             fn()
-            times[i].append(time.perf_counter() - t)
+            times[i].append(clock() - t)
         rounds += 1
         if rounds == 1 and time.perf_counter() - start > budget_s:
             break
@@ -126,9 +128,14 @@ def main():
                         help="sequence lengths (default: the shape's own T, 16, 64, 256, 1024)")
     parser.add_argument("--budget", type=float, default=1.5,
                         help="seconds of timing per row (default 1.5)")
+    parser.add_argument("--clock", choices=["wall", "cpu"], default="wall",
+                        help="wall: elapsed time; cpu: this process's CPU time, which on a "
+                             "machine shared with other busy processes is closer to what an "
+                             "idle one would show (everything here runs on one thread)")
     args = parser.parse_args()
+    clock = time.perf_counter if args.clock == "wall" else time.process_time
     torch.set_num_threads(1)
-    print(f"torch {torch.__version__}, float32, 1 thread; ms per call, median; "
+    print(f"torch {torch.__version__}, float32, 1 thread, {args.clock} clock; ms per call, median; "
           "speed-up = filterpy / ours (forward), HMM/ours = GaussianHMM / ours (fwd+bwd)\n")
     print("| shape (B, Dz, Da, Du) | T | filterpy fwd | ours fwd | speed-up | ours fwd+bwd "
           "| HMM fwd | HMM fwd+bwd | HMM/ours fwd+bwd |")
@@ -148,7 +155,7 @@ def main():
             t_fp, t_f, t_fb, t_h, t_hb = time_round_robin([
                 lambda: filterpy_loop(params, a, u), lambda: ours_fwd(params, a, u),
                 lambda: ours_fwd_bwd(*g), lambda: hmm_fwd(params, a, u),
-                lambda: hmm_fwd_bwd(*g)], args.budget, [False, True, True, True, True])
+                lambda: hmm_fwd_bwd(*g)], args.budget, [False, True, True, True, True], clock)
             print(f"| {name} ({B}, {Dz}, {Da}, {Du}) | {T} | {t_fp * 1e3:.1f} | {t_f * 1e3:.2f} "
                   f"| {t_fp / t_f:.0f}x | {t_fb * 1e3:.2f} | {t_h * 1e3:.2f} | {t_hb * 1e3:.2f} "
                   f"| {t_hb / t_fb:.2f} |", flush=True)
