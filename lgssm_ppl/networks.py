@@ -134,10 +134,19 @@ class ConvDecoder(nn.Module):
         self.fc = nn.Linear(a_dim, hidden)
         self.deconv = nn.Sequential(*layers[:-1])
 
+    def _first(self, h: Tensor) -> Tensor:
+        """The first transposed convolution on the 1x1 map ``h (N, 1024)``, computed as the
+        matrix product it is (``(N, 1024) @ (1024, C*k*k)``): the same numbers, without the
+        slow col2im path of ConvTranspose2d (several times faster, in bf16 as well)."""
+        first = self.deconv[0]
+        k = first.kernel_size[0]
+        out = h @ first.weight.flatten(1) + first.bias.repeat_interleave(k * k)
+        return out.unflatten(-1, (first.out_channels, k, k))
+
     def forward(self, a: Tensor) -> Tensor:
         with _autocast(self.bf16):
-            # (N, Da) -> (N, 1024, 1, 1) -> (N, C, 64, 64)
-            logits = _frames(lambda f: self.deconv(self.fc(f)[..., None, None]), a, 1)
+            # (N, Da) -> (N, 1024) -> (N, 128, 5, 5) -> (N, C, 64, 64)
+            logits = _frames(lambda f: self.deconv[1:](self._first(self.fc(f))), a, 1)
         return torch.sigmoid(logits.float())
 
 

@@ -31,11 +31,21 @@ def test_paper_feature_map_sizes():
     dec(enc(torch.rand(1, 1, 1, 64, 64))[0])
     for h in hooks:
         h.remove()
-    assert sizes == [31, 14, 6, 2, 5, 13, 30, 64]
+    assert sizes == [31, 14, 6, 2, 13, 30, 64]  # the first layer runs as a matrix product
+    assert dec._first(torch.zeros(1, 1024)).shape == (1, 128, 5, 5)
     assert enc.head.in_features == 1024 and dec.fc.out_features == 1024
     # the released code's encoder + decoder (without its separate R head): 4.25 M parameters
     n = sum(p.numel() for p in [*enc.parameters(), *dec.parameters()])
     assert n == (544 + 32832 + 131200 + 524544 + 4100) + (3072 + 3276928 + 204864 + 73760 + 1153)
+
+
+def test_decoder_equals_its_transposed_convolutions():
+    """The first layer's matrix-product form equals nn.ConvTranspose2d on the 1x1 map."""
+    torch.manual_seed(0)
+    dec = ConvDecoder(2)
+    a = torch.randn(2, 3, 2)
+    ref = torch.sigmoid(dec.deconv(dec.fc(a.reshape(6, 2))[..., None, None])).reshape(2, 3, 1, 64, 64)
+    torch.testing.assert_close(dec(a), ref)
 
 
 def test_unsupported_sizes_are_clear_errors():
