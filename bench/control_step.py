@@ -6,7 +6,8 @@ eq.-14 plan (horizon T = 9, direct OSQP backend). The model is the UR10 recipe's
 Du=2, the paper's network sizes), randomly initialised; the images are real UR10 renders along
 the closed-loop trajectory. Target: under 10 ms per step. One thread, as on a robot's spare
 core. Columns: median wall time per step and its 90th percentile, median CPU time of the
-thread, and the medians of the step's parts (wall ms) and of the plan's QP solves. Run: ``python bench/control_step.py [--steps 40] [--repeats 2]``.
+thread, the medians of the step's parts (wall ms) and of the re-linearisation rounds per plan.
+Run: ``python bench/control_step.py [--steps 40] [--repeats 2]``.
 """
 from __future__ import annotations
 
@@ -70,7 +71,8 @@ def main() -> None:
             runs = [_measure(policy, task, args.steps) for _ in range(args.repeats)]
             t = {key: np.concatenate([r[key] for r in runs]) for key in runs[0]}
             print(f"{label:<22} {np.median(t['step']):>8.2f} {np.percentile(t['step'], 90):>6.2f} "
-                  f"{np.median(t['cpu']):>7.2f} {np.median(t['measure']):>8.2f} {np.median(t['filter']):>7.2f} "
+                  f"{np.median(t['cpu']):>7.2f} {np.median(t['measure']):>8.2f} "
+                  f"{np.median(t['filter']):>7.2f} "
                   f"{np.median(t['plan']):>6.2f} {np.median(t['iterations']):>6.1f}")
     finally:
         task.close()

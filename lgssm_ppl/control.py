@@ -38,6 +38,7 @@ import torch
 from torch import Tensor
 
 from lgssm_ppl import kalman
+from lgssm_ppl.dynamics import DynamicsState
 from lgssm_ppl.mpc import LatentMPC, MPCConfig, MPCSolveError
 
 __all__ = [
@@ -51,6 +52,7 @@ __all__ = [
     "checkpoint_sha256",
     "run_control",
     "run_control_experiment",
+    "format_table",
     "add_cli",
 ]
 
@@ -163,8 +165,9 @@ class MPCPolicy:
     ``/alpha`` (weight used, novelty score, reconstruction error) and, on planning frames,
     ``/mpc/plan`` (planned controls ``(T, Du)``, predicted latents ``(T+1, Dz)``, cost,
     iterations, converged, reason, per-solve statuses, QP and model times, step timings).
-    A QP the solver fails on is logged with ``reason = "solver_error"`` and the previous plan,
-    shifted, is used instead (zero control if there is none): never an unchecked control.
+    A QP the solver fails on is logged with ``reason = "solver_error"`` and an ``error``
+    message (no ``cost``), and the previous plan, shifted, is used instead (zero control if
+    there is none): never an unchecked control.
     """
 
     name = "latent_mpc"
@@ -205,8 +208,8 @@ class MPCPolicy:
         images = np.asarray(images)
         want = (c.channels, c.image_size, c.image_size)
         if images.ndim != 4 or images.shape[1:] != want or images.shape[0] < 1:
-            raise ValueError(f"{name}: got shape {images.shape}, expected (T, {want[0]}, {want[1]}, "
-                             f"{want[2]}) float images in [0, 1] (the model's image size)")
+            raise ValueError(f"{name}: got shape {images.shape}, expected (T, {want[0]}, "
+                             f"{want[1]}, {want[2]}) float images in [0, 1] (the model's size)")
         if not np.issubdtype(images.dtype, np.floating):
             raise ValueError(f"{name}: got dtype {images.dtype}, expected float in [0, 1]; divide "
                              "uint8 images by 255")
@@ -312,7 +315,7 @@ class MPCPolicy:
         """Plan eq. 14 from the current filtered mean; the ``/mpc/plan`` payload."""
         s = self._state
         z0 = s.mean[0].double().numpy()
-        state = _dynamics_state(s)
+        state = DynamicsState(s.h, s.a)
         dtype = self._dtype
 
         def linearize(z0_: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -320,35 +323,34 @@ class MPCPolicy:
                                         torch.as_tensor(u, dtype=dtype)[None])
             return A[0].double().numpy(), B[0].double().numpy()
 
+        T = self.config.horizon
+        if self._plan_u is None:
+            u_init, z_shifted = None, np.repeat(z0[None], T + 1, 0)
+        else:
+            # warm start: the previous plan (solved or fallback) shifted by one plan step
+            u_init = np.concatenate([self._plan_u[1:], self._plan_u[-1:]])
+            z_shifted = np.concatenate([z0[None], self._plan_z[2:], self._plan_z[-1:]])
         try:
-            plan = self.mpc.plan(z0, self.z_goal, linearize)
+            plan = self.mpc.plan(z0, self.z_goal, linearize, u_init)
         except MPCSolveError as err:
             warnings.warn(f"MPC solve failed at frame {k} ({err}); using the previous plan "
                           "shifted by one step", RuntimeWarning, stacklevel=3)
-            T, m = self.config.horizon, self.mpc.m
-            if self._plan_u is None:
-                self._plan_u = np.clip(np.zeros((T, m)), self.mpc.lo, self.mpc.hi)
-                self._plan_z = np.repeat(z0[None], T + 1, 0)
-            else:
-                self._plan_u = np.concatenate([self._plan_u[1:], self._plan_u[-1:]])
-                self._plan_z = np.concatenate([z0[None], self._plan_z[2:], self._plan_z[-1:]])
-            return {"step": k, "u": self._plan_u, "z": self._plan_z, "cost": None,
-                    "converged": False, "iterations": 0, "reason": "solver_error",
-                    "error": str(err), "delta_u": [], "statuses": [], "solver_iters": [],
+            self._plan_u = (np.clip(np.zeros((T, self.mpc.m)), self.mpc.lo, self.mpc.hi)
+                            if u_init is None else u_init)
+            self._plan_z = z_shifted
+            # no "cost" key here and no "error" key on success: a topic's JSON schema is
+            # inferred from its first message, so a key keeps one type throughout
+            return {"step": k, "u": self._plan_u, "z": self._plan_z, "converged": False,
+                    "iterations": 0, "reason": "solver_error", "error": str(err),
+                    "delta_u": [], "statuses": [], "solver_iters": [],
                     "qp_time_s": 0.0, "linearize_time_s": 0.0, "total_time_s": 0.0}
         self._plan_u, self._plan_z = plan.u, plan.z
         return {"step": k, "u": plan.u, "z": plan.z, "cost": plan.cost,
                 "converged": plan.converged, "iterations": plan.iterations,
-                "reason": plan.reason, "error": None, "delta_u": list(plan.delta_u),
+                "reason": plan.reason, "delta_u": list(plan.delta_u),
                 "statuses": list(plan.statuses), "solver_iters": list(plan.solver_iters),
                 "qp_time_s": float(sum(plan.solve_times_s)),
                 "linearize_time_s": plan.linearize_time_s, "total_time_s": plan.total_time_s}
-
-
-def _dynamics_state(s: FilterState):
-    from lgssm_ppl.dynamics import DynamicsState
-
-    return DynamicsState(s.h, s.a)
 
 
 def goal_images(task, goal_state: np.ndarray, frames: int = DEFAULT_GOAL_FRAMES) -> np.ndarray:
@@ -525,7 +527,7 @@ def run_control(ckpt: str | os.PathLike, task_name: str, out_dir: str | os.PathL
                 goal=None, corruption=None, use_alpha: bool = True, history: int = 1,
                 goal_frames: int = DEFAULT_GOAL_FRAMES, mpc_overrides: Optional[dict] = None,
                 task_options: Optional[dict] = None, progress: bool = True) -> list[dict]:
-    """Closed-loop episodes logged to ``out_dir/control/episode_XXXXX.mcap``.
+    """Closed-loop episodes logged to ``out_dir/control/episode_NNNNN.mcap``.
 
     Episode ``i`` has seed ``seed + i`` (corruption schedule; random start for tasks without
     ``start_configurations()``) and, where the task has them, starts from start configuration
@@ -702,7 +704,7 @@ def add_cli(subparsers) -> None:
         help="closed-loop latent MPC from images, logged to MCAP",
         description="Run closed-loop episodes with the latent MPC of eq. 14 (section III-C): the "
                     "controller sees only (optionally corrupted) images; each episode is logged "
-                    "to OUT/control/episode_XXXXX.mcap with /latent, /alpha and /mpc/plan, and "
+                    "to OUT/control/episode_NNNNN.mcap with /latent, /alpha and /mpc/plan, and "
                     "the tracking cost sum_k ||q_goal - q_k||^2 is printed per episode.",
     )
     p.add_argument("checkpoint", help="checkpoint file (from lgssm train, with L_train)")
