@@ -191,3 +191,17 @@ def test_checkpoint_refuses_pickles_and_foreign_files(straight, tmp_path):
     save_checkpoint(wrong, small, CONFIG)
     with pytest.raises(ValueError, match="shapes differ"):
         load_checkpoint(wrong)
+
+
+def test_time_budget_stops_with_a_checkpoint(straight, tmp_path):
+    out = tmp_path / "budget"
+    summary = train_model(CONFIG.override("train.max_time_s=1e-9"), straight["data"], out, progress=False)
+    assert summary["stopped_early"] and summary["step"] == 1 and summary["L_train"] is None
+    state = _read_checkpoint(out / "checkpoint.pt")
+    assert state["step"] == 1 and state["L_train"] is None
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message shown without a GPU")
+def test_cuda_without_gpu_is_a_clear_error(straight, tmp_path):
+    with pytest.raises(ValueError, match="no CUDA GPU"):
+        train_model(CONFIG, straight["data"], tmp_path / "gpu", device="cuda", progress=False)
