@@ -177,7 +177,28 @@ def test_constant_dynamics_matches_filterpy(task, tmp_path):
     np.testing.assert_allclose(policy.z_goal, ref_goal[-1], rtol=1e-3, atol=1e-4)
 
 
-@pytest.mark.parametrize("batch_shape", [(1,), (4,), (3, 2)], ids=str)
+@pytest.mark.parametrize("batch_shape", [(), (4,), (3, 2)], ids=str)
+def test_filter_step_sequence_equals_model_filter(batch_shape):
+    """filter_step frame by frame over a batch equals model.filter over the whole sequence,
+    alpha = 0 frames included."""
+    torch.manual_seed(2)
+    model = _model()
+    T, d = 6, model.dynamics
+    a = torch.randn(*batch_shape, T, d.a_dim)
+    u = torch.randn(*batch_shape, T - 1, d.u_dim)
+    alpha = torch.rand(*batch_shape, T)
+    alpha[..., 2] = 0.0
+    with torch.no_grad():
+        post = model.filter(a, u, alpha)
+        s = None
+        for k in range(T):
+            s = filter_step(d, s, a[..., k, :], u[..., k - 1, :] if k else None, alpha[..., k])
+            torch.testing.assert_close(s.mean, post.means[..., k, :])
+            torch.testing.assert_close(s.cov, post.covs[..., k, :, :])
+    torch.testing.assert_close(s.h, post.state.h)
+
+
+@pytest.mark.parametrize("batch_shape", [(), (4,), (3, 2)], ids=str)
 def test_alpha_zero_leaves_prediction(batch_shape):
     """A frame with alpha = 0 does not move the state: the result is the prediction alone,
     while alpha = 1 moves it."""
