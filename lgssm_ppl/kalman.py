@@ -118,10 +118,21 @@ def _with_time(name: str, M, rows: int, cols: Optional[int],
     return M
 
 
+def _asymmetry(M: Tensor) -> Tensor:
+    """Largest ``|M - M^T|`` relative to a tolerance: > 0 means not symmetric."""
+    tol = (1e-5 if M.dtype == torch.float32 else 1e-10) * (1.0 + M.abs().amax())
+    return (M - M.mT).abs().amax() - tol
+
+
+def _not_spd(M: Tensor) -> Tensor:
+    """A 0-d bool: ``M`` is not symmetric positive-definite (no synchronisation)."""
+    M = M.detach()
+    return (_asymmetry(M) > 0) | torch.linalg.cholesky_ex(M).info.any()
+
+
 def _check_spd(name: str, M: Tensor) -> None:
     M = M.detach()
-    tol = (1e-5 if M.dtype == torch.float32 else 1e-10) * (1.0 + M.abs().amax())
-    if (M - M.mT).abs().amax() > tol:
+    if _asymmetry(M) > 0:
         raise ValueError(f"{name}: got a non-symmetric matrix of shape {tuple(M.shape)}, "
                          "expected a symmetric positive-definite covariance")
     if torch.linalg.cholesky_ex(M).info.any():
@@ -206,9 +217,13 @@ def validate_params(params: LGSSMParams, a: Optional[Tensor] = None, u: Optional
         if x.dtype != dtype:
             raise ValueError(f"{name}: got dtype {x.dtype}, expected {dtype} like params.A; "
                              "convert all inputs to one dtype")
-        if not torch.isfinite(x.detach()).all():
-            raise ValueError(f"{name}: got non-finite values (NaN or inf) in a tensor of shape "
-                             f"{tuple(x.shape)}, expected finite values")
+    # one synchronising check for all: a NaN or inf anywhere makes its tensor's sum
+    # non-finite (a finite sum that overflows is told apart by the exact check)
+    if not torch.isfinite(torch.stack([x.detach().sum() for x in tensors.values()])).all():
+        for name, x in tensors.items():
+            if not torch.isfinite(x.detach()).all():
+                raise ValueError(f"{name}: got non-finite values (NaN or inf) in a tensor of "
+                                 f"shape {tuple(x.shape)}, expected finite values")
     try:
         torch.broadcast_shapes(*batches)
     except RuntimeError:
@@ -218,9 +233,10 @@ def validate_params(params: LGSSMParams, a: Optional[Tensor] = None, u: Optional
     if alpha is not None and (alpha.detach() < 0).any():
         raise ValueError(f"alpha: got negative values in shape {tuple(alpha.shape)}, expected "
                          "alpha >= 0 (0 = measurement absent)")
-    _check_spd("params.Q", Q)
-    _check_spd("params.R", R)
-    _check_spd("params.init_cov", P0)
+    covariances = {"params.Q": Q, "params.R": R, "params.init_cov": P0}
+    if torch.stack([_not_spd(M) for M in covariances.values()]).any():
+        for name, M in covariances.items():
+            _check_spd(name, M)
     return LGSSMParams(A, B, C, Q, R, m0, P0)
 
 
