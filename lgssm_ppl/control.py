@@ -53,6 +53,7 @@ __all__ = [
     "run_control",
     "run_control_experiment",
     "format_table",
+    "format_experiment",
     "add_cli",
 ]
 
@@ -64,6 +65,9 @@ DEFAULT_HORIZON = 9
 # Goal window: one rendered goal image repeated, filtered with zero controls (section III-C
 # allows T_g > 1); a few frames let the filter settle on an at-rest goal latent.
 DEFAULT_GOAL_FRAMES = 3
+# Occlusion classes (N_o occurrences of D frames) of the experiment: section IV-B varies both
+# without listing the values; these span single short to repeated longer occlusions.
+DEFAULT_CLASSES = ((1, 1), (1, 2), (2, 1), (2, 2), (3, 2))
 # Ground-truth entries that are angles of an unlimited hinge, reported wrapped to [-pi, pi): a
 # tracking error across the wrap is the short way round, not 2 pi minus it.
 _PERIODIC_STATES = {"pendulum": ("angle",)}
@@ -571,8 +575,7 @@ def run_control(ckpt: str | os.PathLike, task_name: str, out_dir: str | os.PathL
 
 def run_control_experiment(ckpt: str | os.PathLike, task: str = "ur10",
                            trials: Optional[np.ndarray] = None,
-                           occlusion_classes: Sequence[tuple[int, int]] = ((1, 1), (1, 2), (2, 1),
-                                                                           (2, 2), (3, 2)),
+                           occlusion_classes: Sequence[tuple[int, int]] = DEFAULT_CLASSES,
                            repeats: int = 5, out_dir: str | os.PathLike = "logs/control_experiment",
                            seed: int = 0, steps: int = DEFAULT_STEPS, goal=None,
                            kind: str = "obstruction", history: int = 1,
@@ -676,6 +679,30 @@ def format_table(rows: Sequence[dict]) -> str:
     return "\n".join(lines)
 
 
+def format_experiment(rows: Sequence[dict]) -> str:
+    """Median tracking cost with and without alpha per occlusion class, and how often the run
+    with alpha beat its paired run without (same trial, class, repeat and seed)."""
+    lines = [f"{'N_o':>3} {'D':>3} {'runs':>5}  {'median with':>11}  {'median without':>14}  "
+             f"{'with < without':>14}"]
+    for N_o, D in dict.fromkeys((r["N_o"], r["D"]) for r in rows):
+        with_, without = ([r["cost"] for r in rows if (r["N_o"], r["D"]) == (N_o, D)
+                           and r["use_alpha"] is flag] for flag in (True, False))
+        wins = np.mean(np.array(with_) < np.array(without))
+        lines.append(f"{N_o:>3} {D:>3} {len(with_):>5}  {np.median(with_):>11.4f}  "
+                     f"{np.median(without):>14.4f}  {wins:>14.2f}")
+    return "\n".join(lines)
+
+
+def _classes(text: str) -> list[tuple[int, int]]:
+    try:
+        pairs = [tuple(int(v) for v in item.split("x")) for item in text.split(",") if item]
+    except ValueError:
+        pairs = []
+    if not pairs or any(len(p) != 2 for p in pairs):
+        raise ValueError(f"--classes: expected N_oxD pairs like '1x1,2x2', got {text!r}")
+    return pairs
+
+
 def _cli_control(args: argparse.Namespace) -> int:
     from lgssm_ppl.tasks.corruptions import Corruption
 
@@ -686,14 +713,21 @@ def _cli_control(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads)
     corruption = Corruption.parse(args.corrupt) if args.corrupt else None
     overrides = {"backend": args.backend, "action_repeat": args.action_repeat,
-                 "max_iters": args.max_iters}
+                 "max_iters": args.max_iters, "horizon": args.horizon}
+    out = args.out or os.path.dirname(os.path.abspath(args.checkpoint))
+    goal = None if args.goal in (None, "default") else _floats(args.goal, "--goal")
+    if args.experiment:
+        rows = run_control_experiment(
+            args.checkpoint, args.task, occlusion_classes=_classes(args.classes),
+            repeats=args.repeats, out_dir=out, seed=args.seed, steps=args.steps, goal=goal,
+            kind=corruption.kind if corruption else "obstruction", history=args.history,
+            goal_frames=args.goal_frames, mpc_overrides=overrides)
+        print(format_experiment(rows))
+        return 0
     rows = run_control(
-        args.checkpoint, args.task, args.out or os.path.dirname(os.path.abspath(args.checkpoint)),
-        episodes=args.episodes, steps=args.steps, seed=args.seed,
-        goal=None if args.goal in (None, "default") else _floats(args.goal, "--goal"),
-        corruption=corruption, use_alpha=not args.no_alpha, history=args.history,
-        goal_frames=args.goal_frames, mpc_overrides=overrides | {"horizon": args.horizon},
-    )
+        args.checkpoint, args.task, out, episodes=args.episodes, steps=args.steps,
+        seed=args.seed, goal=goal, corruption=corruption, use_alpha=not args.no_alpha,
+        history=args.history, goal_frames=args.goal_frames, mpc_overrides=overrides)
     print(format_table(rows))
     return 0
 
@@ -739,6 +773,15 @@ def add_cli(subparsers) -> None:
     p.add_argument("--goal-frames", type=int, default=DEFAULT_GOAL_FRAMES,
                    help=f"goal images filtered for the goal latent, T_g (default "
                         f"{DEFAULT_GOAL_FRAMES})")
+    p.add_argument("--experiment", action="store_true",
+                   help="run the section IV-B ablation instead: every start configuration x "
+                        "occlusion class x repeat, with and without alpha under one seed (the "
+                        "corruption kind comes from --corrupt, default obstruction)")
+    classes = ",".join(f"{n}x{d}" for n, d in DEFAULT_CLASSES)
+    p.add_argument("--classes", default=classes, metavar="N_OxD,...",
+                   help=f"occlusion classes for --experiment (default {classes})")
+    p.add_argument("--repeats", type=int, default=5,
+                   help="runs per trial and class for --experiment (default 5)")
     p.add_argument("--threads", type=int, default=1,
                    help="torch threads (default 1: fastest for one image per step)")
     p.set_defaults(func=_cli_control)

@@ -400,3 +400,19 @@ def test_closed_loop_reaches_goal_ur10(tmp_path):
             assert np.abs(r.states[-5:, :2] - goal[:2]).max() < 0.03
     finally:
         task.close()
+
+
+def test_cli_experiment_table(checkpoint, tmp_path, capsys):
+    threads = torch.get_num_threads()
+    try:
+        assert main(["control", str(checkpoint), "--task", "pendulum", "--experiment",
+                     "--classes", "2-2"]) == 2
+    finally:
+        torch.set_num_threads(threads)
+    assert "N_oxD pairs" in capsys.readouterr().err
+    from lgssm_ppl.control import format_experiment
+
+    rows = [{"N_o": 1, "D": 2, "use_alpha": flag, "cost": cost}
+            for flag, cost in ((True, 1.0), (False, 3.0), (True, 4.0), (False, 2.0))]
+    table = format_experiment(rows).splitlines()
+    assert table[1].split() == ["1", "2", "2", "2.5000", "2.5000", "0.50"]
