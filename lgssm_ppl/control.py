@@ -27,7 +27,6 @@ import argparse
 import dataclasses
 import hashlib
 import json
-import logging
 import os
 import time
 import warnings
@@ -57,7 +56,6 @@ __all__ = [
     "add_cli",
 ]
 
-_log = logging.getLogger(__name__)
 
 # Section IV-B: 24 control steps of 0.5 s, horizon 9, Q_mpc = R_mpc = I.
 DEFAULT_STEPS = 24
