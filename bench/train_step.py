@@ -2,6 +2,10 @@
 
     /work/venv/bin/python bench/train_step.py [--steps 5] [--threads 2] [--shapes pendulum ur10]
 
+OpenMP's default spin-waiting makes small ops (the Kalman loop, the GRU) tens of times slower
+when the two cores are shared with other processes, so this script sets
+``OMP_WAIT_POLICY=PASSIVE`` unless the environment already sets it (training should do the same).
+
 Prints, per shape and with the bf16 autocast of the convolutions on and off, the median
 seconds per step, sequences/s and frames/s, and what the Kalman part costs (the prior's
 ``log p(a | u)`` forward and backward on its own). Reference: the authors' released code takes
@@ -10,16 +14,20 @@ a median 5.5 s per pendulum step (11.5 sequences/s) on a 2-core machine of this 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 
-import pyro
-import pyro.optim
-import torch
-from pyro.infer import SVI, Trace_ELBO
+# before torch loads the OpenMP runtime
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-from lgssm_ppl.distributions import CollapsedLGSSM
-from lgssm_ppl.model import LatentDynamicsModel, ModelConfig
+import pyro  # noqa: E402
+import pyro.optim  # noqa: E402
+import torch  # noqa: E402
+from pyro.infer import SVI, Trace_ELBO  # noqa: E402
+
+from lgssm_ppl.distributions import CollapsedLGSSM  # noqa: E402
+from lgssm_ppl.model import LatentDynamicsModel, ModelConfig  # noqa: E402
 
 SHAPES = {
     # batch 64 windows of 31 frames, Dz=3, Da=2, Du=1, K=15, GRU 128 (released pendulum script)
@@ -69,7 +77,9 @@ def main() -> None:
     parser.add_argument("--shapes", nargs="+", default=list(SHAPES), choices=list(SHAPES))
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    print(f"torch {torch.__version__}, {args.threads} threads, median of {args.steps} steps")
+    print(f"torch {torch.__version__}, {args.threads} threads, median of {args.steps} steps, "
+          f"OMP_WAIT_POLICY={os.environ['OMP_WAIT_POLICY']}, load average "
+          f"{os.getloadavg()[0]:.1f}")
     header = (f"{'shape':9} {'bf16':>5} {'s/step':>7} {'seq/s':>7} {'frames/s':>9} "
               f"{'kalman s':>9} {'kalman %':>8} {'vs ref':>7} {'params':>9}")
     print(header)

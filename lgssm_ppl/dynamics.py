@@ -285,11 +285,6 @@ def filter_sequential(dynamics: LinearGaussianDynamics, a: Tensor, u: Tensor,
     measurement exactly). Works for every plugin; for ``gru_filtered`` it is the only way.
     """
     batch = check_sequence(dynamics, a, u, alpha)
-    if alpha is not None and not batch:
-        # kalman.update_step does not take a 0-d alpha: filter a batch of one
-        f = filter_sequential(dynamics, a[None], u[None], alpha[None])
-        return SequentialFiltered(*(x[0] for x in f[:8]),
-                                  DynamicsState(*(None if x is None else x[0] for x in f.state)))
     Dz = dynamics.z_dim
     a = a.expand(*batch, *a.shape[-2:])
     u = u.expand(*batch, *u.shape[-2:])
