@@ -65,8 +65,15 @@ def bench_shape(name: str, steps: int, bf16: bool) -> dict:
         CollapsedLGSSM(model.dynamics, u).log_prob(a).sum().backward()
 
     kalman = _median_time(kalman_part, steps)
+    # the bound on fixed data, same weights (seed 0 before training) and same noise
+    pyro.clear_param_store()
+    torch.manual_seed(0)
+    fresh = LatentDynamicsModel(cfg)
+    with torch.no_grad():
+        torch.manual_seed(1)
+        elbo = fresh.loss_terms(x, u)["elbo"].item()
     return {"shape": name, "bf16": bf16, "step_s": step, "seq_per_s": B / step,
-            "frames_per_s": B * T / step, "kalman_s": kalman,
+            "frames_per_s": B * T / step, "kalman_s": kalman, "elbo": elbo,
             "params": sum(p.numel() for p in model.parameters())}
 
 
@@ -96,7 +103,10 @@ def main() -> None:
     for name in args.shapes:
         on, off = (next(r for r in rows if r["shape"] == name and r["bf16"] is b)
                    for b in (True, False))
-        print(f"{name}: bf16 autocast speed-up {off['step_s'] / on['step_s']:.2f}x")
+        print(f"{name}: bf16 autocast speed-up {off['step_s'] / on['step_s']:.2f}x; one-sample "
+              f"ELBO per sequence at initialisation {on['elbo']:.2f} (bf16) vs "
+              f"{off['elbo']:.2f} (fp32), relative difference "
+              f"{abs(on['elbo'] - off['elbo']) / abs(off['elbo']):.1e}")
 
 
 if __name__ == "__main__":

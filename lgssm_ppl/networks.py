@@ -88,7 +88,7 @@ class ConvEncoder(nn.Module):
         super().__init__()
         layers, c, size = [], in_channels, image_size
         for c_out in channels:
-            layers += [nn.Conv2d(c, c_out, 4, stride=2), nn.ReLU()]
+            layers += [nn.Conv2d(c, c_out, 4, stride=2), nn.ReLU(inplace=True)]
             c, size = c_out, (size - 4) // 2 + 1
             if size < 1:
                 raise ValueError(f"encoder: image_size {image_size} is too small for "
@@ -128,7 +128,7 @@ class ConvDecoder(nn.Module):
                              f"{image_size}; use image_size {size} or the 'mlp' decoder")
         layers, c = [], hidden
         for c_out, k in zip((*channels, out_channels), self.kernels):
-            layers += [nn.ConvTranspose2d(c, c_out, k, stride=2), nn.ReLU()]
+            layers += [nn.ConvTranspose2d(c, c_out, k, stride=2), nn.ReLU(inplace=True)]
             c = c_out
         self.bf16, self.hidden = bf16, hidden
         self.fc = nn.Linear(a_dim, hidden)
