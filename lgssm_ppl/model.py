@@ -232,7 +232,7 @@ class LatentDynamicsModel(nn.Module):
         return self.decoder(a)
 
     def reconstruction_error(self, x: Tensor) -> Tensor:
-        """``L_k = ||x_k - x_hat_k(a_k)||_F^2`` with ``a_k`` the encoder mean (eq. 13); ``(*b, T)``."""
+        """``L_k = ||x_k - x_hat_k(a_k)||_F^2``, ``a_k`` the encoder mean (eq. 13); ``(*b, T)``."""
         return (x - self.decode(self.encode(x)[0])).square().sum((-3, -2, -1))
 
     def alpha(self, x: Tensor, L_train: float) -> Tensor:

@@ -23,7 +23,7 @@ def test_plugins_by_name(name, cls):
 
 
 def test_unknown_dynamics_lists_known():
-    with pytest.raises(UnknownPluginError, match="gru_filtered.*gru_measurement|constant"):
+    with pytest.raises(UnknownPluginError, match="constant, gru_filtered, gru_measurement"):
         DYNAMICS.get("lstm")
 
 

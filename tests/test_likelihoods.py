@@ -35,7 +35,8 @@ def test_default_gaussian_is_summed_squared_error():
     lik = LIKELIHOODS.create("gaussian", ModelConfig())
     x, m1, m2 = torch.rand(3, 1, 1, 4, 4).unbind(0)
     d = lik(m1).log_prob(x) - lik(m2).log_prob(x)
-    torch.testing.assert_close(d, ((x - m2) ** 2).sum((-3, -2, -1)) - ((x - m1) ** 2).sum((-3, -2, -1)))
+    sse = lambda m: ((x - m) ** 2).sum((-3, -2, -1))  # noqa: E731
+    torch.testing.assert_close(d, sse(m2) - sse(m1))
 
 
 def test_learned_scale_is_a_parameter():

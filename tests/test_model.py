@@ -1,4 +1,4 @@
-"""The Pyro model/guide pair: ELBO machinery, the analytic linear-Gaussian toy, options, learning."""
+"""The Pyro model/guide pair: ELBO machinery, the analytic linear-Gaussian toy, learning."""
 import math
 
 import pyro
@@ -9,6 +9,7 @@ from pyro import poutine
 from pyro.infer import SVI, Trace_ELBO
 from torch import nn
 
+from lgssm_ppl.distributions import CollapsedLGSSM
 from lgssm_ppl.model import DeltaGuide, DiagNormalGuide, LatentDynamicsModel, ModelConfig
 from lgssm_ppl.plugins import GUIDES, UnknownPluginError
 from test_distributions import dense_gaussian
@@ -217,7 +218,6 @@ def test_linear_gaussian_toy_elbo_is_analytic():
     prior = torch.distributions.MultivariateNormal(mean_a, S)
     # log p(a | u) of the model equals the dense value
     a_test = torch.randn(3, T, Da, dtype=torch.float64)
-    from lgssm_ppl.distributions import CollapsedLGSSM
     torch.testing.assert_close(CollapsedLGSSM(dyn, u1.expand(3, T - 1, 1)).log_prob(a_test),
                                prior.log_prob(a_test.flatten(-2)))
     # closed-form ELBO

@@ -44,8 +44,8 @@ def test_decoder_equals_its_transposed_convolutions():
     torch.manual_seed(0)
     dec = ConvDecoder(2)
     a = torch.randn(2, 3, 2)
-    ref = torch.sigmoid(dec.deconv(dec.fc(a.reshape(6, 2))[..., None, None])).reshape(2, 3, 1, 64, 64)
-    torch.testing.assert_close(dec(a), ref)
+    ref = torch.sigmoid(dec.deconv(dec.fc(a.reshape(6, 2))[..., None, None]))
+    torch.testing.assert_close(dec(a), ref.reshape(2, 3, 1, 64, 64))
 
 
 def test_unsupported_sizes_are_clear_errors():
