@@ -100,6 +100,18 @@ def test_loss_terms_match_trace_elbo_with_all_weights():
         torch.testing.assert_close(t["elbo"], expected)
 
 
+@pytest.mark.parametrize("name", ["gru_filtered", "gru_measurement", "constant"])
+def test_vectorized_particles_broadcast(name):
+    """Particles as an extra batch dim left of the plate: with a deterministic (delta) guide
+    every particle gives the same bound, so the vectorised mean equals one particle."""
+    m = small_model(guide="delta", dynamics=name)
+    x, u = batch()
+    one = Trace_ELBO().loss(m.model, m.guide, x, u)
+    many = Trace_ELBO(num_particles=4, vectorize_particles=True, max_plate_nesting=1).loss(
+        m.model, m.guide, x, u)
+    assert many == pytest.approx(one, rel=1e-5)
+
+
 def test_mask_removes_frames_from_the_bound():
     """A masked frame's pixels change nothing: not reconstructed, not a measurement (alpha 0),
     not in q; and masking equals alpha = 0 for the prior."""
