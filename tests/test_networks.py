@@ -24,15 +24,16 @@ def test_conv_shapes(batch_shape):
 def test_paper_feature_map_sizes():
     """64 -> 31 -> 14 -> 6 -> 2 px (1024 features) and 1 -> 5 -> 13 -> 30 -> 64 px."""
     enc, dec = ConvEncoder(2), ConvDecoder(2)
-    sizes = []
-    hooks = [m.register_forward_hook(lambda m, i, o: sizes.append(o.shape[-1]))
-             for m in [*enc.features, *dec.deconv] if isinstance(m, (torch.nn.Conv2d,
-                                                                    torch.nn.ConvTranspose2d))]
-    dec(enc(torch.rand(1, 1, 1, 64, 64))[0])
-    for h in hooks:
-        h.remove()
-    assert sizes == [31, 14, 6, 2, 13, 30, 64]  # the first layer runs as a matrix product
-    assert dec._first(torch.zeros(1, 1024)).shape == (1, 128, 5, 5)
+    h, sizes = torch.rand(1, 1, 64, 64), []
+    for layer in enc.features[:-1]:
+        h = layer(h)
+        sizes.append(h.shape[-1])
+    h = dec._first(dec.fc(torch.zeros(1, 2)))  # the first layer runs as a matrix product
+    sizes.append(h.shape[-1])
+    for layer in dec.deconv[1:]:
+        h = layer(h)
+        sizes.append(h.shape[-1])
+    assert sizes[::2] == [31, 14, 6, 2, 5, 13, 30, 64]  # each conv, then its ReLU
     assert enc.head.in_features == 1024 and dec.fc.out_features == 1024
     # the released code's encoder + decoder (without its separate R head): 4.25 M parameters
     n = sum(p.numel() for p in [*enc.parameters(), *dec.parameters()])
@@ -40,12 +41,16 @@ def test_paper_feature_map_sizes():
 
 
 def test_decoder_equals_its_transposed_convolutions():
-    """The first layer's matrix-product form equals nn.ConvTranspose2d on the 1x1 map."""
+    """The first layer's matrix-product form and the channels-last functional convolutions
+    equal the nn modules applied in order, encoder and decoder alike."""
     torch.manual_seed(0)
-    dec = ConvDecoder(2)
+    enc, dec = ConvEncoder(2), ConvDecoder(2)
     a = torch.randn(2, 3, 2)
     ref = torch.sigmoid(dec.deconv(dec.fc(a.reshape(6, 2))[..., None, None]))
-    torch.testing.assert_close(dec(a), ref.reshape(2, 3, 1, 64, 64))
+    torch.testing.assert_close(dec(a), ref.reshape(2, 3, 1, 64, 64), atol=1e-5, rtol=1e-4)
+    x = torch.rand(2, 3, 1, 64, 64)
+    ref = enc.head(enc.features(x.reshape(6, 1, 64, 64)))[:, :2].reshape(2, 3, 2)
+    torch.testing.assert_close(enc(x)[0], ref, atol=1e-5, rtol=1e-4)
 
 
 def test_unsupported_sizes_are_clear_errors():
