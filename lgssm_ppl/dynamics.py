@@ -308,6 +308,7 @@ def filter_sequential(dynamics: LinearGaussianDynamics, a: Tensor, u: Tensor,
         out["means"].append(mean)
         out["covs"].append(cov)
         out["ll"].append(ll)
+
     def stack(key: str, dim: int, empty: tuple) -> Tensor:
         # T = 1 has no transitions: an empty (*b, 0, ...) stack
         return torch.stack(out[key], dim) if out[key] else a.new_zeros(empty)
