@@ -11,17 +11,22 @@ import importlib
 import os
 import sys
 
+# Before torch is imported by any subcommand: idle OpenMP threads that spin starve the other
+# core on small shared machines; EGL is the headless GL that works for MuJoCo here.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+os.environ.setdefault("MUJOCO_GL", "egl")
+
 from lgssm_ppl import __version__
 from lgssm_ppl.plugins import UnknownPluginError
 
 # Modules contributing subcommands, in the order `lgssm --help` lists them.
 COMMAND_MODULES = (
     "lgssm_ppl.demo",
-    "lgssm_ppl.replay",
     "lgssm_ppl.rollout",
+    "lgssm_ppl.inspect_cmd",
     "lgssm_ppl.train_cli",
     "lgssm_ppl.control",
-    "lgssm_ppl.inspect_cmd",
+    "lgssm_ppl.replay",
     "lgssm_ppl.report",
 )
 
