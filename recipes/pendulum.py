@@ -21,6 +21,11 @@ CONFIG = RunConfig(
         Q_init=0.08,  # Q = 0.08 I, fixed
         R_init=1.0,  # R = 1.0 I, constant (the heteroscedastic part enters through alpha at test time)
         init_cov=20.0,  # Sigma_1 = 20 I
+        # The paper allows a Gaussian or a Bernoulli decoder. With the summed-squared-error
+        # Gaussian the sigmoid decoder collapsed to an all-black frame within ~60 steps in two
+        # runs here (the pole covers ~2% of the pixels, and the sigmoid's gradient vanishes as
+        # the background saturates); the cross-entropy keeps a gradient of (x - x_hat).
+        likelihood="bernoulli",
     ),
     data=DataConfig(
         task="pendulum",
@@ -34,6 +39,10 @@ CONFIG = RunConfig(
         batch_size=64,
         lr=3e-4,
         clip_norm=0.5,  # per network
+        # KL weight from 0.01 to 1 over the first 600 steps, so the encoder becomes informative
+        # before the prior pulls q(a|x) towards it (without it the KL fell to ~2 nats by step 50).
+        kl_anneal_steps=600,
+        kl_anneal_start=0.01,
         # 1024 epochs of the 2048 trajectories at batch 64 = 1024 * 32 steps
         dynamics_warmup_steps=32_768,
         # the paper does not state its total; twice the warm-up lets the dynamics network train
