@@ -6,7 +6,10 @@ eq.-14 plan (horizon T = 9, direct OSQP backend). The model is the UR10 recipe's
 Du=2, the paper's network sizes), randomly initialised; the images are real UR10 renders along
 the closed-loop trajectory. Target: under 10 ms per step. One thread, as on a robot's spare
 core. Columns: median wall time per step and its 90th percentile, median CPU time of the
-thread, the medians of the step's parts (wall ms) and of the re-linearisation rounds per plan.
+thread, the medians of the step's parts (wall ms; ``lin`` and ``qp`` are the plan's
+linearisations and QP solves, summed over its rounds) and of the re-linearisation rounds per
+plan. The ``conv_bf16`` model is what the training recipes build: its conv nets use bf16 only
+in training mode, so in the controller (eval mode) it runs as fast as the fp32 one.
 Run: ``python bench/control_step.py [--steps 40] [--repeats 2]``.
 """
 from __future__ import annotations
@@ -23,17 +26,20 @@ def _measure(policy, task, steps: int) -> dict[str, np.ndarray]:
     """Run ``steps`` control steps from the first start configuration; per-step timings (ms)."""
     task.reset(state=task.start_configurations()[0])
     policy.reset(task)
-    rows = {"step": [], "cpu": [], "measure": [], "filter": [], "plan": [], "iterations": []}
+    rows = {"step": [], "cpu": [], "measure": [], "filter": [], "plan": [], "lin": [], "qp": [],
+            "iterations": []}
     for k in range(steps):
         x = task.observe()
         c0, t0 = time.thread_time(), time.perf_counter()
         u, extra = policy.act(k, x, x)
         rows["step"].append(1e3 * (time.perf_counter() - t0))
         rows["cpu"].append(1e3 * (time.thread_time() - c0))
-        timing = extra["/mpc/plan"]["timing_ms"]
+        plan = extra["/mpc/plan"]
         for key in ("measure", "filter", "plan"):
-            rows[key].append(timing[key])
-        rows["iterations"].append(extra["/mpc/plan"]["iterations"])
+            rows[key].append(plan["timing_ms"][key])
+        rows["lin"].append(1e3 * plan["linearize_time_s"])
+        rows["qp"].append(1e3 * plan["qp_time_s"])
+        rows["iterations"].append(plan["iterations"])
         task.step(u)
     # the first steps pay for lazy initialisation (allocator, OSQP workspace): drop them
     return {key: np.asarray(v[3:], float) for key, v in rows.items()}
@@ -52,13 +58,13 @@ def main() -> None:
     from lgssm_ppl.recipes.ur10 import CONFIG
 
     task = TASKS.create("ur10")
-    configs = [("alpha, conv bf16", True, True), ("alpha, conv fp32", True, False),
-               ("no alpha, conv fp32", False, False)]
+    configs = [("alpha, conv_bf16=True", True, True), ("alpha, conv_bf16=False", True, False),
+               ("no alpha", False, False)]
     print(f"UR10 shape Dz={CONFIG.model.z_dim} Da={CONFIG.model.a_dim} Du={CONFIG.model.u_dim}, "
           f"T=9, osqp backend, {args.steps - 3} timed steps x {args.repeats} runs, 1 thread")
     # On a shared machine wall time includes waiting for a core; the thread's CPU time does not.
     header = (f"{'configuration':<22} {'step ms':>8} {'p90':>6} {'cpu ms':>7} {'measure':>8} "
-              f"{'filter':>7} {'plan':>6} {'iters':>6}")
+              f"{'filter':>7} {'plan':>6} {'lin':>5} {'qp':>5} {'iters':>6}")
     print(header)
     try:
         for label, use_alpha, bf16 in configs:
@@ -72,8 +78,9 @@ def main() -> None:
             t = {key: np.concatenate([r[key] for r in runs]) for key in runs[0]}
             print(f"{label:<22} {np.median(t['step']):>8.2f} {np.percentile(t['step'], 90):>6.2f} "
                   f"{np.median(t['cpu']):>7.2f} {np.median(t['measure']):>8.2f} "
-                  f"{np.median(t['filter']):>7.2f} "
-                  f"{np.median(t['plan']):>6.2f} {np.median(t['iterations']):>6.1f}")
+                  f"{np.median(t['filter']):>7.2f} {np.median(t['plan']):>6.2f} "
+                  f"{np.median(t['lin']):>5.2f} {np.median(t['qp']):>5.2f} "
+                  f"{np.median(t['iterations']):>6.1f}")
     finally:
         task.close()
 

@@ -222,7 +222,8 @@ class MPCPolicy:
     def _measure(self, x: Tensor) -> tuple[Tensor, Tensor, Optional[Tensor], Optional[Tensor]]:
         """``x (T, C, H, W)`` -> ``a (T, Da)``, the weights used ``(T,)`` and, when ``L_train``
         is known, the reconstruction errors and novelty scores ``(T,)`` (eq. 13)."""
-        a, _ = self.model.encode(x)
+        # x passed _images' checks: the encoder itself, without model.encode's second check
+        a, _ = self.model.encoder(x)
         L = score = None
         if self.L_train is not None:
             # L_k = ||x_k - x_hat_k(a_k)||_F^2 (eq. 13) as model.reconstruction_error computes it,

@@ -85,12 +85,12 @@ class SequentialFiltered(NamedTuple):
 
 
 class Rollout(NamedTuple):
-    """Open-loop prediction: ``means (*b, H, Dz)``, ``covs (*b, H, Dz, Dz)`` of ``z``,
-    ``a_means (*b, H, Da)``, and the ``A (*b, H, Dz, Dz)``, ``B (*b, H, Dz, Du)`` that moved the
-    mean there, with the final :class:`DynamicsState`."""
+    """Open-loop prediction: ``means (*b, H, Dz)``, ``covs (*b, H, Dz, Dz)`` of ``z`` (``None``
+    for a mean-only rollout), ``a_means (*b, H, Da)``, and the ``A (*b, H, Dz, Dz)``,
+    ``B (*b, H, Dz, Du)`` that moved the mean there, with the final :class:`DynamicsState`."""
 
     means: Tensor
-    covs: Tensor
+    covs: Optional[Tensor]
     a_means: Tensor
     A: Tensor
     B: Tensor
@@ -146,9 +146,10 @@ class LinearGaussianDynamics(nn.Module):
 
     def mix(self, w: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """``(A, B, C) = sum_i w^i (A^i, B^i, C^i)`` for weights ``w (*b, K)`` (eq. 7)."""
-        return (torch.einsum("...k,kij->...ij", w, self.A_bases),
-                torch.einsum("...k,kij->...ij", w, self.B_bases),
-                torch.einsum("...k,kij->...ij", w, self.C_bases))
+        # (*b, K) @ (K, r*c): one matrix product per family, half the cost of an einsum's
+        # dispatch at the batch of one a controller runs
+        return tuple((w @ M.flatten(-2)).unflatten(-1, M.shape[-2:])
+                     for M in (self.A_bases, self.B_bases, self.C_bases))
 
     def params(self, A: Tensor, B: Tensor, C: Tensor) -> kalman.LGSSMParams:
         """:class:`kalman.LGSSMParams` with these matrices and this module's ``Q, R, Sigma_1``."""
@@ -183,9 +184,14 @@ class _GRUDynamics(LinearGaussianDynamics):
 
     def step(self, z: Tensor, a: Tensor, u: Tensor, h: Tensor
              ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        x = a if self.reads_measurement else z
-        w, h = self._run(torch.cat([x, u], -1).unsqueeze(-2), h)
-        A, B, C = self.mix(w[..., 0, :])
+        x = torch.cat([a if self.reads_measurement else z, u], -1)
+        batch, g = x.shape[:-1], self.gru
+        # one step of self.gru computed by its cell: the same numbers without nn.GRU's
+        # per-call sequence handling, which costs more than the arithmetic at batch one
+        h = torch.gru_cell(x.reshape(-1, x.shape[-1]), h.reshape(-1, h.shape[-1]),
+                           g.weight_ih_l0, g.weight_hh_l0, g.bias_ih_l0, g.bias_hh_l0)
+        h = h.reshape(*batch, h.shape[-1])
+        A, B, C = self.mix(torch.softmax(self.to_logits(h), -1))
         return A, B, C, h
 
 
@@ -321,27 +327,51 @@ def filter_sequential(dynamics: LinearGaussianDynamics, a: Tensor, u: Tensor,
                               DynamicsState(h, a_steps[-1]))
 
 
-def rollout(dynamics: LinearGaussianDynamics, mean: Tensor, cov: Tensor, state: DynamicsState,
-            u: Tensor) -> Rollout:
+def _predict_mean(mean: Tensor, A: Tensor, B: Tensor, u: Tensor, batch: torch.Size) -> Tensor:
+    """``A m + B u`` for ``mean (*b, Dz)``, ``A (*b, Dz, Dz)``, ``B (*b, Dz, Du)``,
+    ``u (*b, Du)``, each broadcast to ``batch``, with the operations
+    :func:`kalman.predict_step` uses for its mean, so that a rollout without covariances
+    follows the same trajectory bit for bit."""
+    Bu = B @ u.unsqueeze(-1)
+    Dz = mean.shape[-1]
+    # m' = A m + B u (eq. 2)
+    m = torch.baddbmm(Bu.expand(*batch, Dz, 1).reshape(-1, Dz, 1),
+                      A.expand(*batch, Dz, Dz).reshape(-1, Dz, Dz),
+                      mean.expand(*batch, Dz).reshape(-1, Dz, 1))
+    return m.reshape(*batch, Dz)
+
+
+def rollout(dynamics: LinearGaussianDynamics, mean: Tensor, cov: Optional[Tensor],
+            state: DynamicsState, u: Tensor) -> Rollout:
     """Open-loop prediction from ``N(mean (*b, Dz), cov (*b, Dz, Dz))`` under controls
     ``u (*b, H, Du)``: ``z_{k+1} ~ N(A_k m_k + B_k u_k, A_k P_k A_k^T + Q)`` with the matrices
     evaluated at the predicted mean (and predicted measurement ``C_{k+1} m_{k+1}``) — the
-    mean propagation MPC linearises around (eq. 14)."""
+    mean propagation MPC linearises around (eq. 14).
+
+    ``cov=None`` propagates the mean alone (``covs`` is then ``None``): the matrices depend on
+    the mean only, so ``means, a_means, A, B`` are the same, for about half the cost."""
     if not isinstance(u, Tensor) or u.dim() < 2 or u.shape[-1] != dynamics.u_dim:
         got = tuple(u.shape) if isinstance(u, Tensor) else type(u).__name__
         raise ValueError(f"u: got {got}, expected (*batch, H, {dynamics.u_dim})")
-    Q = dynamics.Q.to(mean.dtype)
+    Q = None if cov is None else dynamics.Q.to(mean.dtype)
+    # the GRU plugins need mean and u with one batch shape; constant dynamics broadcast them.
+    # Computed once: torch.broadcast_shapes costs more than a step's arithmetic.
+    batch = None if cov is not None else torch.broadcast_shapes(mean.shape[:-1], u.shape[:-2])
     h, a = state
     out = {k: [] for k in ("means", "covs", "a_means", "A", "B")}
     for u_k in u.unbind(-2):
         A, B, C, h = dynamics.step(mean, a, u_k, h)
-        mean, cov = kalman.predict_step(mean, cov, A, B, u_k, Q)
+        if cov is None:
+            mean = _predict_mean(mean, A, B, u_k, batch)
+        else:
+            mean, cov = kalman.predict_step(mean, cov, A, B, u_k, Q)
         a = (C @ mean.unsqueeze(-1)).squeeze(-1)
         for k, v in zip(out, (mean, cov, a, A, B)):
             out[k].append(v)
     batch = out["means"][0].shape[:-1]
     Dz = dynamics.z_dim
-    return Rollout(torch.stack(out["means"], -2), torch.stack(out["covs"], -3),
+    return Rollout(torch.stack(out["means"], -2),
+                   None if cov is None else torch.stack(out["covs"], -3),
                    torch.stack(out["a_means"], -2),
                    torch.stack([A.expand(*batch, Dz, Dz) for A in out["A"]], -3),
                    torch.stack([B.expand(*batch, Dz, dynamics.u_dim) for B in out["B"]], -3),

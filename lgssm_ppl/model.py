@@ -76,7 +76,9 @@ class ModelConfig:
     novelty: str = "paper"  # NOVELTY plugin: "paper" (eq. 13), "released"
     recon_weight: float = 1.0
     kl_weight: float = 1.0
-    conv_bf16: bool = True  # bf16 autocast for the conv nets only; the Kalman part stays fp32
+    # bf16 autocast for the conv nets during training (module.train()); in eval mode they run
+    # fp32 (more accurate, and faster for the few frames of control); the Kalman part is fp32
+    conv_bf16: bool = True
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -305,8 +307,7 @@ class LatentDynamicsModel(nn.Module):
     def linearize(self, z0: Tensor, state: DynamicsState, u_plan: Tensor
                   ) -> tuple[Tensor, Tensor]:
         """``A (*b, T, Dz, Dz)``, ``B (*b, T, Dz, Du)`` along the mean trajectory from
-        ``z0 (*b, Dz)`` under ``u_plan (*b, T, Du)``, for the MPC's QP (eq. 14)."""
-        Dz = self.config.z_dim
-        cov = torch.zeros(*z0.shape[:-1], Dz, Dz, dtype=z0.dtype, device=z0.device)
-        r = rollout(self.dynamics, z0, cov, state, u_plan)
+        ``z0 (*b, Dz)`` under ``u_plan (*b, T, Du)``, for the MPC's QP (eq. 14). The QP uses
+        the mean only, so no covariance is propagated (the same matrices as :meth:`predict`)."""
+        r = rollout(self.dynamics, z0, None, state, u_plan)
         return r.A, r.B

@@ -10,7 +10,10 @@ paper/reference-settings.md): four 4x4 stride-2 convolutions and a fully connect
 mean and log-variance of ``a``, and a linear layer to a 1x1 map followed by four stride-2
 transposed convolutions (kernels 5, 5, 6, 6) and a sigmoid. ``mlp`` is a small fully connected
 pair for toy problems and tests. With ``bf16=True`` the convolutions run under CPU bf16 autocast
-(AMX units) and their outputs are cast back to float32, so the Kalman part stays in float32.
+(AMX units) while the module is training (``module.training``) and their outputs are cast back
+to float32, so the Kalman part stays in float32; in eval mode (validation, alpha calibration,
+replay, control) they run in float32, which is more accurate and, for the few frames a
+controller encodes at a time, 2-3x faster than bf16.
 """
 from __future__ import annotations
 
@@ -71,11 +74,37 @@ def _autocast(enabled: bool):
             else contextlib.nullcontext())
 
 
-def _channels_last(layers: nn.Sequential, h: Tensor) -> Tensor:
-    """Run ``layers`` on ``h (N, C, H, W)`` with activations and weights in channels-last
-    layout, the one oneDNN's convolutions use: converted once here instead of reordered inside
-    every convolution and its backward (1.5x faster for these nets in bf16). The parameters
-    keep the default layout, so checkpoints hold contiguous tensors."""
+# Below this many frames oneDNN's convolutions and the channels-last conversions cost more than
+# they save: one frame (fp32, one thread, caches cold as in a control loop) takes 1.7 ms in the
+# encoder and 2.0 ms in the decoder's transposed convolutions with PyTorch's own kernels, 2.2
+# and 2.5 ms with oneDNN, more in channels-last; from 16 frames on, channels-last oneDNN is
+# faster (1.6x at 64 frames).
+_FEW_FRAMES = 8
+
+
+@contextlib.contextmanager
+def _native_convolutions():
+    """PyTorch's own convolution kernels instead of oneDNN's inside the block. The switch is
+    process-wide (PyTorch has no per-call choice), set and restored around the few layers."""
+    previous = torch.backends.mkldnn.enabled
+    torch.backends.mkldnn.enabled = False
+    try:
+        yield
+    finally:
+        torch.backends.mkldnn.enabled = previous
+
+
+def _convolve(layers: nn.Sequential, h: Tensor) -> Tensor:
+    """Run ``layers`` on ``h (N, C, H, W)``.
+
+    From ``_FEW_FRAMES`` frames on, activations and weights are in channels-last layout, the
+    one oneDNN's convolutions use: converted once here instead of reordered inside every
+    convolution and its backward (1.5x faster for these nets in bf16). The parameters keep the
+    default layout, so checkpoints hold contiguous tensors. Fewer frames (a controller's one
+    image) run in the default layout with PyTorch's own kernels."""
+    if h.shape[0] < _FEW_FRAMES:
+        with _native_convolutions():
+            return layers(h)
     h = h.contiguous(memory_format=torch.channels_last)
     for layer in layers:
         if isinstance(layer, (nn.Conv2d, nn.ConvTranspose2d)):
@@ -101,6 +130,7 @@ class ConvEncoder(nn.Module):
 
     For 64x64 images and channels (32, 64, 128, 256) the maps are 31, 14, 6, 2 px and the
     flattened feature has 1024 entries. ``x (*batch, T, C, H, W)`` -> two ``(*batch, T, Da)``.
+    ``bf16``: bf16 autocast of the layers while training (module docstring).
     """
 
     def __init__(self, a_dim: int, image_size: int = 64, in_channels: int = 1,
@@ -119,15 +149,16 @@ class ConvEncoder(nn.Module):
         self.head = nn.Linear(c * size * size, 2 * a_dim)
 
     def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
-        with _autocast(self.bf16):
-            h = _frames(lambda f: self.head(_channels_last(self.features, f)), x, 3)
+        with _autocast(self.bf16 and self.training):
+            h = _frames(lambda f: self.head(_convolve(self.features, f)), x, 3)
         return _gaussian_head(h, self.a_dim)
 
 
 class ConvDecoder(nn.Module):
     """The paper's decoder: linear ``Da -> 1024``, reshaped to ``(1024, 1, 1)``, transposed
     convolutions with stride 2 and kernels 5, 5, 6, 6 (ReLU between; 1 -> 5 -> 13 -> 30 -> 64 px),
-    sigmoid. ``a (*batch, T, Da)`` -> ``x_mean (*batch, T, C, 64, 64)``.
+    sigmoid. ``a (*batch, T, Da)`` -> ``x_mean (*batch, T, C, 64, 64)``. ``bf16``: bf16
+    autocast of the layers while training (module docstring).
     """
 
     kernels = (5, 5, 6, 6)
@@ -164,9 +195,9 @@ class ConvDecoder(nn.Module):
         return out.unflatten(-1, (first.out_channels, k, k))
 
     def forward(self, a: Tensor) -> Tensor:
-        with _autocast(self.bf16):
+        with _autocast(self.bf16 and self.training):
             # (N, Da) -> (N, 1024) -> (N, 128, 5, 5) -> (N, C, 64, 64)
-            logits = _frames(lambda f: _channels_last(self.deconv[1:], self._first(self.fc(f))),
+            logits = _frames(lambda f: _convolve(self.deconv[1:], self._first(self.fc(f))),
                              a, 1)
         return torch.sigmoid(logits.float())
 

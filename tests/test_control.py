@@ -24,13 +24,11 @@ from lgssm_ppl.tasks.corruptions import Corruption
 from lgssm_ppl.train import save_checkpoint
 
 L_TRAIN = 40.0
-# bf16 autocast of the conv nets is several times slower than fp32 on CPUs without bf16 units
-RUN = dataclasses.replace(SMOKE, model=dataclasses.replace(SMOKE.model, conv_bf16=False))
 
 
 def _model(dynamics="gru_filtered", seed=0):
     torch.manual_seed(seed)
-    return LatentDynamicsModel(dataclasses.replace(RUN.model, dynamics=dynamics))
+    return LatentDynamicsModel(dataclasses.replace(SMOKE.model, dynamics=dynamics))
 
 
 @pytest.fixture(scope="module")
@@ -43,7 +41,7 @@ def task():
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
     path = tmp_path_factory.mktemp("ckpt") / "checkpoint.pt"
-    save_checkpoint(path, _model(), RUN, step=0, epoch=0, L_train=L_TRAIN)
+    save_checkpoint(path, _model(), SMOKE, step=0, epoch=0, L_train=L_TRAIN)
     return path
 
 
@@ -120,6 +118,18 @@ def test_bounds_wider_than_task_rejected(task):
     policy = _policy(task, config=mpc_config_for(task, horizon=3, u_min=[-5.0], u_max=[5.0]))
     with pytest.raises(ValueError, match="exceed the task"):
         policy.reset(task)
+
+
+def test_policy_runs_bf16_trained_nets_in_fp32(task):
+    """A model configured for bf16 training is put in eval mode by the policy, so its goal
+    latent is that of an fp32 model with the same weights, to the bit."""
+    model = _model()
+    assert model.config.conv_bf16 and model.training
+    twin = LatentDynamicsModel(dataclasses.replace(model.config, conv_bf16=False))
+    twin.load_state_dict(model.state_dict())
+    z_goal = _policy(task, model).z_goal
+    assert not model.training
+    np.testing.assert_array_equal(z_goal, _policy(task, twin).z_goal)
 
 
 @pytest.mark.parametrize("dynamics", ["gru_filtered", "gru_measurement", "constant"])
@@ -380,7 +390,7 @@ def test_closed_loop_reaches_goal_ur10(tmp_path):
     configurations around the goal the loop reaches the goal image's pose and stays there."""
     task = TASKS.create("ur10")
     try:
-        config = dataclasses.replace(RUN.model, z_dim=2, a_dim=2, u_dim=2, dynamics="constant",
+        config = dataclasses.replace(SMOKE.model, z_dim=2, a_dim=2, u_dim=2, dynamics="constant",
                                      encoder="mlp", decoder="mlp", Q_init=1e-4, R_init=1e-3)
         model = LatentDynamicsModel(config, encoder=_PixelRegression(task, n=200))
         with torch.no_grad():

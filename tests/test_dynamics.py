@@ -38,6 +38,20 @@ def test_noise_covariances_positive_diagonal_and_learnable():
         DYNAMICS.create("constant", ModelConfig(Q_init=0.0))
 
 
+def test_step_is_one_step_of_the_gru():
+    """step() runs the module's GRU (its weights, gate order, hidden state) for one input."""
+    torch.manual_seed(3)
+    dyn = DYNAMICS.create("gru_filtered", CFG).double()
+    z, u = torch.randn(4, 3, dtype=torch.float64), torch.randn(4, 2, dtype=torch.float64)
+    h = torch.randn(4, 8, dtype=torch.float64)
+    A, B, C, h1 = dyn.step(z, torch.zeros(4, 2, dtype=torch.float64), u, h)
+    _, ref = dyn.gru(torch.cat([z, u], -1)[:, None], h[None])
+    torch.testing.assert_close(h1, ref[0])
+    w = torch.softmax(dyn.to_logits(ref[0]), -1)
+    for M, bases in zip((A, B, C), (dyn.A_bases, dyn.B_bases, dyn.C_bases)):
+        torch.testing.assert_close(M, torch.einsum("nk,kij->nij", w, bases))
+
+
 def test_mix_is_the_weighted_sum_of_bases():
     dyn = DYNAMICS.create("gru_filtered", CFG)
     w = torch.softmax(torch.randn(4, 5), -1)
@@ -102,3 +116,19 @@ def test_rollout_propagates_the_mean_and_covariance(name):
     assert r.a_means.shape == (3, 6, 2)
     with pytest.raises(ValueError, match="u: got"):
         rollout(dyn, m, P, f.state, torch.zeros(3, 6, 1, dtype=torch.float64))
+
+
+@pytest.mark.parametrize("name", ["gru_filtered", "gru_measurement", "constant"])
+@pytest.mark.parametrize("batch_shape", BATCH_SHAPES, ids=str)
+def test_mean_only_rollout_is_the_same_trajectory(name, batch_shape):
+    """Without covariances the rollout follows the same means and matrices bit for bit."""
+    torch.manual_seed(4)
+    dyn = DYNAMICS.create(name, CFG)
+    f = filter_sequential(dyn, torch.randn(*batch_shape, 3, 2), torch.randn(*batch_shape, 2, 2))
+    uf = torch.randn(*batch_shape, 5, 2)
+    full = rollout(dyn, f.means[..., -1, :], f.covs[..., -1, :, :], f.state, uf)
+    mean_only = rollout(dyn, f.means[..., -1, :], None, f.state, uf)
+    assert mean_only.covs is None and full.covs.shape == (*batch_shape, 5, 3, 3)
+    for key in ("means", "a_means", "A", "B"):
+        assert torch.equal(getattr(mean_only, key), getattr(full, key)), key
+    assert torch.equal(mean_only.state.a, full.state.a)

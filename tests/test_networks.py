@@ -40,17 +40,20 @@ def test_paper_feature_map_sizes():
     assert n == (544 + 32832 + 131200 + 524544 + 4100) + (3072 + 3276928 + 204864 + 73760 + 1153)
 
 
-def test_decoder_equals_its_transposed_convolutions():
-    """The first layer's matrix-product form and the channels-last functional convolutions
-    equal the nn modules applied in order, encoder and decoder alike."""
+@pytest.mark.parametrize("frames", [1, 6, 16], ids=str)
+def test_decoder_equals_its_transposed_convolutions(frames):
+    """The first layer's matrix-product form, the channels-last functional convolutions (16
+    frames) and PyTorch's own kernels (fewer) equal the nn modules applied in order, encoder
+    and decoder alike; the oneDNN switch is restored afterwards."""
     torch.manual_seed(0)
     enc, dec = ConvEncoder(2), ConvDecoder(2)
-    a = torch.randn(2, 3, 2)
-    ref = torch.sigmoid(dec.deconv(dec.fc(a.reshape(6, 2))[..., None, None]))
-    torch.testing.assert_close(dec(a), ref.reshape(2, 3, 1, 64, 64), atol=1e-5, rtol=1e-4)
-    x = torch.rand(2, 3, 1, 64, 64)
-    ref = enc.head(enc.features(x.reshape(6, 1, 64, 64)))[:, :2].reshape(2, 3, 2)
+    a = torch.randn(frames, 1, 2)
+    ref = torch.sigmoid(dec.deconv(dec.fc(a.reshape(frames, 2))[..., None, None]))
+    torch.testing.assert_close(dec(a), ref.reshape(frames, 1, 1, 64, 64), atol=1e-5, rtol=1e-4)
+    x = torch.rand(frames, 1, 1, 64, 64)
+    ref = enc.head(enc.features(x.reshape(frames, 1, 64, 64)))[:, :2].reshape(frames, 1, 2)
     torch.testing.assert_close(enc(x)[0], ref, atol=1e-5, rtol=1e-4)
+    assert torch.backends.mkldnn.enabled
 
 
 def test_unsupported_sizes_are_clear_errors():
@@ -66,11 +69,14 @@ def test_unsupported_sizes_are_clear_errors():
     assert ConvEncoder(2, image_size=48).head.in_features == 256
 
 
-def test_bf16_autocast_close_to_fp32_and_returns_fp32():
+@pytest.mark.parametrize("frames", [3, 16], ids=str)
+def test_bf16_autocast_close_to_fp32_and_returns_fp32(frames):
+    """In training mode ``bf16=True`` runs the nets in bf16 (close to, not equal to, fp32;
+    float32 out, gradients through both kernel paths); in eval mode exactly as fp32."""
     torch.manual_seed(0)
     cfg = ModelConfig(conv_bf16=False)
     enc, dec = build_encoder("conv", cfg), build_decoder("conv", cfg)
-    x = torch.rand(3, 1, 64, 64)
+    x = torch.rand(frames, 1, 64, 64)
     m32, s32 = enc(x)
     y32 = dec(m32)
     enc.bf16 = dec.bf16 = True
@@ -79,6 +85,11 @@ def test_bf16_autocast_close_to_fp32_and_returns_fp32():
     assert m16.dtype == s16.dtype == y16.dtype == torch.float32
     torch.testing.assert_close(m16, m32, atol=3e-2 * m32.abs().max().item(), rtol=0)
     torch.testing.assert_close(y16, y32, atol=1e-2, rtol=0)
+    assert not torch.equal(m16, m32) and not torch.equal(y16, y32)
+    (m16.sum() + y16.sum()).backward()
+    assert all(torch.isfinite(p.grad).all() for p in [*enc.parameters(), *dec.parameters()])
+    enc.eval(), dec.eval()
+    assert torch.equal(enc(x)[0], m32) and torch.equal(dec(m32), y32)
 
 
 def test_mlp_pair_shapes():
