@@ -273,40 +273,43 @@ def _sym(P: Tensor) -> Tensor:
     return 0.5 * (P + P.mT)
 
 
-def _predict(m: Tensor, P: Tensor, A: Tensor, Bu: Optional[Tensor], Q: Tensor):
-    """``m (N, Dz, 1)``, ``P, A, Q (N, Dz, Dz)``, ``Bu (N, Dz, 1)`` or None."""
+def _predict(m: Tensor, P: Tensor, A: Tensor, At: Tensor, Bu: Optional[Tensor], Q: Tensor):
+    """``m (N, Dz, 1)``, ``P, A, Q (N, Dz, Dz)``, ``At = A^T`` (contiguous: ``bmm`` of a
+    transposed view is slower), ``Bu (N, Dz, 1)`` or None."""
     # m' = A m + B u
     m = torch.bmm(A, m) if Bu is None else torch.baddbmm(Bu, A, m)
     # P' = A P A^T + Q
-    return m, torch.baddbmm(Q, torch.bmm(A, P), A.mT)
+    return m, torch.baddbmm(Q, torch.bmm(A, P), At)
 
 
-def _update(m: Tensor, P: Tensor, a: Tensor, C: Tensor, R: Tensor, alpha: Optional[Tensor],
+def _update(P: Tensor, C: Tensor, R: Tensor, aC: Tensor, aCt: Tensor, aR: Tensor,
             eye_z: Tensor, eye_a: Tensor):
-    """``m (N, Dz, 1)``, ``P (N, Dz, Dz)``, ``a (N, Da, 1)``, ``C (N, Da, Dz)``,
-    ``R (N, Da, Da)``, ``alpha (N, 1, 1)`` or None. Returns the filtered ``m, P`` (``P``
-    symmetric up to rounding: callers symmetrise what they hand out), the residual
-    ``r = a - C m``, ``L^{-1}`` for the Cholesky factor ``L`` of ``S' = alpha C P C^T + R``,
-    the gain ``K (N, Dz, Da)`` and the Cholesky ``info`` (nonzero where ``S'`` failed)."""
+    """The covariance half of the measurement update with ``a ~ N(C z, R / alpha)``.
+
+    ``P (N, Dz, Dz)``, ``C (N, Da, Dz)``, ``R (N, Da, Da)`` and their alpha-scaled versions
+    ``aC = alpha C``, ``aCt = (alpha C)^T`` (contiguous), ``aR = alpha R`` (the plain ones
+    where alpha is None), which a sequence computes for all steps before its loop. Returns
+    the filtered ``P`` (symmetric up to rounding: callers symmetrise what they hand out),
+    ``L^{-1}`` for the Cholesky factor ``L`` of ``S' = alpha C P C^T + R``, ``Kt = K / alpha
+    = P C^T S'^{-1} (N, Dz, Da)`` and the Cholesky ``info`` (nonzero where ``S'`` failed).
+    The caller updates the mean as ``m + Kt rho`` with ``rho = alpha (a - C m)``.
+
+    Nothing is divided by alpha, so alpha = 0 is exact: ``aC, aR, rho`` are 0 there, hence
+    ``m`` and ``P`` come back unchanged.
+    """
     CP = torch.bmm(C, P)
-    # S' = alpha C P C^T + R = alpha S, S the innovation covariance for R / alpha (eq. 12);
-    # written this way alpha = 0 needs no division
-    S = torch.baddbmm(R, CP if alpha is None else alpha * CP, C.mT)
+    # S' = alpha C P C^T + R = alpha S, S the innovation covariance for R / alpha (eq. 12)
+    S = torch.baddbmm(R, CP, aCt)
     # cholesky_ex skips a per-step synchronising check; callers check ``info`` once
     L, info = torch.linalg.cholesky_ex(S)
     L_inv = torch.linalg.solve_triangular(L, eye_a, upper=False)
-    # r = a - C m
-    r = torch.baddbmm(a, C, m, alpha=-1.0)
-    # K = P C^T S^{-1} = alpha P C^T S'^{-1} = alpha (L^{-1} C P)^T L^{-1}
+    # Kt = K / alpha = P C^T S'^{-1} = (L^{-1} C P)^T L^{-1}, K = P C^T S^{-1} the gain
     Kt = torch.bmm(torch.bmm(L_inv, CP).mT, L_inv)
-    K = Kt if alpha is None else alpha * Kt
-    # m+ = m + K r
-    m = torch.baddbmm(m, K, r)
-    # Joseph form P+ = (I - K C) P (I - K C)^T + K (R / alpha) K^T, where
-    # K (R / alpha) K^T = K R Kt^T needs no division by alpha
-    J = torch.baddbmm(eye_z, K, C, alpha=-1.0)
-    P = torch.baddbmm(torch.bmm(torch.bmm(K, R), Kt.mT), torch.bmm(J, P), J.mT)
-    return m, P, r, L_inv, K, info
+    # Joseph form P+ = (I - K C) P (I - K C)^T + K (R / alpha) K^T, with K C = Kt (alpha C)
+    # and K (R / alpha) K^T = Kt (alpha R) Kt^T: PSD by construction, no division by alpha
+    M = torch.baddbmm(eye_z, Kt, aC, alpha=-1.0)
+    P = torch.baddbmm(torch.bmm(torch.bmm(Kt, aR), Kt.mT), torch.bmm(M, P), M.mT)
+    return P, L_inv, Kt, info
 
 
 def _check_info(info: Tensor, where: str) -> None:
@@ -350,7 +353,8 @@ def predict_step(mean: Tensor, cov: Tensor, A: Tensor, B: Optional[Tensor], u: O
         shapes.append(u.shape[:-1])
         Bu = u if B is None else (B @ u.unsqueeze(-1)).squeeze(-1)
     batch = torch.broadcast_shapes(*shapes, *(() if B is None else (B.shape[:-2],)))
-    m, P = _predict(_flat(mean, batch, 1).unsqueeze(-1), _flat(cov, batch, 2), _flat(A, batch, 2),
+    A = _flat(A, batch, 2)
+    m, P = _predict(_flat(mean, batch, 1).unsqueeze(-1), _flat(cov, batch, 2), A, A.mT,
                     None if u is None else _flat(Bu, batch, 1).unsqueeze(-1), _flat(Q, batch, 2))
     Dz = m.shape[1]
     return m.reshape(*batch, Dz), _sym(P).reshape(*batch, Dz, Dz)
@@ -369,12 +373,19 @@ def update_step(mean: Tensor, cov: Tensor, a: Tensor, C: Tensor, R: Tensor,
     shapes = [mean.shape[:-1], cov.shape[:-2], a.shape[:-1], C.shape[:-2], R.shape[:-2]]
     batch = torch.broadcast_shapes(*shapes, *(() if alpha is None else (alpha.shape,)))
     Dz, Da = mean.shape[-1], a.shape[-1]
-    al = None if alpha is None else _flat(alpha, batch, 0).reshape(-1, 1, 1)
-    m = _flat(mean, batch, 1).unsqueeze(-1)
-    m, P, r, L_inv, _, info = _update(m, _flat(cov, batch, 2), _flat(a, batch, 1).unsqueeze(-1),
-                                      _flat(C, batch, 2), _flat(R, batch, 2), al,
-                                      _eye(Dz, m.shape[0], m), _eye(Da, m.shape[0], m))
+    m, C, R = _flat(mean, batch, 1).unsqueeze(-1), _flat(C, batch, 2), _flat(R, batch, 2)
+    N = m.shape[0]
+    # r = a - C m
+    r = torch.baddbmm(_flat(a, batch, 1).unsqueeze(-1), C, m, alpha=-1.0)
+    aC, aR, rho, al = C, R, r, None
+    if alpha is not None:
+        al = _flat(alpha, batch, 0).reshape(-1, 1, 1)
+        aC, aR, rho = al * C, al * R, al * r
+    P, L_inv, Kt, info = _update(_flat(cov, batch, 2), C, R, aC, aC.mT, aR, _eye(Dz, N, m),
+                                 _eye(Da, N, m))
     _check_info(info, "update_step")
+    # m+ = m + K r = m + Kt alpha r
+    m = torch.baddbmm(m, Kt, rho)
     ll = _log_lik(r, L_inv, None if al is None else al[:, 0, 0])
     return m.reshape(*batch, Dz), _sym(P).reshape(*batch, Dz, Dz), ll.reshape(batch)
 
@@ -387,6 +398,7 @@ class _Flat(NamedTuple):
 
     batch: torch.Size
     As: Sequence[Tensor]     # T-1 of (N, Dz, Dz)
+    Ats: Sequence[Tensor]    # T-1 of (N, Dz, Dz), A_k^T contiguous
     Bus: Sequence            # T-1 of (N, Dz, 1) or None
     Cs: Sequence[Tensor]     # T of (N, Da, Dz)
     Rs: Sequence[Tensor]     # T of (N, Da, Da)
@@ -394,17 +406,19 @@ class _Flat(NamedTuple):
     m0: Tensor               # (N, Dz, 1)
     P0: Tensor               # (N, Dz, Dz)
     A: Tensor                # (N, 1 or T-1, Dz, Dz)
+    C: Tensor                # (N, 1 or T, Da, Dz)
+    R: Tensor                # (N, 1 or T, Da, Da)
 
 
 def _flatten(p: LGSSMParams, batch: torch.Size, T: int, u: Optional[Tensor]) -> _Flat:
-    A = _flat(p.A, batch, 3)
+    A, C, R = _flat(p.A, batch, 3), _flat(p.C, batch, 3), _flat(p.R, batch, 3)
     Bus = (None,) * (T - 1)
     if u is not None:
         # all B_k u_k at once, added in the loop as latent offsets
         Bus = _flat(p.B @ u.unsqueeze(-1), batch, 3).unbind(1)
-    return _Flat(batch, _steps(A, T - 1), Bus, _steps(_flat(p.C, batch, 3), T),
-                 _steps(_flat(p.R, batch, 3), T), _flat(p.Q, batch, 2),
-                 _flat(p.init_mean, batch, 1).unsqueeze(-1), _flat(p.init_cov, batch, 2), A)
+    return _Flat(batch, _steps(A, T - 1), _steps(A.mT.contiguous(), T - 1), Bus, _steps(C, T),
+                 _steps(R, T), _flat(p.Q, batch, 2), _flat(p.init_mean, batch, 1).unsqueeze(-1),
+                 _flat(p.init_cov, batch, 2), A, C, R)
 
 
 def _forward(p: LGSSMParams, a: Tensor, u: Optional[Tensor], alpha: Optional[Tensor]):
@@ -416,29 +430,38 @@ def _forward(p: LGSSMParams, a: Tensor, u: Optional[Tensor], alpha: Optional[Ten
     f = _flatten(p, _batch_shape(p, *extra), T, u)
     N = f.Q.shape[0]
     eye_z, eye_a = _eye(Dz, N, f.Q), _eye(Da, N, f.Q)
-    a_k = _flat(a, f.batch, 2).unsqueeze(-1).unbind(1)
-    al = (None,) * T if alpha is None else _flat(alpha, f.batch, 1)[:, :, None, None].unbind(1)
+    a = _flat(a, f.batch, 2).unsqueeze(-1)
+    # everything alpha touches, for all steps before the loop (see _update)
+    aC, aR, aa = f.C, f.R, a
+    if alpha is not None:
+        al = _flat(alpha, f.batch, 1)[:, :, None, None]
+        aC, aR, aa = al * f.C, al * f.R, al * a
+    aCs, aCts, aRs, aas = (_steps(x, T) for x in (aC, aC.mT.contiguous(), aR, aa))
     m, P = f.m0, f.P0
-    pm, pP, ms, Ps, rs, Ls, infos = [], [], [], [], [], [], []
+    pm, pP, ms, Ps, Ls, infos = [], [], [], [], [], []
     for k in range(T):
         if k:
-            m, P = _predict(m, P, f.As[k - 1], f.Bus[k - 1], f.Q)
+            m, P = _predict(m, P, f.As[k - 1], f.Ats[k - 1], f.Bus[k - 1], f.Q)
         pm.append(m)
         pP.append(P)
-        m, P, r, L_inv, _, info = _update(m, P, a_k[k], f.Cs[k], f.Rs[k], al[k], eye_z, eye_a)
+        # rho = alpha (a - C m)
+        rho = torch.baddbmm(aas[k], aCs[k], m, alpha=-1.0)
+        P, L_inv, Kt, info = _update(P, f.Cs[k], f.Rs[k], aCs[k], aCts[k], aRs[k], eye_z, eye_a)
+        # m+ = m + K r = m + Kt alpha r
+        m = torch.baddbmm(m, Kt, rho)
         infos.append(info)
         ms.append(m)
         Ps.append(P)
-        rs.append(r)
         Ls.append(L_inv)
     _check_info(torch.stack(infos), "filter")
-    # the log-likelihood terms of all steps at once, outside the sequential loop
-    ll = _log_lik(torch.stack(rs, 1), torch.stack(Ls, 1),
+    pm = torch.stack(pm, 1)
+    # the residuals r = a - C m^- and log-likelihood terms of all steps at once, outside the
+    # sequential loop
+    ll = _log_lik(a - f.C @ pm, torch.stack(Ls, 1),
                   None if alpha is None else _flat(alpha, f.batch, 1))
     # covariances are symmetrised once, outside the loop: inside it the asymmetry stays at
     # rounding level and the Cholesky factorisations read one triangle only
-    stack = [torch.stack(ms, 1), _sym(torch.stack(Ps, 1)), torch.stack(pm, 1),
-             _sym(torch.stack(pP, 1))]
+    stack = [torch.stack(ms, 1), _sym(torch.stack(Ps, 1)), pm, _sym(torch.stack(pP, 1))]
     return f, ll.sum(-1), stack
 
 
@@ -474,8 +497,7 @@ def _backward_conditionals(f: _Flat, ms: Tensor, Ps: Tensor, pm: Tensor):
     A = f.A.expand(N, T - 1, Dz, Dz).reshape(n, Dz, Dz)
     Q = f.Q.unsqueeze(1).expand(N, T - 1, Dz, Dz).reshape(n, Dz, Dz)
     eye = _eye(Dz, n, Q)
-    _, Sigma, _, _, G, info = _update(mf, Ps[:, :-1].reshape(n, Dz, Dz), torch.zeros_like(mf),
-                                      A, Q, None, eye, eye)
+    Sigma, _, G, info = _update(Ps[:, :-1].reshape(n, Dz, Dz), A, Q, A, A.mT, Q, eye, eye)
     _check_info(info, "smoother (A P A^T + Q)")
     # b_k = m_k - G_k m^-_{k+1}
     b = torch.baddbmm(mf, G, pm[:, 1:].reshape(n, Dz, 1), alpha=-1.0)
@@ -565,8 +587,8 @@ def predict(params: LGSSMParams, z_mean: Tensor, z_cov: Tensor,
     f = _flatten(p, batch, H + 1, u)
     m, P = f.m0, f.P0
     ms, Ps = [], []
-    for A, Bu in zip(f.As, f.Bus):
-        m, P = _predict(m, P, A, Bu, f.Q)
+    for A, At, Bu in zip(f.As, f.Ats, f.Bus):
+        m, P = _predict(m, P, A, At, Bu, f.Q)
         ms.append(m)
         Ps.append(P)
     return (torch.stack(ms, 1).reshape(*batch, H, Dz),
