@@ -42,6 +42,7 @@ _EXPORTS = {
     "control_costs": "lgssm_ppl.experiments", "roc_auc": "lgssm_ppl.experiments", "mean_ci": "lgssm_ppl.experiments",
     "write_report": "lgssm_ppl.report", "write_section": "lgssm_ppl.report",
     "run_demo": "lgssm_ppl.demo",
+    "evaluate": "lgssm_ppl.evaluate",
 }
 
 __all__ = ["__version__", *_EXPORTS]

@@ -27,6 +27,7 @@ COMMAND_MODULES = (
     "lgssm_ppl.train_cli",
     "lgssm_ppl.control",
     "lgssm_ppl.replay",
+    "lgssm_ppl.evaluate",
     "lgssm_ppl.report",
 )
 

@@ -116,9 +116,8 @@ def run_demo(out_dir=None, settings: DemoSettings = FULL, seed: int = 0, progres
     Returns:
         ``{"out_dir", "seconds", "prediction": summary, "auc": {...}, "replay": {...}}``.
     """
-    import torch
-
     from lgssm_ppl import experiments as ex
+    from lgssm_ppl.evaluate import run_experiments
     from lgssm_ppl.replay import replay, write_replay_section
     from lgssm_ppl.report import write_report, write_section
     from lgssm_ppl.tasks.corruptions import Corruption
@@ -154,15 +153,9 @@ def run_demo(out_dir=None, settings: DemoSettings = FULL, seed: int = 0, progres
     L_train = meta["L_train"]
 
     # 3. experiments on the held-out episodes (obstructions scaled to the 32-px frames)
-    torch.manual_seed(seed)
     val = ex.load_episodes([out / "validation"], progress=progress)
     pconf = ex.PredictionConfig(seed=seed, options=tuple(_SMALL_OBSTRUCTION.items()))
-    prediction = ex.run_prediction_experiment(model, L_train, val, pconf, progress=progress)
-    ex.record_prediction(prediction, out)
-    ex.record_latent_structure(ex.latent_structure(model, L_train, val, seed=seed, options=_SMALL_OBSTRUCTION,
-                                                   progress=progress), out)
-    ood = ex.ood_detection(model, L_train, val, seed=seed, options=_SMALL_OBSTRUCTION, progress=progress)
-    ex.record_ood(ood, out)
+    prediction, ood = run_experiments(model, L_train, val, out, pconf, progress=progress)
 
     # 4. offline replay of the obstructed logs, with and without α
     replays = {}
@@ -189,12 +182,10 @@ def run_demo(out_dir=None, settings: DemoSettings = FULL, seed: int = 0, progres
 
 
 def _headline_table(result: dict) -> dict:
-    p, auc, rp = result["prediction"], result["auc"], result["replay"]
-    rows = [[f"20-step prediction MSE, {k}", p[k]["mse"], f"[{p[k]['low']:.4g}, {p[k]['high']:.4g}]"]
-            for k in ("corrupted, with α", "corrupted, without α", "clean, without α")]
-    rows += [["ratio without α / with α (corrupted)", p["ratio without/with α"], ""],
-             ["ratio with α / clean", p["ratio with α/clean"], ""]]
-    rows += [[f"ROC AUC of α, clean vs {k}", v, ""] for k, v in auc.items()]
+    from lgssm_ppl.evaluate import headline_rows
+
+    rp = result["replay"]
+    rows = headline_rows(result["prediction"], result["auc"])
     rows += [[f"replay of obstructed logs: filtered MSE on corrupted frames, {'with' if k == 'replay' else 'without'} α",
               v["filtered_mse_corrupted"], ""] for k, v in rp.items()]
     return {"caption": "Demo headline numbers (95% CI over validation episodes)",
