@@ -173,15 +173,15 @@ def evaluate(checkpoint, data_dir=None, out_dir=None, *, episodes: int | None = 
     model, meta = load_checkpoint(ckpt)
     run_config = meta["config"]
     trained = meta.get("data") or {}
-    root = Path(data_dir) if data_dir is not None else Path(trained.get("root", ""))
+    if data_dir is None and not trained.get("root"):
+        raise ValueError(f"{ckpt} records no episode folder; pass --data DIR")
+    root = Path(data_dir if data_dir is not None else trained["root"])
     if not root.is_dir():
         raise FileNotFoundError(f"no episode folder {str(root)!r}; pass --data DIR")
     files = sorted(root.glob("*.mcap"))
     if not files:
         raise FileNotFoundError(f"no *.mcap episode logs in {root}; pass --data with the episodes")
-    # a split of the training folder is only rebuilt from the same folder's file count
-    same_folder = data_dir is None or root.resolve() == Path(trained.get("root", "")).resolve()
-    chosen = select_episodes(files, run_config.data, split, trained.get("files") if same_folder else None)
+    chosen = select_episodes(files, run_config.data, split, trained.get("files"))
     pconf = ex.PredictionConfig(n_init=n_init, horizon=horizon, corruptions=corruptions, ci=ci, seed=seed,
                                 options=tuple(obstruction_options(run_config.model.image_size).items()))
     loaded = ex.load_episodes(chosen, progress=progress)
@@ -199,7 +199,11 @@ def evaluate(checkpoint, data_dir=None, out_dir=None, *, episodes: int | None = 
 
     calibrated = False
     if L_train is None and meta.get("L_train") is None:
-        calib_root = root if split == "val" else Path(trained.get("root", ""))
+        # α is calibrated on the training split: of DIR itself unless DIR is a held-out folder
+        calib_root = root if split == "val" else trained.get("root")
+        if calib_root is None:
+            raise ValueError(f"{ckpt} has no calibrated L̄_train and records no training folder to "
+                             "calibrate it on; pass --L-train or --data TRAINING_DIR --split val")
         print(f"lgssm evaluate: {ckpt} has no calibrated L̄_train; calibrating it on the training split of "
               f"{calib_root} (the checkpoint is rewritten with it)", file=sys.stderr)
         calibrate(ckpt, calib_root, progress=progress)

@@ -1,0 +1,104 @@
+"""Tests for lgssm_ppl.evaluate on a tiny trained pendulum model (the replay tests' fixture)."""
+from __future__ import annotations
+
+import importlib
+import json
+import shutil
+
+import pytest
+import torch
+from test_replay import tiny_run
+
+from lgssm_ppl.cli import main
+from lgssm_ppl.experiments import CONDITIONS
+
+# the module, not the function of the same name that lgssm_ppl re-exports
+ev = importlib.import_module("lgssm_ppl.evaluate")
+
+KEYS = {"checkpoint", "step", "L_train", "calibrated", "data_dir", "split", "episodes", "horizon", "skipped_short",
+        "prediction", "auc", "out_dir", "seconds"}
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("tiny-eval")
+    return {"root": root, "ckpt": tiny_run(root)}  # 8 episodes of 26 frames, 2 held out
+
+
+def _variant(ckpt, folder, edit):
+    """A copy of ``ckpt`` in ``folder`` with its saved state changed by ``edit(state)``."""
+    folder.mkdir()
+    state = torch.load(ckpt, weights_only=True)
+    edit(state)
+    torch.save(state, folder / "checkpoint.pt")
+    return folder / "checkpoint.pt"
+
+
+def test_evaluate_writes_every_promised_file_on_the_validation_split(run, capsys):
+    from lgssm_ppl.dataset import EpisodeDataset
+    from lgssm_ppl.train import load_checkpoint
+
+    out = run["root"] / "eval"
+    assert main(["evaluate", str(run["ckpt"]), "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    for row in ("20-step prediction MSE, corrupted, with α", "ratio without α / with α (corrupted)",
+                "ROC AUC of α, clean vs obstruction"):
+        assert f"| {row} |" in printed
+    assert str(out / "report.md") in printed
+    missing = [f for f in ev.EVALUATE_FILES if not (out / f).is_file()]
+    assert not missing, f"evaluate did not write {missing}"
+    report = (out / "report.md").read_text()
+    for png in (out / "figures").glob("*.png"):
+        assert f"](figures/{png.name})" in report
+
+    _, meta = load_checkpoint(run["ckpt"])
+    data = json.loads((out / "results" / "evaluate.json").read_text())["data"]
+    assert set(data) == KEYS
+    assert data["L_train"] == meta["L_train"] and data["calibrated"] is False
+    assert set(data["auc"]) == {"noise", "obstruction", "drop"}
+    s = data["prediction"]
+    assert set(CONDITIONS) <= set(s)
+    assert s["ratio without/with α"] == pytest.approx(s["corrupted, without α"]["mse"] / s["corrupted, with α"]["mse"])
+    # exactly the episodes training held out, as training's own dataset picks them
+    d = meta["config"].data
+    val = EpisodeDataset(run["root"] / "episodes", window=d.window, split="val", val_fraction=d.val_fraction,
+                         seed=d.split_seed)
+    used = json.loads((out / "results" / "prediction.json").read_text())["data"]["episodes"]
+    names = lambda paths: sorted(p.rsplit("/", 1)[-1] for p in paths)  # noqa: E731
+    assert names(used) == names(val.files[i] for i in val.episodes) and data["episodes"] == 2
+
+
+def test_evaluate_calibrates_an_uncalibrated_checkpoint_into_its_own_folder(run, capsys):
+    from lgssm_ppl.train import load_checkpoint
+
+    ckpt = _variant(run["ckpt"], run["root"] / "uncalibrated", lambda s: s.update(L_train=None))
+    assert main(["evaluate", str(ckpt), "--no-latent", "--episodes", "2", "--seed", "3"]) == 0
+    assert "has no calibrated L̄_train; calibrating" in capsys.readouterr().err
+    data = json.loads((ckpt.parent / "results" / "evaluate.json").read_text())["data"]
+    # same weights, same training split: the trained run's own L̄_train, now stored in the copy
+    L_ref = load_checkpoint(run["ckpt"])[1]["L_train"]
+    assert data["calibrated"] is True and data["L_train"] == pytest.approx(L_ref, rel=1e-5)
+    assert load_checkpoint(ckpt)[1]["L_train"] == pytest.approx(L_ref, rel=1e-5)
+    present = {f for f in ev.EVALUATE_FILES if (ckpt.parent / f).is_file()}
+    assert present == set(ev.EVALUATE_FILES) - set(ev.LATENT_FILES)
+
+
+def test_evaluate_rejects_bad_inputs_in_one_line(run, tmp_path, capsys):
+    def error(*argv):
+        assert main(["evaluate", *map(str, argv)]) == 2
+        *_, line, hint = capsys.readouterr().err.splitlines()  # progress bars may come first
+        assert line.startswith("lgssm evaluate: error: ") and hint.startswith("(set LGSSM_TRACEBACK")
+        return line
+
+    assert "does not exist" in error(tmp_path / "none.pt")
+    (tmp_path / "empty").mkdir()
+    assert "no *.mcap episode logs in" in error(run["ckpt"], "--data", tmp_path / "empty")
+    ur10 = _variant(run["ckpt"], tmp_path / "ur10", lambda s: s["config"]["data"].update(task="ur10"))
+    assert "is a 'pendulum' episode but" in error(ur10, "--out", tmp_path / "o")
+    (tmp_path / "few").mkdir()
+    for f in sorted((run["root"] / "episodes").glob("*.mcap"))[:3]:
+        shutil.copy(f, tmp_path / "few")
+    assert "holds 3 episodes but the checkpoint was trained on a folder of 8" in error(
+        run["ckpt"], "--data", tmp_path / "few", "--out", tmp_path / "o")
+    assert "have the 34 frames the prediction needs" in error(
+        run["ckpt"], "--horizon", "30", "--out", tmp_path / "o")
