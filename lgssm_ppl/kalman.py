@@ -140,6 +140,21 @@ def _check_spd(name: str, M: Tensor) -> None:
                          "definite, expected a symmetric positive-definite covariance")
 
 
+def _broadcast_shapes(*shapes: Sequence[int]) -> torch.Size:
+    """``torch.broadcast_shapes`` for the few short shapes here, in a fraction of its time
+    (it sits in every step function); raises ``RuntimeError`` like it."""
+    out = list(max(shapes, key=len))
+    n = len(out)
+    for s in shapes:
+        for i, d in enumerate(s, n - len(s)):
+            if d != out[i]:
+                if out[i] == 1:
+                    out[i] = d
+                elif d != 1:
+                    raise RuntimeError(f"shapes {shapes} do not broadcast")
+    return torch.Size(out)
+
+
 def validate_params(params: LGSSMParams, a: Optional[Tensor] = None, u: Optional[Tensor] = None,
                     alpha: Optional[Tensor] = None) -> LGSSMParams:
     """Check ``params`` (and optionally ``a (*batch, T, Da)``, ``u (*batch, T-1, Du)``,
@@ -225,7 +240,7 @@ def validate_params(params: LGSSMParams, a: Optional[Tensor] = None, u: Optional
                 raise ValueError(f"{name}: got non-finite values (NaN or inf) in a tensor of "
                                  f"shape {tuple(x.shape)}, expected finite values")
     try:
-        torch.broadcast_shapes(*batches)
+        _broadcast_shapes(*batches)
     except RuntimeError:
         shapes = ", ".join(f"{n}{tuple(x.shape)}" for n, x in tensors.items())
         raise ValueError(f"batch shapes do not broadcast: {shapes}; batch dims sit left of the "
@@ -245,7 +260,7 @@ def _batch_shape(p: LGSSMParams, *extra: torch.Size) -> torch.Size:
               p.init_mean.shape[:-1], p.init_cov.shape[:-2], *extra]
     if p.B is not None:
         shapes.append(p.B.shape[:-3])
-    return torch.broadcast_shapes(*shapes)
+    return _broadcast_shapes(*shapes)
 
 
 # The numerical cores work on flattened batches and column vectors, (N, r, c), so that every
@@ -326,7 +341,8 @@ def _log_lik(r: Tensor, L_inv: Tensor, alpha: Optional[Tensor]) -> Tensor:
     quad = (L_inv @ r).square().sum((-2, -1))
     # log N = -1/2 (Da log 2pi + log|S'| - Da log alpha + alpha r^T S'^{-1} r),
     # log|S'| = -2 sum log diag L^{-1}
-    ll = L_inv.diagonal(dim1=-2, dim2=-1).log().sum(-1) - 0.5 * Da * _LOG_2PI
+    # (log of a strided view is ten times slower than of a contiguous copy)
+    ll = L_inv.diagonal(dim1=-2, dim2=-1).contiguous().log().sum(-1) - 0.5 * Da * _LOG_2PI
     if alpha is None:
         return ll - 0.5 * quad
     keep = alpha > 0
@@ -352,7 +368,7 @@ def predict_step(mean: Tensor, cov: Tensor, A: Tensor, B: Optional[Tensor], u: O
     if u is not None:
         shapes.append(u.shape[:-1])
         Bu = u if B is None else (B @ u.unsqueeze(-1)).squeeze(-1)
-    batch = torch.broadcast_shapes(*shapes, *(() if B is None else (B.shape[:-2],)))
+    batch = _broadcast_shapes(*shapes, *(() if B is None else (B.shape[:-2],)))
     A = _flat(A, batch, 2)
     m, P = _predict(_flat(mean, batch, 1).unsqueeze(-1), _flat(cov, batch, 2), A, A.mT,
                     None if u is None else _flat(Bu, batch, 1).unsqueeze(-1), _flat(Q, batch, 2))
@@ -371,7 +387,7 @@ def update_step(mean: Tensor, cov: Tensor, a: Tensor, C: Tensor, R: Tensor,
     unchanged and ``log_lik`` is 0, exactly and with finite gradients.
     """
     shapes = [mean.shape[:-1], cov.shape[:-2], a.shape[:-1], C.shape[:-2], R.shape[:-2]]
-    batch = torch.broadcast_shapes(*shapes, *(() if alpha is None else (alpha.shape,)))
+    batch = _broadcast_shapes(*shapes, *(() if alpha is None else (alpha.shape,)))
     Dz, Da = mean.shape[-1], a.shape[-1]
     m, C, R = _flat(mean, batch, 1).unsqueeze(-1), _flat(C, batch, 2), _flat(R, batch, 2)
     N = m.shape[0]
@@ -432,11 +448,13 @@ def _forward(p: LGSSMParams, a: Tensor, u: Optional[Tensor], alpha: Optional[Ten
     eye_z, eye_a = _eye(Dz, N, f.Q), _eye(Da, N, f.Q)
     a = _flat(a, f.batch, 2).unsqueeze(-1)
     # everything alpha touches, for all steps before the loop (see _update)
-    aC, aR, aa = f.C, f.R, a
+    aCs, aRs, aas = f.Cs, f.Rs, a.unbind(1)
+    aC = f.C
     if alpha is not None:
         al = _flat(alpha, f.batch, 1)[:, :, None, None]
-        aC, aR, aa = al * f.C, al * f.R, al * a
-    aCs, aCts, aRs, aas = (_steps(x, T) for x in (aC, aC.mT.contiguous(), aR, aa))
+        aC = al * f.C
+        aCs, aRs, aas = _steps(aC, T), _steps(al * f.R, T), (al * a).unbind(1)
+    aCts = _steps(aC.mT.contiguous(), T)
     m, P = f.m0, f.P0
     pm, pP, ms, Ps, Ls, infos = [], [], [], [], [], []
     for k in range(T):
