@@ -2,8 +2,8 @@
 
 For a trained run (``lgssm train``, e.g. ``logs/pendulum/run3/checkpoint.pt``) it
 
-1. loads the checkpoint and its ``L̄_train`` (eq. 13), calibrating it first if the run left it
-   unset (a run stopped by its time budget);
+1. loads the checkpoint and its ``L̄_train`` (eq. 13); if the run left it unset (a run still
+   training, or stopped by its time budget) it calibrates a copy and leaves the file alone;
 2. picks the validation episodes of the checkpoint's own split (:func:`split_episodes` with the
    config's ``data.val_fraction`` and ``data.split_seed``, as training did), or every episode
    of a separate held-out folder (``--split all``), keeping those long enough to predict;
@@ -141,6 +141,25 @@ def _check_episodes(episodes: Sequence, run_config, ckpt) -> None:
                              f"{m.u_dim}-D controls; pass --data with episodes collected for this model")
 
 
+def _calibrated_snapshot(ckpt: Path, data_dir, progress: bool):
+    """``load_checkpoint`` of a calibrated copy of ``ckpt``, leaving ``ckpt`` itself alone.
+
+    :func:`~lgssm_ppl.train.calibrate` rewrites the file it measures; on a checkpoint that a
+    running training replaces every few minutes that write could put older weights back. The
+    copy also keeps the weights and ``L̄_train`` from one snapshot.
+    """
+    import shutil
+    import tempfile
+
+    from lgssm_ppl.train import calibrate, load_checkpoint
+
+    with tempfile.TemporaryDirectory(prefix="lgssm-evaluate-") as tmp:
+        copy = Path(tmp) / ckpt.name
+        shutil.copyfile(ckpt, copy)
+        calibrate(copy, data_dir, progress=progress)
+        return load_checkpoint(copy)
+
+
 def evaluate(checkpoint, data_dir=None, out_dir=None, *, episodes: int | None = None, seed: int = 0,
              latent: bool = True, split: str = "val", n_init: int = 4, horizon: int = 20,
              corruptions: tuple = ((2, "noise"), (4, "obstruction")), ci: str = "t",
@@ -157,7 +176,9 @@ def evaluate(checkpoint, data_dir=None, out_dir=None, *, episodes: int | None = 
         latent: draw the latent-structure figures.
         split: ``"val"`` (the checkpoint's validation split of ``data_dir``) or ``"all"``.
         n_init, horizon, corruptions, ci: :class:`~lgssm_ppl.experiments.PredictionConfig`.
-        L_train: use this ``L̄_train`` instead of the checkpoint's (no calibration).
+        L_train: use this ``L̄_train`` instead of the checkpoint's (no calibration). Without it an
+            uncalibrated checkpoint is calibrated on a copy (``calibrated`` is then true); the
+            checkpoint file is never rewritten.
 
     Returns:
         ``{"checkpoint", "step", "L_train", "calibrated", "data_dir", "split", "episodes",
@@ -166,7 +187,7 @@ def evaluate(checkpoint, data_dir=None, out_dir=None, *, episodes: int | None = 
     """
     from lgssm_ppl import experiments as ex
     from lgssm_ppl.report import write_report, write_section
-    from lgssm_ppl.train import calibrate, load_checkpoint
+    from lgssm_ppl.train import load_checkpoint
 
     t0 = time.perf_counter()
     ckpt = Path(checkpoint)
@@ -204,13 +225,12 @@ def evaluate(checkpoint, data_dir=None, out_dir=None, *, episodes: int | None = 
         if calib_root is None:
             raise ValueError(f"{ckpt} has no calibrated L̄_train and records no training folder to "
                              "calibrate it on; pass --L-train or --data TRAINING_DIR --split val")
-        print(f"lgssm evaluate: {ckpt} has no calibrated L̄_train; calibrating it on the training split of "
-              f"{calib_root} (the checkpoint is rewritten with it)", file=sys.stderr)
-        calibrate(ckpt, calib_root, progress=progress)
-        model, meta = load_checkpoint(ckpt)
-        if meta.get("L_train") is None:
-            raise ValueError(f"{ckpt} was replaced while it was being calibrated (is its training still "
-                             "running?); evaluate a copy of it")
+        print(f"lgssm evaluate: {ckpt} has no calibrated L̄_train; calibrating a copy of it on the training "
+              f"split of {calib_root}", file=sys.stderr)
+        model, meta = _calibrated_snapshot(ckpt, calib_root, progress)
+        print(f"lgssm evaluate: L̄_train = {meta['L_train']:.6g} (step {meta.get('step')}; {ckpt} is left as it "
+              f"was: pass --L-train {meta['L_train']:.6g} next time, or `lgssm calibrate` once training has "
+              "finished)", file=sys.stderr)
         calibrated = True
     L_train = float(L_train if L_train is not None else meta["L_train"])
 

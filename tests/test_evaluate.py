@@ -68,17 +68,18 @@ def test_evaluate_writes_every_promised_file_on_the_validation_split(run, capsys
     assert names(used) == names(val.files[i] for i in val.episodes) and data["episodes"] == 2
 
 
-def test_evaluate_calibrates_an_uncalibrated_checkpoint_into_its_own_folder(run, capsys):
+def test_evaluate_calibrates_a_copy_of_an_uncalibrated_checkpoint_into_its_folder(run, capsys):
     from lgssm_ppl.train import load_checkpoint
 
     ckpt = _variant(run["ckpt"], run["root"] / "uncalibrated", lambda s: s.update(L_train=None))
     assert main(["evaluate", str(ckpt), "--no-latent", "--episodes", "2", "--seed", "3"]) == 0
-    assert "has no calibrated L̄_train; calibrating" in capsys.readouterr().err
+    assert "has no calibrated L̄_train; calibrating a copy" in capsys.readouterr().err
     data = json.loads((ckpt.parent / "results" / "evaluate.json").read_text())["data"]
-    # same weights, same training split: the trained run's own L̄_train, now stored in the copy
+    # same weights, same training split: the trained run's own L̄_train
     L_ref = load_checkpoint(run["ckpt"])[1]["L_train"]
     assert data["calibrated"] is True and data["L_train"] == pytest.approx(L_ref, rel=1e-5)
-    assert load_checkpoint(ckpt)[1]["L_train"] == pytest.approx(L_ref, rel=1e-5)
+    # a running training may own the file: it is left as it was
+    assert load_checkpoint(ckpt)[1]["L_train"] is None
     present = {f for f in ev.EVALUATE_FILES if (ckpt.parent / f).is_file()}
     assert present == set(ev.EVALUATE_FILES) - set(ev.LATENT_FILES)
 
