@@ -101,16 +101,17 @@ def hmm_fwd_bwd(params, a, u):
 def time_round_robin(fns, budget_s, warm_up, clock=time.perf_counter):
     """Median seconds per call of each fn, calling them in turn until ``budget_s`` is spent
     (at least 3 rounds; 1 when one round exceeds the budget). ``warm_up[i]``: call fn i once
-    untimed first (torch allocates and caches on first calls; filterpy has nothing to warm).
-    ``clock`` times each call; the budget is always wall time."""
-    for fn, warm in zip(fns, warm_up):
-        if warm:
-            fn()
+    untimed right before each of its timed calls, so that each figure is the steady cost of
+    back-to-back calls: without it the fn timed right after filterpy's long NumPy loop finds
+    cold caches and reads slower (by about 15% in minima measured on a loaded machine).
+    filterpy has nothing to warm. ``clock`` times each call; the budget is always wall time."""
     times = [[] for _ in fns]
     start = time.perf_counter()
     rounds = 0
     while rounds < 3 or time.perf_counter() - start < budget_s:
-        for i, fn in enumerate(fns):
+        for i, (fn, warm) in enumerate(zip(fns, warm_up)):
+            if warm:
+                fn()
             t = clock()
             fn()
             times[i].append(clock() - t)

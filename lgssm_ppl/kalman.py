@@ -271,6 +271,8 @@ def _batch_shape(p: LGSSMParams, *extra: torch.Size) -> torch.Size:
 def _flat(x: Tensor, batch: torch.Size, event: int) -> Tensor:
     """``x (*b, *event)`` broadcast to ``batch`` and flattened to ``(N, *event)``."""
     tail = x.shape[x.dim() - event:]
+    if len(batch) == 1 and x.shape[:x.dim() - event] == batch:
+        return x  # already (N, *event): skip two view ops, this sits in every step function
     return x.expand((*batch, *tail)).reshape(-1, *tail)
 
 
