@@ -6,10 +6,13 @@ and ``lgssm --help`` stay fast.
 from __future__ import annotations
 
 import importlib
+import importlib.util
 
 __version__ = "0.1.0"
 
-# public name -> module that defines it
+# public name -> "module" that defines it under that name, or "module:name" for an alias.
+# No public name equals a submodule's name (``lgssm_ppl.replay`` is the module; importing it
+# would otherwise replace a function exported as ``replay``).
 _EXPORTS = {
     "Registry": "lgssm_ppl.plugins",
     "UnknownPluginError": "lgssm_ppl.plugins",
@@ -36,23 +39,27 @@ _EXPORTS = {
     "RunConfig": "lgssm_ppl.config", "DataConfig": "lgssm_ppl.config", "TrainConfig": "lgssm_ppl.config",
     "load_recipe": "lgssm_ppl.config",
     "train_model": "lgssm_ppl.train", "calibrate": "lgssm_ppl.train", "load_checkpoint": "lgssm_ppl.train",
-    "replay": "lgssm_ppl.replay", "replay_episode": "lgssm_ppl.replay",
+    "replay_logs": "lgssm_ppl.replay:replay", "replay_episode": "lgssm_ppl.replay",
     "run_prediction_experiment": "lgssm_ppl.experiments", "PredictionConfig": "lgssm_ppl.experiments",
     "latent_structure": "lgssm_ppl.experiments", "ood_detection": "lgssm_ppl.experiments",
     "control_costs": "lgssm_ppl.experiments", "roc_auc": "lgssm_ppl.experiments", "mean_ci": "lgssm_ppl.experiments",
     "write_report": "lgssm_ppl.report", "write_section": "lgssm_ppl.report",
     "run_demo": "lgssm_ppl.demo",
-    "evaluate": "lgssm_ppl.evaluate",
+    "evaluate_checkpoint": "lgssm_ppl.evaluate:evaluate",
 }
 
 __all__ = ["__version__", *_EXPORTS]
 
 
 def __getattr__(name: str):
-    module = _EXPORTS.get(name)
-    if module is None:
+    target = _EXPORTS.get(name)
+    if target is None:
+        # submodules (``lgssm_ppl.kalman.filter``) load on first use too
+        if importlib.util.find_spec(f"{__name__}.{name}") is not None:
+            return importlib.import_module(f"{__name__}.{name}")
         raise AttributeError(f"module 'lgssm_ppl' has no attribute {name!r}")
-    value = getattr(importlib.import_module(module), name)
+    module, _, attr = target.partition(":")
+    value = getattr(importlib.import_module(module), attr or name)
     globals()[name] = value
     return value
 

@@ -18,3 +18,15 @@ def test_help_lists_commands():
         [sys.executable, "-m", "lgssm_ppl", "--help"], capture_output=True, text=True, check=True
     ).stdout
     assert "usage: lgssm" in out
+
+
+def test_public_names_resolve_and_do_not_shadow_submodules():
+    import importlib
+    import pkgutil
+
+    submodules = {m.name for m in pkgutil.iter_modules(lgssm_ppl.__path__)}
+    for name, target in lgssm_ppl._EXPORTS.items():
+        assert name not in submodules, f"export {name!r} would be replaced by the submodule"
+        module, _, attr = target.partition(":")
+        assert getattr(lgssm_ppl, name) is getattr(importlib.import_module(module), attr or name)
+    assert lgssm_ppl.kalman.filter is importlib.import_module("lgssm_ppl.kalman").filter
