@@ -33,6 +33,8 @@ class DemoSettings:
         corrupted_episodes: held-out episodes logged with obstructions, for the replay.
         train_seconds: wall-clock training budget (the run checkpoints when it is spent).
         max_steps: upper bound on optimiser steps.
+        kl_anneal_steps: steps over which the KL weight rises from 0.01 to 1.
+        dynamics_warmup_steps: steps before the dynamics (mixing) network joins.
         workers: collection processes.
     """
 
@@ -41,14 +43,19 @@ class DemoSettings:
     corrupted_episodes: int
     train_seconds: float
     max_steps: int
+    kl_anneal_steps: int
+    dynamics_warmup_steps: int
     workers: int = 2
 
 
-# ~1.5 min collection, 6.5 min training, ~1 min experiments on 2 cores.
+# ~1.5 min collection, 6.5 min training, ~1 min experiments on 2 cores. A step of the demo
+# model (32 windows of 16 frames) costs ~0.08 s of one idle core, so the 390 s reach a few
+# thousand steps: the KL weight is 1 from step 500 and the dynamics network trains for most of
+# the run. On a loaded machine the fixed time budget buys fewer steps (the schedule is in steps).
 FULL = DemoSettings(train_episodes=384, val_episodes=48, corrupted_episodes=8, train_seconds=390.0,
-                    max_steps=20_000)
+                    max_steps=20_000, kl_anneal_steps=500, dynamics_warmup_steps=1000)
 QUICK = DemoSettings(train_episodes=24, val_episodes=8, corrupted_episodes=3, train_seconds=35.0,
-                     max_steps=400)
+                     max_steps=400, kl_anneal_steps=50, dynamics_warmup_steps=100)
 
 # Files every demo run writes, relative to its folder (the test checks them all).
 DEMO_FILES = (
@@ -79,10 +86,11 @@ _SMALL_OBSTRUCTION = {"min_side": 6, "max_side": 23, "max_offset": 11}
 def demo_config(settings: DemoSettings, name: str = "demo"):
     """The ``pendulum`` recipe shrunk to train visibly within minutes on a CPU.
 
-    The paper's conv nets need 64x64 frames and ~1 s per step on 2 cores; 32x32 frames with the
-    fully connected encoder/decoder keep the pendulum's bob visible at a fraction of the cost,
-    so the few minutes go to the dynamics. Windows of 8 frames (4 initial + 4 predicted in the
-    KL's sense), 8 base matrices, a 32-unit GRU, and a larger learning rate for the short run.
+    The paper's conv nets need 64x64 frames and ~1.4 s per step (batch 64 x 16 frames, one
+    thread), so the demo's budget would buy a few hundred steps; 32x32 frames with the fully
+    connected encoder/decoder keep the pendulum's pole visible, and a step of 32 windows of 16
+    frames costs ~0.08 s, so the minutes go to thousands of steps. 8 base matrices and a 32-unit GRU; windows of 16 frames
+    as in the paper, so the dynamics are fitted over the stretch the 20-step prediction needs.
     """
     from lgssm_ppl.config import load_recipe
 
@@ -92,14 +100,20 @@ def demo_config(settings: DemoSettings, name: str = "demo"):
         "model.encoder=mlp", "model.decoder=mlp",
         "model.num_bases=8", "model.rnn_hidden=32",
         "model.conv_bf16=false",
+        # cross-entropy keeps a gradient of (x - x_hat) on the few pole pixels; the summed squared
+        # error's sigmoid gradient vanished and the decoder settled on the average frame
+        "model.likelihood=bernoulli",
         f"data.episodes={settings.train_episodes}", f"data.frames={_FRAMES}",
-        "data.window=8", "data.stride=4", "data.val_fraction=0.1",
-        "train.batch_size=32", "train.lr=2e-3",
+        "data.window=16", "data.stride=2", "data.val_fraction=0.1",
+        # 1e-3, not the paper's 3e-4: that rate is sized for 65k steps of 6.4 M conv parameters,
+        # while these ~0.1 M parameters get a few thousand steps and must settle in the first
+        # few hundred, before the KL weight reaches 1 and the dynamics network joins
+        "train.batch_size=32", "train.lr=1e-3",
         f"train.max_steps={settings.max_steps}", f"train.max_time_s={settings.train_seconds}",
-        # the dynamics network joins after the first quarter of the budget's likely steps
-        f"train.dynamics_warmup_steps={max(1, settings.max_steps // 40)}",
-        "train.kl_anneal_steps=50", "train.kl_anneal_start=0.1",
-        "train.eval_every=100", "train.val_size=64", "train.checkpoint_every=100", "train.log_every=10",
+        f"train.dynamics_warmup_steps={settings.dynamics_warmup_steps}",
+        # KL weight from 0.01: the encoder becomes informative before the prior pulls q(a|x) in
+        f"train.kl_anneal_steps={settings.kl_anneal_steps}", "train.kl_anneal_start=0.01",
+        "train.eval_every=250", "train.val_size=64", "train.checkpoint_every=250", "train.log_every=10",
     ])
 
 

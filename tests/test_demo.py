@@ -39,3 +39,10 @@ def test_demo_config_is_the_pendulum_recipe_shrunk():
                                                                   paper.model.u_dim)
     assert cfg.train.max_time_s == demo.QUICK.train_seconds and cfg.data.episodes == demo.QUICK.train_episodes
     assert cfg.model.image_size == cfg.data.image_size == 32
+    # the Gaussian/SSE decoder collapsed to the average frame in the demo; cross-entropy with the
+    # KL annealed in, finished before the dynamics network joins, is what learns here
+    for settings in (demo.QUICK, demo.FULL):
+        t = demo.demo_config(settings).train
+        assert demo.demo_config(settings).model.likelihood == "bernoulli"
+        assert t.kl_scale(0) < 0.1 and t.kl_scale(t.kl_anneal_steps) == 1.0
+        assert 0 < t.kl_anneal_steps <= t.dynamics_warmup_steps < t.max_steps
