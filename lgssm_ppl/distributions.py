@@ -62,7 +62,7 @@ class CollapsedLGSSM(dist.TorchDistribution):
                              f"the measurements first; {type(dynamics).__name__} runs inside "
                              "the filter (use parallel=None)")
         T = u.shape[-2] + 1
-        # a placeholder measurement checks u and alpha against the dynamics' sizes
+        # a zero measurement sequence of the right shape checks u and alpha against the dynamics
         check_sequence(dynamics, u.new_zeros(T, dynamics.a_dim), u, alpha)
         batch_shape = u.shape[:-2] if alpha is None else torch.broadcast_shapes(
             u.shape[:-2], alpha.shape[:-1])
