@@ -87,15 +87,19 @@ class Task(abc.ABC):
     def state(self) -> np.ndarray:
         """Ground truth, float64 ``(len(state_names),)``; for evaluation only."""
 
-    @property
-    @abc.abstractmethod
-    def action_low(self) -> np.ndarray:
-        """Lower control bound, float64 ``(Du,)``."""
+    # Subclasses set the bounds ``self._low`` and ``self._high`` (float64 ``(Du,)``) in __init__.
+    _low: np.ndarray
+    _high: np.ndarray
 
     @property
-    @abc.abstractmethod
+    def action_low(self) -> np.ndarray:
+        """Lower control bound, float64 ``(Du,)`` (a copy)."""
+        return self._low.copy()
+
+    @property
     def action_high(self) -> np.ndarray:
-        """Upper control bound, float64 ``(Du,)``."""
+        """Upper control bound, float64 ``(Du,)`` (a copy)."""
+        return self._high.copy()
 
     @abc.abstractmethod
     def exploration_policy(self, rng: np.random.Generator) -> Callable[[int], np.ndarray]:

@@ -132,14 +132,6 @@ class PendulumTask(Task):
     def state(self) -> np.ndarray:
         return np.array([_wrap(self._data.qpos[0]), float(self._data.qvel[0])])
 
-    @property
-    def action_low(self) -> np.ndarray:
-        return self._low.copy()
-
-    @property
-    def action_high(self) -> np.ndarray:
-        return self._high.copy()
-
     def exploration_policy(self, rng: np.random.Generator):
         return gaussian_exploration(rng, self._exploration_std, self._low, self._high,
                                     repeat=_ACTION_REPEAT)

@@ -187,14 +187,6 @@ class UR10ReacherTask(Task):
         """All six joint angles, float64 ``(6,)`` rad (joints 1..6)."""
         return self.data.qpos[self._qpos].copy()
 
-    @property
-    def action_low(self) -> np.ndarray:
-        return self._low.copy()
-
-    @property
-    def action_high(self) -> np.ndarray:
-        return self._high.copy()
-
     def exploration_policy(self, rng: np.random.Generator) -> Callable[[int], np.ndarray]:
         """``u ~ N(0, 0.1² I)`` rad/s held for 3 steps, clipped to ±0.5 rad/s."""
         return gaussian_exploration(
