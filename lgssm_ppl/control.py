@@ -57,6 +57,9 @@ __all__ = [
 ]
 
 
+# MPC cost spaces of MPCPolicy
+COSTS = ("latent", "measurement")
+
 # Section IV-B: 24 control steps of 0.5 s, horizon 9, Q_mpc = R_mpc = I.
 DEFAULT_STEPS = 24
 DEFAULT_HORIZON = 9
@@ -160,6 +163,11 @@ class MPCPolicy:
             must lie within the task's.
         use_alpha: weigh measurements by eq. 13 (the paper's "with"), or use alpha = 1.
         history: ``T_i``, frames filtered before the first plan (>= 1).
+        cost: ``"latent"`` (eq. 14 as in the paper: ``Q_mpc`` weighs ``z - z_g``) or
+            ``"measurement"`` (``Q = C_g^T Q_mpc C_g + 1e-3 I`` with ``C_g`` the measurement
+            matrix at the goal: distance in the measurement space ``a``, which ignores latent
+            directions the images do not determine; ``Q_mpc`` must then be a scalar or
+            ``(Da,)``/``(Da, Da)``).
 
     Call :meth:`set_goal` before the first episode (the goal latent stays until set again).
 
@@ -175,8 +183,10 @@ class MPCPolicy:
     name = "latent_mpc"
 
     def __init__(self, model, L_train: Optional[float], mpc_config: MPCConfig,
-                 use_alpha: bool = True, history: int = 1):
+                 use_alpha: bool = True, history: int = 1, cost: str = "latent"):
         c = model.config
+        if cost not in COSTS:
+            raise ValueError(f"cost: expected one of {COSTS}, got {cost!r}")
         if not isinstance(mpc_config, MPCConfig):
             raise ValueError(f"mpc_config: expected an MPCConfig, got {type(mpc_config).__name__}")
         if not isinstance(history, (int, np.integer)) or isinstance(history, bool) or history < 1:
@@ -192,6 +202,7 @@ class MPCPolicy:
         self.L_train = None if L_train is None else float(L_train)
         self.use_alpha = bool(use_alpha)
         self.history = int(history)
+        self.cost = cost
         self.mpc = LatentMPC(c.z_dim, c.u_dim, mpc_config)
         self.config = mpc_config
         self.z_goal: Optional[np.ndarray] = None
@@ -252,6 +263,18 @@ class MPCPolicy:
         u = torch.zeros(1, x.shape[0] - 1, self.model.config.u_dim, dtype=a.dtype)
         post = self.model.filter(a[None], u, weight[None])
         self.z_goal = post.means[0, -1].double().numpy().copy()
+        if self.cost == "measurement":
+            C = post.C[0, -1].double().numpy()  # (Da, Dz)
+            Qa = np.asarray(self.config.Q_mpc, float)
+            Qa = Qa * np.eye(C.shape[0]) if Qa.ndim == 0 else np.diag(Qa) if Qa.ndim == 1 else Qa
+            if Qa.shape != (C.shape[0], C.shape[0]):
+                raise ValueError(f"cost='measurement' weighs a ({C.shape[0]} dims): Q_mpc must "
+                                 f"be a scalar, ({C.shape[0]},) or {C.shape[0]}x{C.shape[0]}, "
+                                 f"got shape {Qa.shape}")
+            # a small ridge keeps the QP strictly convex in the directions C_g does not see
+            Q = C.T @ Qa @ C + 1e-3 * np.eye(C.shape[1])
+            self.mpc = LatentMPC(C.shape[1], self.model.config.u_dim,
+                                 dataclasses.replace(self.config, Q_mpc=Q))
         return self.z_goal
 
     def reset(self, task) -> None:
@@ -469,6 +492,7 @@ def _episode_metadata(policy: MPCPolicy, ckpt_hash: str, ckpt_path: str, goal: n
         "use_alpha": policy.use_alpha,
         "L_train": policy.L_train,
         "history": policy.history,
+        "cost": policy.cost,
         "goal_state": goal.tolist(),
         "goal_frames": int(goal_frames),
         "z_goal": policy.z_goal.tolist(),
@@ -528,6 +552,7 @@ def _run_one(task, recorder: _Recorder, goal: np.ndarray, goal_frames: int, step
 def run_control(ckpt: str | os.PathLike, task_name: str, out_dir: str | os.PathLike,
                 episodes: Optional[int] = None, steps: int = DEFAULT_STEPS, seed: int = 0,
                 goal=None, corruption=None, use_alpha: bool = True, history: int = 1,
+                cost: str = "latent",
                 goal_frames: int = DEFAULT_GOAL_FRAMES, mpc_overrides: Optional[dict] = None,
                 task_options: Optional[dict] = None, progress: bool = True) -> list[dict]:
     """Closed-loop episodes logged to ``out_dir/control/episode_NNNNN.mcap``.
@@ -556,7 +581,7 @@ def run_control(ckpt: str | os.PathLike, task_name: str, out_dir: str | os.PathL
             raise ValueError(f"need episodes >= 1 and steps >= 1, got {episodes} and {steps}")
         goal = _goal_state(task, goal)
         policy = MPCPolicy(model, L_train, mpc_config_for(task, **(mpc_overrides or {})),
-                           use_alpha=use_alpha, history=history)
+                           use_alpha=use_alpha, history=history, cost=cost)
         recorder = _Recorder(policy)
         out = os.path.join(os.fspath(out_dir), "control")
         rows = []
@@ -577,7 +602,7 @@ def run_control_experiment(ckpt: str | os.PathLike, task: str = "ur10",
                            occlusion_classes: Sequence[tuple[int, int]] = DEFAULT_CLASSES,
                            repeats: int = 5, out_dir: str | os.PathLike = "logs/control_experiment",
                            seed: int = 0, steps: int = DEFAULT_STEPS, goal=None,
-                           kind: str = "obstruction", history: int = 1,
+                           kind: str = "obstruction", history: int = 1, cost: str = "latent",
                            goal_frames: int = DEFAULT_GOAL_FRAMES,
                            mpc_overrides: Optional[dict] = None, progress: bool = True
                            ) -> list[dict]:
@@ -621,7 +646,8 @@ def run_control_experiment(ckpt: str | os.PathLike, task: str = "ur10",
         goal = _goal_state(env, goal)
         config = mpc_config_for(env, **(mpc_overrides or {}))
         recorders = {flag: _Recorder(MPCPolicy(model, L_train, config, use_alpha=flag,
-                                               history=history)) for flag in (True, False)}
+                                               history=history, cost=cost))
+                     for flag in (True, False)}
         jobs = [(t, c, r) for t in range(len(trials)) for c in range(len(occlusion_classes))
                 for r in range(repeats)]
         bar = tqdm(total=2 * len(jobs), desc=f"control experiment {task}", unit="ep",
@@ -720,13 +746,14 @@ def _cli_control(args: argparse.Namespace) -> int:
             args.checkpoint, args.task, occlusion_classes=_classes(args.classes),
             repeats=args.repeats, out_dir=out, seed=args.seed, steps=args.steps, goal=goal,
             kind=corruption.kind if corruption else "obstruction", history=args.history,
-            goal_frames=args.goal_frames, mpc_overrides=overrides)
+            cost=args.cost, goal_frames=args.goal_frames, mpc_overrides=overrides)
         print(format_experiment(rows))
         return 0
     rows = run_control(
         args.checkpoint, args.task, out, episodes=args.episodes, steps=args.steps,
         seed=args.seed, goal=goal, corruption=corruption, use_alpha=not args.no_alpha,
-        history=args.history, goal_frames=args.goal_frames, mpc_overrides=overrides)
+        history=args.history, cost=args.cost, goal_frames=args.goal_frames,
+        mpc_overrides=overrides)
     print(format_table(rows))
     return 0
 
@@ -767,6 +794,9 @@ def add_cli(subparsers) -> None:
                         "controller: --horizon 3 --action-repeat 3; default 1)")
     p.add_argument("--max-iters", type=int, default=10,
                    help="re-linearisation rounds per plan (default 10)")
+    p.add_argument("--cost", choices=COSTS, default="latent",
+                   help="eq. 14 on the latent z (the paper's, default) or on the measurement "
+                        "a = C_g z at the goal")
     p.add_argument("--history", type=int, default=1,
                    help="frames filtered before the first plan, T_i (default 1)")
     p.add_argument("--goal-frames", type=int, default=DEFAULT_GOAL_FRAMES,

@@ -426,3 +426,21 @@ def test_cli_experiment_table(checkpoint, tmp_path, capsys):
             for flag, cost in ((True, 1.0), (False, 3.0), (True, 4.0), (False, 2.0))]
     table = format_experiment(rows).splitlines()
     assert table[1].split() == ["1", "2", "2", "2.5000", "2.5000", "0.50"]
+
+
+def test_measurement_cost_weighs_the_goal_measurement(task):
+    """cost='measurement' plans on a = C_g z: its QP cost of a plan equals the latent QP's with
+    Q = C_g^T C_g + 1e-3 I, which is what a direct LatentMPC with that Q returns."""
+    model = _model()
+    policy = _policy(task, model=model, cost="measurement")
+    x = torch.tensor(goal_images(task, task.goal_state(), 3))[None]
+    with torch.no_grad():
+        a, _ = model.encode(x)
+        alpha = model.alpha(x, L_TRAIN)  # the goal frames are weighed like observations
+        C = model.filter(a, torch.zeros(1, 2, model.config.u_dim), alpha).C[0, -1]
+        C = C.double().numpy()
+    np.testing.assert_allclose(policy.mpc.Q, C.T @ C + 1e-3 * np.eye(C.shape[1]), rtol=1e-6)
+    latent = _policy(task, model=model)
+    np.testing.assert_array_equal(latent.mpc.Q, np.eye(model.config.z_dim))
+    with pytest.raises(ValueError, match="cost: expected one of"):
+        _policy(task, model=model, cost="pixels")
