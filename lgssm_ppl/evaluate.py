@@ -83,6 +83,10 @@ def run_experiments(model, L_train: float, episodes: Sequence, run_dir, config, 
         ex.record_latent_structure(ex.latent_structure(model, L_train, episodes, n_init=config.n_init,
                                                        horizon=config.horizon, seed=config.seed,
                                                        options=options, progress=progress), run_dir)
+    else:
+        # an earlier run's latent results would otherwise appear in this run's report
+        for rel in LATENT_FILES:
+            Path(run_dir, rel).unlink(missing_ok=True)
     ood = ex.ood_detection(model, L_train, episodes, seed=config.seed, options=options, progress=progress)
     ex.record_ood(ood, run_dir)
     return prediction, ood

@@ -72,6 +72,9 @@ def test_evaluate_calibrates_a_copy_of_an_uncalibrated_checkpoint_into_its_folde
     from lgssm_ppl.train import load_checkpoint
 
     ckpt = _variant(run["ckpt"], run["root"] / "uncalibrated", lambda s: s.update(L_train=None))
+    stale = ckpt.parent / "results" / "latent.json"  # an earlier run's, not this one's
+    stale.parent.mkdir(parents=True, exist_ok=True)
+    stale.write_text("{}")
     assert main(["evaluate", str(ckpt), "--no-latent", "--episodes", "2", "--seed", "3"]) == 0
     assert "has no calibrated L̄_train; calibrating a copy" in capsys.readouterr().err
     data = json.loads((ckpt.parent / "results" / "evaluate.json").read_text())["data"]
