@@ -49,6 +49,7 @@ class Registry:
         self.group = group
         self._builtin_modules = tuple(builtin_modules)
         self._plugins: dict[str, Any] = {}
+        self._broken: dict[str, Exception] = {}  # built-in module -> why it failed to import
         self._loaded = False
 
     def register(self, name: str, obj: Any = None) -> Callable[[Any], Any] | Any:
@@ -69,7 +70,12 @@ class Registry:
             return
         self._loaded = True
         for module in self._builtin_modules:
-            importlib.import_module(module)
+            # one broken plugin module (a missing optional dependency, say) must not hide the
+            # others; its error is reported when a name it would have provided is asked for
+            try:
+                importlib.import_module(module)
+            except Exception as err:  # noqa: BLE001 - reported in get()
+                self._broken[module] = err
         for ep in entry_points(group=self.group):
             if ep.name not in self._plugins:
                 self._plugins[ep.name] = ep  # resolved lazily in get()
@@ -83,10 +89,12 @@ class Registry:
         """The plugin registered as ``name``."""
         self._load()
         if name not in self._plugins:
+            broken = "".join(f" Built-in module {m} failed to import ({type(e).__name__}: {e})."
+                             for m, e in self._broken.items())
             raise UnknownPluginError(
                 f"unknown {self.family} {name!r}; known {self.family} plugins: "
                 f"{', '.join(self.names()) or '(none)'}. Third-party plugins register under "
-                f"the entry-point group {self.group!r}."
+                f"the entry-point group {self.group!r}.{broken}"
             )
         obj = self._plugins[name]
         if hasattr(obj, "load") and hasattr(obj, "group"):  # an EntryPoint

@@ -56,3 +56,21 @@ def test_entry_point_plugin_is_found(tmp_path, monkeypatch):
 
 def test_families_exist():
     assert set(REGISTRIES) == {"guide", "likelihood", "dynamics", "novelty", "task"}
+
+
+def test_a_broken_builtin_module_does_not_hide_the_others(tmp_path, monkeypatch):
+    (tmp_path / "good_widgets.py").write_text(
+        "from tests_registry_holder import REG\nREG.register('round', int)\n")
+    (tmp_path / "bad_widgets.py").write_text("import a_module_that_does_not_exist\n")
+    reg = Registry("widget", "lgssm_ppl.test_widgets", ["bad_widgets", "good_widgets"])
+    holder = tmp_path / "tests_registry_holder.py"
+    holder.write_text("REG = None\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    import tests_registry_holder
+
+    tests_registry_holder.REG = reg
+    assert reg.get("round") is int
+    with pytest.raises(UnknownPluginError, match="bad_widgets failed to import.*a_module_that"):
+        reg.get("square")
+    for m in ("good_widgets", "bad_widgets", "tests_registry_holder"):
+        sys.modules.pop(m, None)
