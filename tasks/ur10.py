@@ -66,6 +66,11 @@ _LUMA = np.array([0.299, 0.587, 0.114], dtype=np.float32)
 class UR10ReacherTask(Task):
     """Velocity control of UR10 joints 2 and 3 from 64x64 grayscale side views.
 
+    Args:
+        image_size: image side in pixels (64 in the paper).
+        exploration_std: std of the exploration speeds in rad/s (default 0.1, the released
+            collection script's; wider exploration shows the model the speeds MPC commands).
+
     Attributes:
         model, data: the ``mujoco.MjModel`` / ``mujoco.MjData`` being simulated (read them; the
             task owns writes).
@@ -77,8 +82,13 @@ class UR10ReacherTask(Task):
     control_period = 0.5
     episode_length = 15
 
-    def __init__(self, image_size: int = 64, **options):
+    def __init__(self, image_size: int = 64, exploration_std: float | None = None, **options):
         super().__init__(image_size, **options)
+        std = EXPLORATION_STD if exploration_std is None else exploration_std
+        if not (isinstance(std, (int, float, np.floating)) and 0 < float(std) <= SPEED_LIMIT):
+            raise ValueError(f"exploration_std: got {exploration_std!r}, expected a speed in "
+                             f"(0, {SPEED_LIMIT}] rad/s (default {EXPLORATION_STD})")
+        self._exploration_std = np.full(2, float(std))
         self.model = mujoco.MjModel.from_xml_path(str(SCENE_XML))
         self.data = mujoco.MjData(self.model)
         m = self.model
@@ -188,9 +198,10 @@ class UR10ReacherTask(Task):
         return self.data.qpos[self._qpos].copy()
 
     def exploration_policy(self, rng: np.random.Generator) -> Callable[[int], np.ndarray]:
-        """``u ~ N(0, 0.1² I)`` rad/s held for 3 steps, clipped to ±0.5 rad/s."""
+        """``u ~ N(0, s² I)`` rad/s held for 3 steps, clipped to ±0.5 rad/s; ``s`` is the
+        ``exploration_std`` option (0.1 by default, as the released collection script)."""
         return gaussian_exploration(
-            rng, np.full(2, EXPLORATION_STD), self._low, self._high, repeat=ACTION_REPEAT
+            rng, self._exploration_std, self._low, self._high, repeat=ACTION_REPEAT
         )
 
     def goal_state(self) -> np.ndarray:

@@ -263,6 +263,21 @@ def test_exploration_is_held_gaussian_within_bounds(task):
     assert np.all(np.abs(u) <= 0.5)
 
 
+def test_wider_exploration_option_and_its_validation():
+    wide = TASKS.create("ur10", exploration_std=0.2)
+    try:
+        policy = wide.exploration_policy(np.random.default_rng(0))
+        draws = np.stack([policy(k) for k in range(3 * 2000)])[0::3]
+        # the clip at the 0.5 rad/s speed limit (2.5 sigma) barely narrows the spread
+        np.testing.assert_allclose(draws.std(axis=0), 0.2, rtol=0.06)
+        assert np.all(np.abs(draws) <= 0.5) and np.any(np.abs(draws) == 0.5)
+    finally:
+        wide.close()
+    for bad in (0.0, -0.1, 0.6, "fast"):
+        with pytest.raises(ValueError, match="exploration_std"):
+            TASKS.create("ur10", exploration_std=bad)
+
+
 def test_simulation_warnings_are_reported(task):
     task.reset(state=task.goal_state())
     task.data.qvel[1] = np.nan  # what a blown-up integration leaves behind
