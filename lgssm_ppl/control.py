@@ -739,6 +739,10 @@ def _cli_control(args: argparse.Namespace) -> int:
     corruption = Corruption.parse(args.corrupt) if args.corrupt else None
     overrides = {"backend": args.backend, "action_repeat": args.action_repeat,
                  "max_iters": args.max_iters, "horizon": args.horizon}
+    if args.u_max is not None:
+        if not (np.isfinite(args.u_max) and args.u_max > 0):
+            raise ValueError(f"--u-max: expected a positive bound on |u|, got {args.u_max}")
+        overrides.update(u_min=-args.u_max, u_max=args.u_max)
     out = args.out or os.path.dirname(os.path.abspath(args.checkpoint))
     goal = None if args.goal in (None, "default") else _floats(args.goal, "--goal")
     if args.experiment:
@@ -797,6 +801,9 @@ def add_cli(subparsers) -> None:
     p.add_argument("--cost", choices=COSTS, default="latent",
                    help="eq. 14 on the latent z (the paper's, default) or on the measurement "
                         "a = C_g z at the goal")
+    p.add_argument("--u-max", type=float, default=None, metavar="BOUND",
+                   help="plan within |u_j| <= BOUND, inside the task's bounds (default: the "
+                        "task's bounds); e.g. the speeds the training data explored")
     p.add_argument("--history", type=int, default=1,
                    help="frames filtered before the first plan, T_i (default 1)")
     p.add_argument("--goal-frames", type=int, default=DEFAULT_GOAL_FRAMES,

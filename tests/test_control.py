@@ -308,6 +308,26 @@ def test_bad_inputs(task):
         MPCPolicy(_model(), None, mpc_config_for(task, horizon=3))
 
 
+def test_cli_u_max_bounds_the_plan(checkpoint, tmp_path, capsys):
+    """``--u-max`` narrows the plan's bounds (logged and obeyed); a non-positive bound or one
+    wider than the task's is a one-line error."""
+    threads = torch.get_num_threads()
+    try:
+        assert main(["control", str(checkpoint), "--task", "pendulum", "--steps", "4",
+                     "--horizon", "3", "--u-max", "0.05", "--out", str(tmp_path)]) == 0
+        assert main(["control", str(checkpoint), "--task", "pendulum", "--u-max", "0"]) == 2
+        assert "--u-max: expected a positive bound" in capsys.readouterr().err
+        assert main(["control", str(checkpoint), "--task", "pendulum", "--steps", "2",
+                     "--u-max", "5", "--out", str(tmp_path / "wide")]) == 2
+        assert "exceed the task's" in capsys.readouterr().err
+    finally:
+        torch.set_num_threads(threads)
+    ep = read_episode(tmp_path / "control" / "episode_00000.mcap")
+    assert ep.metadata["mpc_config"]["u_max"] == 0.05
+    assert np.all(np.abs(ep.actions) <= 0.05 + 1e-9)
+    assert all(np.all(np.abs(p["u"]) <= 0.05 + 1e-6) for p in _payloads(ep, "/mpc/plan"))
+
+
 def test_checkpoint_of_other_task_rejected(checkpoint, capsys):
     assert main(["control", str(checkpoint), "--task", "ur10"]) == 2
     assert "trained on task 'pendulum'" in capsys.readouterr().err
