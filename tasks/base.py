@@ -154,15 +154,20 @@ def gaussian_exploration(
     low: np.ndarray,
     high: np.ndarray,
     repeat: int = 3,
+    rest: float = 0.0,
 ) -> Callable[[int], np.ndarray]:
     """Zero-mean Gaussian controls ``u ~ N(0, diag(std²))``, each held for ``repeat`` steps.
 
-    Draws are clipped to ``[low, high]`` (the clip is the policy's choice, not an error).
+    Draws are clipped to ``[low, high]`` (the clip is the policy's choice, not an error). With
+    ``rest > 0`` a block is all zeros with probability ``rest`` instead, so the data show what
+    zero control does (the regime a controller is in at its goal).
 
     Args:
         rng: source of the draws; the sequence is a function of its state only.
         std, low, high: float ``(Du,)``.
         repeat: steps each draw is held (the paper's action repeat, 3).
+        rest: probability in ``[0, 1)`` that a block is zero (0: the paper's exploration; the
+            draws are then the same as without the option).
 
     Returns:
         ``f(k) -> u_k`` float64 ``(Du,)``; ``k`` must not decrease between calls.
@@ -170,6 +175,8 @@ def gaussian_exploration(
     std, low, high = (np.asarray(v, dtype=np.float64) for v in (std, low, high))
     if repeat < 1:
         raise ValueError(f"action repeat must be >= 1, got {repeat}")
+    if not 0.0 <= rest < 1.0:
+        raise ValueError(f"rest: expected a probability in [0, 1), got {rest!r}")
     held = {"block": -1, "u": np.zeros_like(std)}
 
     def policy(k: int) -> np.ndarray:
@@ -178,6 +185,8 @@ def gaussian_exploration(
             raise ValueError(f"exploration steps must not go back: got k={k} after block {held['block']}")
         while held["block"] < block:  # draw skipped blocks too, so u_k depends only on k
             held["u"] = np.clip(rng.normal(0.0, std), low, high)
+            if rest > 0.0 and rng.random() < rest:
+                held["u"] = np.clip(np.zeros_like(std), low, high)
             held["block"] += 1
         return held["u"].copy()
 

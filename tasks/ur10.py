@@ -82,13 +82,19 @@ class UR10ReacherTask(Task):
     control_period = 0.5
     episode_length = 15
 
-    def __init__(self, image_size: int = 64, exploration_std: float | None = None, **options):
+    def __init__(self, image_size: int = 64, exploration_std: float | None = None,
+                 exploration_rest: float = 0.0, **options):
         super().__init__(image_size, **options)
         std = EXPLORATION_STD if exploration_std is None else exploration_std
         if not (isinstance(std, (int, float, np.floating)) and 0 < float(std) <= SPEED_LIMIT):
             raise ValueError(f"exploration_std: got {exploration_std!r}, expected a speed in "
                              f"(0, {SPEED_LIMIT}] rad/s (default {EXPLORATION_STD})")
         self._exploration_std = np.full(2, float(std))
+        if not (isinstance(exploration_rest, (int, float, np.floating))
+                and 0.0 <= float(exploration_rest) < 1.0):
+            raise ValueError(f"exploration_rest: got {exploration_rest!r}, expected the "
+                             "probability in [0, 1) that an exploration block is zero (default 0)")
+        self._exploration_rest = float(exploration_rest)
         self.model = mujoco.MjModel.from_xml_path(str(SCENE_XML))
         self.data = mujoco.MjData(self.model)
         m = self.model
@@ -201,8 +207,8 @@ class UR10ReacherTask(Task):
         """``u ~ N(0, s² I)`` rad/s held for 3 steps, clipped to ±0.5 rad/s; ``s`` is the
         ``exploration_std`` option (0.1 by default, as the released collection script)."""
         return gaussian_exploration(
-            rng, self._exploration_std, self._low, self._high, repeat=ACTION_REPEAT
-        )
+            rng, self._exploration_std, self._low, self._high, repeat=ACTION_REPEAT,
+            rest=self._exploration_rest)
 
     def goal_state(self) -> np.ndarray:
         """The workspace centre at rest, ``(q2, q3, 0, 0)`` = ``(-90°, -70°, 0, 0)``."""

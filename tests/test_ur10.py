@@ -276,6 +276,26 @@ def test_wider_exploration_option_and_its_validation():
     for bad in (0.0, -0.1, 0.6, "fast"):
         with pytest.raises(ValueError, match="exploration_std"):
             TASKS.create("ur10", exploration_std=bad)
+    for bad in (-0.1, 1.0, "often"):
+        with pytest.raises(ValueError, match="exploration_rest"):
+            TASKS.create("ur10", exploration_rest=bad)
+
+
+def test_rest_blocks_are_zero_and_the_default_draws_are_unchanged(task):
+    resting = TASKS.create("ur10", exploration_rest=0.3)
+    try:
+        policy = resting.exploration_policy(np.random.default_rng(0))
+        draws = np.stack([policy(k) for k in range(3 * 3000)])[0::3]
+    finally:
+        resting.close()
+    zero = np.all(draws == 0.0, axis=1)
+    assert abs(zero.mean() - 0.3) < 0.03
+    np.testing.assert_allclose(draws[~zero].std(axis=0), 0.1, rtol=0.06)
+    # rest=0 draws no extra numbers: the paper's exploration sequence is what it was
+    rng = np.random.default_rng(5)
+    expected = np.clip(rng.normal(0.0, np.full(2, 0.1), size=(4, 2)), -0.5, 0.5)
+    policy = task.exploration_policy(np.random.default_rng(5))
+    np.testing.assert_array_equal(np.stack([policy(3 * i) for i in range(4)]), expected)
 
 
 def test_simulation_warnings_are_reported(task):
