@@ -80,6 +80,11 @@ class MPCConfig:
         u_min, u_max: control bounds, scalars or ``(Du,)``; ``±inf`` leaves a side unbounded.
         max_iters: cap on re-linearise-and-solve rounds in :meth:`LatentMPC.plan`.
         tol: the plan has converged when ``max |u_new - u_old| < tol``.
+        damping: step factor of the re-linearisation. Each round moves the plan towards the
+            QP's solution by a step ``beta`` (1 at first), multiplied by ``damping`` whenever the
+            proposed change fails to shrink from one round to the next. Controls that move the
+            model's own ``A_k, B_k`` (a GRU fed with ``u``) can otherwise make successive
+            solutions jump between opposite bounds forever. ``1`` disables it.
         backend: ``"osqp"`` (direct, condensed) or ``"cvxpy"`` (Parameters, OSQP through cvxpy).
         action_repeat: environment steps one plan step is held for (the released controller uses
             3 plan steps of 3 environment steps); :meth:`LatentMPC.plan` asks ``linearize`` for
@@ -100,6 +105,7 @@ class MPCConfig:
     u_max: float | Sequence = np.inf
     max_iters: int = 10
     tol: float = 1e-4
+    damping: float = 0.5
     backend: str = "osqp"
     action_repeat: int = 1
     eps_abs: float = 1e-7
@@ -122,6 +128,8 @@ class MPCConfig:
             raise ValueError(
                 f"MPCConfig.backend must be one of {_BACKENDS}, got {self.backend!r}"
             )
+        if not 0.0 < self.damping <= 1.0:
+            raise ValueError(f"MPCConfig.damping must be in (0, 1], got {self.damping!r}")
 
 
 class QPSolution(NamedTuple):
@@ -621,9 +629,12 @@ class LatentMPC:
     def plan(self, z0, z_goal, linearize: Linearize, u_init=None) -> Plan:
         """Re-linearise and re-solve eq. 14 until the plan settles (section III-C).
 
-        Round i: ``A, B = linearize(z0, u_i)``; ``u_{i+1} = solve(z0, z_goal, A, B, warm_u=u_i)``;
-        stop when ``max |u_{i+1} - u_i| < tol`` ("converged") or after ``max_iters`` rounds
-        ("max_iters"; the last QP solution is returned).
+        Round i: ``A, B = linearize(z0, u_i)``; ``v = solve(z0, z_goal, A, B, warm_u=u_i)``;
+        ``u_{i+1} = u_i + beta (v - u_i)``, where ``beta`` starts at 1 and is multiplied by
+        ``config.damping`` whenever ``max |v - u_i|`` does not shrink; stop when
+        ``max |v - u_i| < tol`` ("converged": ``u`` is then a fixed point of
+        linearise-and-solve) or after ``max_iters`` rounds ("max_iters"; the last iterate is
+        returned).
 
         Args:
             z0, z_goal: ``(Dz,)``.
@@ -650,6 +661,7 @@ class LatentMPC:
         deltas, statuses, times, iters = [], [], [], []
         lin_time = 0.0
         converged = False
+        beta = 1.0
         for _ in range(cfg.max_iters):
             t_lin = time.perf_counter()
             A, B = linearize(z0.copy(), np.repeat(u, r, axis=0))
@@ -661,17 +673,25 @@ class LatentMPC:
             prob = _Problem(z0, z_goal, A, B, self.Q, self.R, self.lo, self.hi)
             sol = self._solve(prob, u, t_solve)
             delta = float(np.max(np.abs(sol.u - u)))
-            u = sol.u
-            deltas.append(delta)
+            if deltas and delta >= deltas[-1]:
+                beta *= cfg.damping
             statuses.append(sol.status)
             times.append(sol.solve_time_s)
             iters.append(sol.solver_iters)
+            if delta < cfg.tol or beta == 1.0:
+                u, z, cost = sol.u, sol.z, sol.cost
+            else:
+                # a convex combination of two points in the box stays in the box
+                u = u + beta * (sol.u - u)
+                z = _rollout(z0, A, B, u)
+                cost = _cost(z, u, z_goal, prob.Q, prob.R)
+            deltas.append(delta)
             if delta < cfg.tol:
                 converged = True
                 break
         self._last_u = u
         return Plan(
-            u=u, z=sol.z, cost=sol.cost, converged=converged, iterations=len(deltas),
+            u=u, z=z, cost=cost, converged=converged, iterations=len(deltas),
             reason="converged" if converged else "max_iters", delta_u=tuple(deltas),
             statuses=tuple(statuses), solve_times_s=tuple(times), solver_iters=tuple(iters),
             linearize_time_s=lin_time, total_time_s=time.perf_counter() - t0,

@@ -311,3 +311,38 @@ def test_bad_inputs_are_clear_errors(backend):
         mpc.plan(z, z, lambda z0, u: (A[:2], B[:2]))
     with pytest.raises(ValueError, match=r"linearize\(\) returned B contains NaN"):
         mpc.plan(z, z, lambda z0, u: (A, np.full_like(B, np.nan)))
+
+
+def _control_dependent_b(z0, u):
+    """A scalar model whose input gain falls with the control it is linearised at,
+    ``B(u) = 1 - 1.5 u``, as a GRU fed with ``u`` can make it: undamped re-linearisation
+    jumps between the bounds."""
+    T = len(u)
+    return np.ones((T, 1, 1)), (1.0 - 1.5 * u[:, :1])[:, :, None]
+
+
+@pytest.mark.parametrize("backend", ["osqp", "cvxpy"])
+def test_damping_settles_a_plan_that_cycles_without_it(backend):
+    settings = dict(horizon=2, Q_mpc=1.0, R_mpc=0.1, u_min=-1.0, u_max=1.0, max_iters=60,
+                    backend=backend)
+    z0, zg = np.array([0.0]), np.array([1.0])
+    cycling = LatentMPC(1, 1, MPCConfig(damping=1.0, **settings)).plan(z0, zg, _control_dependent_b)
+    assert cycling.reason == "max_iters" and max(cycling.delta_u[-6:]) > 0.5
+    plan = LatentMPC(1, 1, MPCConfig(**settings)).plan(z0, zg, _control_dependent_b)
+    assert plan.converged and plan.delta_u[-1] < 1e-4
+    assert np.all(np.abs(plan.u) <= 1.0)
+    # a fixed point: one undamped solve linearised at the plan returns the plan (to ~20 tol:
+    # near B = 0 linearise-and-solve amplifies a change of u about 20-fold)
+    again = LatentMPC(1, 1, MPCConfig(damping=1.0, **{**settings, "max_iters": 1})).plan(
+        z0, zg, _control_dependent_b, u_init=plan.u)
+    np.testing.assert_allclose(again.u, plan.u, atol=5e-3)
+    # the reported prediction is that of the returned controls (under the last linearisation,
+    # at the previous iterate, < tol away)
+    A, B = _control_dependent_b(z0, plan.u)
+    np.testing.assert_allclose(plan.z[1:, 0], np.cumsum(B[:, 0, 0] * plan.u[:, 0]), atol=1e-3)
+
+
+@pytest.mark.parametrize("damping", [0.0, -0.5, 1.5])
+def test_damping_out_of_range_is_an_error(damping):
+    with pytest.raises(ValueError, match="damping must be in"):
+        MPCConfig(damping=damping)
