@@ -505,10 +505,18 @@ def _episode_metadata(policy: MPCPolicy, ckpt_hash: str, ckpt_path: str, goal: n
 def _episode_row(rollout, task, goal: np.ndarray, plans: Sequence[dict]) -> dict:
     dims, periodic = cost_spec(task.name, task.state_names)
     converged = [p["converged"] for p in plans]
+    states = np.asarray(rollout.states)
+    # per-frame distances ||q_g - q_k||, as tracking_cost measures them
+    errors = np.sqrt(tracking_cost(states[:, None], goal, dims, periodic))
+    # the reference a controller must beat: the cost of holding the start for every frame
+    hold = np.repeat(states[:1], len(states), axis=0)
     return {
         "path": rollout.path,
-        "cost": float(tracking_cost(rollout.states, goal, dims, periodic)),
-        "final_error": float(np.sqrt(tracking_cost(rollout.states[-1:], goal, dims, periodic))),
+        "cost": float(tracking_cost(states, goal, dims, periodic)),
+        "hold_cost": float(tracking_cost(hold, goal, dims, periodic)),
+        "final_error": float(errors[-1]),
+        "closest_error": float(errors.min()),
+        "closest_step": int(errors.argmin()),
         "plans": len(plans),
         "converged": float(np.mean(converged)) if converged else float("nan"),
         "step_ms": float(np.median([p["timing_ms"]["step"] for p in plans])) if plans else
@@ -693,28 +701,36 @@ def _floats(text: str, what: str) -> list[float]:
 
 def format_table(rows: Sequence[dict]) -> str:
     """The per-episode table ``lgssm control`` prints."""
-    head = f"{'episode':>7}  {'tracking cost':>13}  {'final |q_g-q|':>13}  {'converged':>9}  " \
-           f"{'step ms':>7}  file"
+    head = (f"{'episode':>7}  {'tracking cost':>13}  {'holding start':>13}  "
+            f"{'final |q_g-q|':>13}  {'closest (frame)':>15}  {'converged':>9}  "
+            f"{'step ms':>7}  file")
     lines = [head]
     for r in rows:
-        lines.append(f"{r['episode']:>7}  {r['cost']:>13.4f}  {r['final_error']:>13.4f}  "
-                     f"{r['converged']:>9.2f}  {r['step_ms']:>7.2f}  {os.path.basename(r['path'])}")
-    costs = np.array([r["cost"] for r in rows])
-    lines.append(f"{'median':>7}  {np.median(costs):>13.4f}")
+        closest = f"{r['closest_error']:.4f} ({r['closest_step']})"
+        lines.append(f"{r['episode']:>7}  {r['cost']:>13.4f}  {r['hold_cost']:>13.4f}  "
+                     f"{r['final_error']:>13.4f}  {closest:>15}  {r['converged']:>9.2f}  "
+                     f"{r['step_ms']:>7.2f}  {os.path.basename(r['path'])}")
+    median = lambda key: np.median([r[key] for r in rows])  # noqa: E731
+    lines.append(f"{'median':>7}  {median('cost'):>13.4f}  {median('hold_cost'):>13.4f}  "
+                 f"{median('final_error'):>13.4f}  {median('closest_error'):>15.4f}")
     return "\n".join(lines)
 
 
 def format_experiment(rows: Sequence[dict]) -> str:
-    """Median tracking cost with and without alpha per occlusion class, and how often the run
-    with alpha beat its paired run without (same trial, class, repeat and seed)."""
+    """Median and mean tracking cost with and without alpha per occlusion class, how often the
+    run with alpha beat its paired run without (same trial, class, repeat and seed), and the
+    median cost of holding the start (the reference a controller must beat)."""
     lines = [f"{'N_o':>3} {'D':>3} {'runs':>5}  {'median with':>11}  {'median without':>14}  "
-             f"{'with < without':>14}"]
+             f"{'mean with':>9}  {'mean without':>12}  {'with < without':>14}  "
+             f"{'holding start':>13}"]
     for N_o, D in dict.fromkeys((r["N_o"], r["D"]) for r in rows):
         with_, without = ([r["cost"] for r in rows if (r["N_o"], r["D"]) == (N_o, D)
                            and r["use_alpha"] is flag] for flag in (True, False))
         wins = np.mean(np.array(with_) < np.array(without))
+        hold = np.median([r["hold_cost"] for r in rows if (r["N_o"], r["D"]) == (N_o, D)])
         lines.append(f"{N_o:>3} {D:>3} {len(with_):>5}  {np.median(with_):>11.4f}  "
-                     f"{np.median(without):>14.4f}  {wins:>14.2f}")
+                     f"{np.median(without):>14.4f}  {np.mean(with_):>9.4f}  "
+                     f"{np.mean(without):>12.4f}  {wins:>14.2f}  {hold:>13.4f}")
     return "\n".join(lines)
 
 

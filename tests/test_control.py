@@ -102,6 +102,13 @@ def test_cli_episode_logs_every_topic(checkpoint, tmp_path, capsys):
     cost = float(tracking_cost(ep.states, meta["goal_state"], dims, periodic))
     out = capsys.readouterr().out
     assert f"{cost:.4f}" in out and "episode_00000.mcap" in out
+    # the reference columns: holding the start for every frame, and the closest approach
+    hold = np.repeat(ep.states[:1], ep.n_frames, axis=0)
+    assert f"{float(tracking_cost(hold, meta['goal_state'], dims, periodic)):.4f}" in out
+    per_frame = [float(np.sqrt(tracking_cost(s[None], meta["goal_state"], dims, periodic)))
+                 for s in ep.states]
+    k = int(np.argmin(per_frame))
+    assert f"{per_frame[k]:.4f} ({k})" in out and "holding start" in out
 
 
 def test_controls_within_bounds_when_active(task, tmp_path):
@@ -442,10 +449,13 @@ def test_cli_experiment_table(checkpoint, tmp_path, capsys):
     assert "N_oxD pairs" in capsys.readouterr().err
     from lgssm_ppl.control import format_experiment
 
-    rows = [{"N_o": 1, "D": 2, "use_alpha": flag, "cost": cost}
-            for flag, cost in ((True, 1.0), (False, 3.0), (True, 4.0), (False, 2.0))]
+    rows = [{"N_o": 1, "D": 2, "use_alpha": flag, "cost": cost, "hold_cost": hold}
+            for flag, cost, hold in ((True, 1.0, 5.0), (False, 3.0, 5.0), (True, 4.0, 7.0),
+                                     (False, 2.5, 7.0))]
     table = format_experiment(rows).splitlines()
-    assert table[1].split() == ["1", "2", "2", "2.5000", "2.5000", "0.50"]
+    # medians 2.5 / 2.75, means 2.5 / 2.75, one win of two, holding the start 6
+    assert table[1].split() == ["1", "2", "2", "2.5000", "2.7500", "2.5000", "2.7500", "0.50",
+                                "6.0000"]
 
 
 def test_measurement_cost_weighs_the_goal_measurement(task):
