@@ -59,6 +59,11 @@ __all__ = [
 
 # MPC cost spaces of MPCPolicy
 COSTS = ("latent", "measurement")
+# The default weighs the measurement a = C_g z rather than z itself: a learned latent has
+# directions the images do not determine (filtering 3 or 10 static goal frames of a one-hour
+# UR10 model leaves z differing by up to 12 units there), and Q_mpc = I on z then steers the
+# arm to chase them. "latent" is eq. 14 literally.
+DEFAULT_COST = "measurement"
 
 # Section IV-B: 24 control steps of 0.5 s, horizon 9, Q_mpc = R_mpc = I.
 DEFAULT_STEPS = 24
@@ -183,7 +188,7 @@ class MPCPolicy:
     name = "latent_mpc"
 
     def __init__(self, model, L_train: Optional[float], mpc_config: MPCConfig,
-                 use_alpha: bool = True, history: int = 1, cost: str = "latent"):
+                 use_alpha: bool = True, history: int = 1, cost: str = DEFAULT_COST):
         c = model.config
         if cost not in COSTS:
             raise ValueError(f"cost: expected one of {COSTS}, got {cost!r}")
@@ -560,7 +565,7 @@ def _run_one(task, recorder: _Recorder, goal: np.ndarray, goal_frames: int, step
 def run_control(ckpt: str | os.PathLike, task_name: str, out_dir: str | os.PathLike,
                 episodes: Optional[int] = None, steps: int = DEFAULT_STEPS, seed: int = 0,
                 goal=None, corruption=None, use_alpha: bool = True, history: int = 1,
-                cost: str = "latent",
+                cost: str = DEFAULT_COST,
                 goal_frames: int = DEFAULT_GOAL_FRAMES, mpc_overrides: Optional[dict] = None,
                 task_options: Optional[dict] = None, progress: bool = True) -> list[dict]:
     """Closed-loop episodes logged to ``out_dir/control/episode_NNNNN.mcap``.
@@ -610,7 +615,7 @@ def run_control_experiment(ckpt: str | os.PathLike, task: str = "ur10",
                            occlusion_classes: Sequence[tuple[int, int]] = DEFAULT_CLASSES,
                            repeats: int = 5, out_dir: str | os.PathLike = "logs/control_experiment",
                            seed: int = 0, steps: int = DEFAULT_STEPS, goal=None,
-                           kind: str = "obstruction", history: int = 1, cost: str = "latent",
+                           kind: str = "obstruction", history: int = 1, cost: str = DEFAULT_COST,
                            goal_frames: int = DEFAULT_GOAL_FRAMES,
                            mpc_overrides: Optional[dict] = None, progress: bool = True
                            ) -> list[dict]:
@@ -623,8 +628,10 @@ def run_control_experiment(ckpt: str | os.PathLike, task: str = "ur10",
         trials: start states ``(N, Ds)``; default the task's ``start_configurations()``.
         occlusion_classes: ``(N_o, D)`` pairs: ``N_o`` occurrences of ``D`` consecutive frames.
         repeats: runs per trial and class (each a different seed).
-        out_dir: MCAPs go to ``out_dir/control/trial{t}_No{N_o}_D{D}_rep{r}_{with|without}.mcap``
-            and the table to ``out_dir/control/experiment.json``.
+        out_dir: MCAPs go to ``out_dir/control/trial{t}_No{N_o}_D{D}_rep{r}_{with|without}.mcap``,
+            the table to ``out_dir/control/experiment.json``, the box plots (fig. 6) to
+            ``out_dir/figures/tracking_costs.png`` and the report section to
+            ``out_dir/results/control.json`` (``lgssm report out_dir`` renders it).
         seed: base seed; run ``(t, class, r)`` uses a seed derived from ``(seed, t, class, r)``.
         kind: corruption kind (:data:`lgssm_ppl.tasks.corruptions.KINDS`).
 
@@ -678,6 +685,11 @@ def run_control_experiment(ckpt: str | os.PathLike, task: str = "ur10",
         env.close()
     _write_json(os.path.join(out, "experiment.json"), {"checkpoint_sha256": ckpt_hash,
                                                        "rows": rows})
+    # the box plots and report section, from the logs as written (what `lgssm replay` reads)
+    from lgssm_ppl.experiments import control_costs, load_episodes, record_control
+
+    record_control(control_costs(load_episodes([r["path"] for r in rows], progress=False)),
+                   out_dir)
     return rows
 
 
@@ -814,9 +826,10 @@ def add_cli(subparsers) -> None:
                         "controller: --horizon 3 --action-repeat 3; default 1)")
     p.add_argument("--max-iters", type=int, default=10,
                    help="re-linearisation rounds per plan (default 10)")
-    p.add_argument("--cost", choices=COSTS, default="latent",
-                   help="eq. 14 on the latent z (the paper's, default) or on the measurement "
-                        "a = C_g z at the goal")
+    p.add_argument("--cost", choices=COSTS, default=DEFAULT_COST,
+                   help="eq. 14 on the measurement a = C_g z at the goal (default: it ignores "
+                        "latent directions the images do not determine) or on the latent z "
+                        "with Q_mpc = I (the paper's literal form)")
     p.add_argument("--u-max", type=float, default=None, metavar="BOUND",
                    help="plan within |u_j| <= BOUND, inside the task's bounds (default: the "
                         "task's bounds); e.g. the speeds the training data explored")

@@ -2,6 +2,7 @@
 real OSQP solves, with small randomly initialised models (the smoke recipe's sizes)."""
 import dataclasses
 import hashlib
+import json
 import warnings
 
 import numpy as np
@@ -115,7 +116,8 @@ def test_controls_within_bounds_when_active(task, tmp_path):
     """Tight bounds (a quarter of the torque range) are active, yet no applied or planned
     control leaves them (the rollout would warn on a clip)."""
     config = mpc_config_for(task, horizon=3, u_min=[-0.25], u_max=[0.25], R_mpc=1e-4)
-    _, ep = _episode(task, _policy(task, config=config), tmp_path, n_frames=9)
+    # the latent cost of this untrained model pushes against the bound
+    _, ep = _episode(task, _policy(task, config=config, cost="latent"), tmp_path, n_frames=9)
     planned = np.array([p["u"] for p in _payloads(ep, "/mpc/plan")])
     assert np.all(np.abs(ep.actions) <= 0.25) and np.all(np.abs(planned) <= 0.25)
     assert np.isclose(np.abs(planned).max(), 0.25)  # the bound was active
@@ -359,6 +361,12 @@ def test_control_experiment_pairs_runs(checkpoint, tmp_path):
     for r, ep in zip(rows, eps):
         assert r["cost"] == pytest.approx(float(tracking_cost(ep.states, [0.0, 0.0], [0], [0])))
     assert (tmp_path / "control" / "experiment.json").exists()
+    assert (tmp_path / "figures" / "tracking_costs.png").stat().st_size > 0
+    section = json.loads((tmp_path / "results" / "control.json").read_text())
+    (row,) = section["tables"][0]["rows"]
+    with_, without = ([r["cost"] for r in rows if r["use_alpha"] is flag] for flag in (True, False))
+    assert row[0] == "N_o=1, D=2" and row[1] == 2
+    assert row[2] == pytest.approx(np.mean(with_)) and row[4] == pytest.approx(np.mean(without))
 
 
 def test_tracking_cost_against_loop():
@@ -411,7 +419,8 @@ class _PixelRegression(torch.nn.Module):
         return a, torch.full_like(a, 1e-2)
 
 
-def test_closed_loop_reaches_goal_ur10(tmp_path):
+@pytest.mark.parametrize("cost", ["measurement", "latent"])
+def test_closed_loop_reaches_goal_ur10(tmp_path, cost):
     """UR10 from pixels with a known latent system: z = (q2, q3) measured by a pixel
     regression, z_{k+1} = z_k + 0.5 s * u_k (velocity commands held 0.5 s). From start
     configurations around the goal the loop reaches the goal image's pose and stays there."""
@@ -424,7 +433,7 @@ def test_closed_loop_reaches_goal_ur10(tmp_path):
             d = model.dynamics
             d.A_bases[0], d.B_bases[0] = torch.eye(2), task.control_period * torch.eye(2)
             d.C_bases[0] = torch.eye(2)
-        policy = MPCPolicy(model, None, mpc_config_for(task), use_alpha=False)
+        policy = MPCPolicy(model, None, mpc_config_for(task), use_alpha=False, cost=cost)
         goal = task.goal_state()
         dims, _ = cost_spec("ur10", task.state_names)
         for i, start in enumerate(task.start_configurations()[::2]):
@@ -470,7 +479,7 @@ def test_measurement_cost_weighs_the_goal_measurement(task):
         C = model.filter(a, torch.zeros(1, 2, model.config.u_dim), alpha).C[0, -1]
         C = C.double().numpy()
     np.testing.assert_allclose(policy.mpc.Q, C.T @ C + 1e-3 * np.eye(C.shape[1]), rtol=1e-6)
-    latent = _policy(task, model=model)
+    latent = _policy(task, model=model, cost="latent")
     np.testing.assert_array_equal(latent.mpc.Q, np.eye(model.config.z_dim))
     with pytest.raises(ValueError, match="cost: expected one of"):
         _policy(task, model=model, cost="pixels")
