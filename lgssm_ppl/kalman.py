@@ -40,6 +40,7 @@ __all__ = [
     "predict_step",
     "update_step",
     "filter",
+    "METHODS",
     "smooth",
     "sample_posterior",
     "predict",
@@ -47,6 +48,9 @@ __all__ = [
 ]
 
 _LOG_2PI = math.log(2.0 * math.pi)
+
+#: the paths :func:`filter` can take
+METHODS = ("auto", "sequential", "parallel")
 
 
 class LGSSMParams(NamedTuple):
@@ -109,25 +113,30 @@ def _with_time(name: str, M, rows: int, cols: Optional[int],
         raise ValueError(f"{name}: expected a torch.Tensor, got {type(M).__name__}")
     if M.dim() == 2:
         M = M.unsqueeze(-3)
-    lens = "L" if lengths is None else " or ".join(str(n) for n in dict.fromkeys(lengths))
-    expected = f"(*batch, {lens}, {rows}, {cols if cols is not None else 'D'}) or ({rows}, {cols})"
-    if M.dim() < 3 or M.shape[-2] != rows or (cols is not None and M.shape[-1] != cols):
-        _fail(name, M, expected, "the time axis sits at dim -3 (length 1 = constant in time)")
-    if lengths is not None and M.shape[-3] not in lengths:
-        _fail(name, M, expected, f"time axis (dim -3) has length {M.shape[-3]}")
+    bad_shape = M.dim() < 3 or M.shape[-2] != rows or (cols is not None and M.shape[-1] != cols)
+    if bad_shape or (lengths is not None and M.shape[-3] not in lengths):
+        lens = "L" if lengths is None else " or ".join(str(n) for n in dict.fromkeys(lengths))
+        expected = (f"(*batch, {lens}, {rows}, {cols if cols is not None else 'D'}) or "
+                    f"({rows}, {cols})")
+        _fail(name, M, expected, "the time axis sits at dim -3 (length 1 = constant in time)"
+              if bad_shape else f"time axis (dim -3) has length {M.shape[-3]}")
     return M
 
 
 def _asymmetry(M: Tensor) -> Tensor:
-    """Largest ``|M - M^T|`` relative to a tolerance: > 0 means not symmetric."""
+    """Largest ``|M - M^T|`` less a tolerance relative to ``M``'s scale: > 0 means not
+    symmetric."""
     tol = (1e-5 if M.dtype == torch.float32 else 1e-10) * (1.0 + M.abs().amax())
     return (M - M.mT).abs().amax() - tol
 
 
-def _not_spd(M: Tensor) -> Tensor:
-    """A 0-d bool: ``M`` is not symmetric positive-definite (no synchronisation)."""
-    M = M.detach()
-    return (_asymmetry(M) > 0) | torch.linalg.cholesky_ex(M).info.any()
+def _not_spd(*Ms: Tensor) -> Tensor:
+    """A 0-d bool: some matrix in ``Ms`` (all ``(..., n, n)``, one n) is not symmetric
+    positive-definite; one factorisation for all of them, no synchronisation."""
+    Ms = [x.detach() for x in Ms]
+    M = Ms[0] if len(Ms) == 1 else torch.cat([x.reshape(-1, *x.shape[-2:]) for x in Ms])
+    asym = _asymmetry(M) if len(Ms) == 1 else torch.stack([_asymmetry(x) for x in Ms]).amax()
+    return (asym > 0) | torch.linalg.cholesky_ex(M).info.any()
 
 
 def _check_spd(name: str, M: Tensor) -> None:
@@ -232,24 +241,27 @@ def validate_params(params: LGSSMParams, a: Optional[Tensor] = None, u: Optional
         if x.dtype != dtype:
             raise ValueError(f"{name}: got dtype {x.dtype}, expected {dtype} like params.A; "
                              "convert all inputs to one dtype")
-    # one synchronising check for all: a NaN or inf anywhere makes its tensor's sum
-    # non-finite (a finite sum that overflows is told apart by the exact check)
-    if not torch.isfinite(torch.stack([x.detach().sum() for x in tensors.values()])).all():
-        for name, x in tensors.items():
-            if not torch.isfinite(x.detach()).all():
-                raise ValueError(f"{name}: got non-finite values (NaN or inf) in a tensor of "
-                                 f"shape {tuple(x.shape)}, expected finite values")
     try:
         _broadcast_shapes(*batches)
     except RuntimeError:
         shapes = ", ".join(f"{n}{tuple(x.shape)}" for n, x in tensors.items())
         raise ValueError(f"batch shapes do not broadcast: {shapes}; batch dims sit left of the "
                          "time and feature dims") from None
-    if alpha is not None and (alpha.detach() < 0).any():
-        raise ValueError(f"alpha: got negative values in shape {tuple(alpha.shape)}, expected "
-                         "alpha >= 0 (0 = measurement absent)")
     covariances = {"params.Q": Q, "params.R": R, "params.init_cov": P0}
-    if torch.stack([_not_spd(M) for M in covariances.values()]).any():
+    # every value check in one synchronisation: a NaN or inf anywhere makes its tensor's sum
+    # non-finite (a finite sum that overflows is told apart by the exact checks below)
+    sums = torch.stack([x.detach().sum() for x in tensors.values()])
+    bad = [~torch.isfinite(sums).all(), _not_spd(Q, P0), _not_spd(R)]
+    if alpha is not None:
+        bad.append((alpha.detach() < 0).any())
+    if torch.stack(bad).any():
+        for name, x in tensors.items():
+            if not torch.isfinite(x.detach()).all():
+                raise ValueError(f"{name}: got non-finite values (NaN or inf) in a tensor of "
+                                 f"shape {tuple(x.shape)}, expected finite values")
+        if alpha is not None and (alpha.detach() < 0).any():
+            raise ValueError(f"alpha: got negative values in shape {tuple(alpha.shape)}, "
+                             "expected alpha >= 0 (0 = measurement absent)")
         for name, M in covariances.items():
             _check_spd(name, M)
     return LGSSMParams(A, B, C, Q, R, m0, P0)
@@ -273,7 +285,7 @@ def _flat(x: Tensor, batch: torch.Size, event: int) -> Tensor:
     tail = x.shape[x.dim() - event:]
     if len(batch) == 1 and x.shape[:x.dim() - event] == batch:
         return x  # already (N, *event): skip two view ops, this sits in every step function
-    return x.expand((*batch, *tail)).reshape(-1, *tail)
+    return x.expand((*batch, *tail)).reshape(batch.numel(), *tail)
 
 
 def _steps(M: Tensor, n: int) -> Sequence[Tensor]:
@@ -330,10 +342,11 @@ def _update(P: Tensor, C: Tensor, R: Tensor, aC: Tensor, aCt: Tensor, aR: Tensor
 
 
 def _check_info(info: Tensor, where: str) -> None:
+    """Raise where any of ``info`` (factorisation codes or flags, one synchronisation) is set."""
     if info.any():
         raise ValueError(f"{where}: the innovation covariance alpha C P C^T + R lost positive-"
                          "definiteness numerically; expected a well-conditioned R (scale the "
-                         "measurements, or use float64)")
+                         "measurements, or use float64, or method='sequential')")
 
 
 def _log_lik(r: Tensor, L_inv: Tensor, alpha: Optional[Tensor]) -> Tensor:
@@ -439,21 +452,62 @@ def _flatten(p: LGSSMParams, batch: torch.Size, T: int, u: Optional[Tensor]) -> 
                  _flat(p.init_cov, batch, 2), A, C, R)
 
 
-def _forward(p: LGSSMParams, a: Tensor, u: Optional[Tensor], alpha: Optional[Tensor]):
-    """The filter on flattened tensors; returns the flat system and the stacked
-    ``(N, T, ...)`` filtered and predicted moments and log-likelihood terms."""
-    T, Dz, Da = a.shape[-2], p.init_mean.shape[-1], a.shape[-1]
+class _Run(NamedTuple):
+    """A filter's result on flattened batches: ``log_marginal (N,)``, ``means, pred_means
+    (N, T, Dz, 1)``, ``covs, pred_covs (N, T, Dz, Dz)``; ``batch`` is the batch shape."""
+
+    batch: torch.Size
+    log_marginal: Tensor
+    means: Tensor
+    covs: Tensor
+    pred_means: Tensor
+    pred_covs: Tensor
+
+
+def _pick(method: str, N: int, T: int, Dz: int, grad: bool) -> str:
+    """The path ``method="auto"`` takes, by a cost model measured on one CPU thread (the sweep
+    over batch size, Dz and T quoted in bench/kalman.py's docstring).
+
+    The sequential filter costs about ``T (a + b N)`` for N sequences: ``a`` is the dispatch
+    overhead of its ~16 small operations per step. The parallel one costs about ``c + d N T``:
+    a fixed ``c`` for its 2 log2(T) rounds, and ``d > b`` because it does about twice the
+    arithmetic (in large batched operations). So it pays off for long sequences of few,
+    small states, sooner when autograd records the operations (which raises ``a``):
+    parallel iff ``T (a - (d - b) N) > c``, with ``d - b`` growing like ``Dz^2``.
+    """
+    if method != "auto":
+        return method
+    # microseconds: a, c, and (d - b) / Dz^2
+    step, fixed, extra = (236.0, 3000.0, 0.25) if grad else (42.0, 1100.0, 0.11)
+    return "parallel" if T * (step - extra * Dz * Dz * N) > fixed else "sequential"
+
+
+def _forward(p: LGSSMParams, a: Tensor, u: Optional[Tensor], alpha: Optional[Tensor],
+             method: str) -> _Run:
+    """The filter of validated inputs on flattened batches, by the path ``method`` names."""
     extra = [a.shape[:-2]] + ([] if u is None else [u.shape[:-2]]) + (
         [] if alpha is None else [alpha.shape[:-1]])
-    f = _flatten(p, _batch_shape(p, *extra), T, u)
+    batch = _batch_shape(p, *extra)
+    grad = torch.is_grad_enabled() and any(
+        x is not None and x.requires_grad for x in (*p, a, u, alpha))
+    if _pick(method, batch.numel(), a.shape[-2], p.init_mean.shape[-1], grad) == "parallel":
+        return _forward_parallel(p, batch, a, u, alpha)
+    return _forward_sequential(p, batch, a, u, alpha)
+
+
+def _forward_sequential(p: LGSSMParams, batch: torch.Size, a: Tensor, u: Optional[Tensor],
+                        alpha: Optional[Tensor]) -> _Run:
+    """:func:`predict_step` then :func:`update_step` (Särkkä Thm. 4.2), one step at a time."""
+    T, Dz, Da = a.shape[-2], p.init_mean.shape[-1], a.shape[-1]
+    f = _flatten(p, batch, T, u)
     N = f.Q.shape[0]
     eye_z, eye_a = _eye(Dz, N, f.Q), _eye(Da, N, f.Q)
-    a = _flat(a, f.batch, 2).unsqueeze(-1)
+    a = _flat(a, batch, 2).unsqueeze(-1)
     # everything alpha touches, for all steps before the loop (see _update)
     aCs, aRs, aas = f.Cs, f.Rs, a.unbind(1)
     aC = f.C
     if alpha is not None:
-        al = _flat(alpha, f.batch, 1)[:, :, None, None]
+        al = _flat(alpha, batch, 1)[:, :, None, None]
         aC = al * f.C
         aCs, aRs, aas = _steps(aC, T), _steps(al * f.R, T), (al * a).unbind(1)
     aCts = _steps(aC.mT.contiguous(), T)
@@ -473,49 +527,217 @@ def _forward(p: LGSSMParams, a: Tensor, u: Optional[Tensor], alpha: Optional[Ten
         ms.append(m)
         Ps.append(P)
         Ls.append(L_inv)
-    _check_info(torch.stack(infos), "filter")
     pm = torch.stack(pm, 1)
     # the residuals r = a - C m^- and log-likelihood terms of all steps at once, outside the
     # sequential loop
     ll = _log_lik(a - f.C @ pm, torch.stack(Ls, 1),
-                  None if alpha is None else _flat(alpha, f.batch, 1))
+                  None if alpha is None else _flat(alpha, batch, 1)).sum(-1)
+    _check_info(torch.stack(infos), "filter")
     # covariances are symmetrised once, outside the loop: inside it the asymmetry stays at
     # rounding level and the Cholesky factorisations read one triangle only
-    stack = [torch.stack(ms, 1), _sym(torch.stack(Ps, 1)), pm, _sym(torch.stack(pP, 1))]
-    return f, ll.sum(-1), stack
+    return _Run(batch, ll, torch.stack(ms, 1), _sym(torch.stack(Ps, 1)), pm,
+                _sym(torch.stack(pP, 1)))
+
+
+# The parallel filter (Särkkä & García-Fernández, "Temporal parallelization of Bayesian
+# smoothers", IEEE TAC 2021, Sec. IV): step k is the element a_k = (A, b, C, eta, J) of
+#     p(z_k | z_{k-1}, a_k) = N(A z_{k-1} + b, C),   p(a_k | z_{k-1}) ∝ exp(eta^T z - z^T J z / 2),
+# and the filtered p(z_k | a_{1:k}) = N(b, C) of a_1 ⊗ ... ⊗ a_k, for the associative
+#     a_i ⊗ a_j = (A_j M A_i, A_j M (b_i + C_i eta_j) + b_j, A_j M C_i A_j^T + C_j,
+#                  A_i^T M^T (eta_j - J_j b_i) + eta_i, A_i^T M^T J_j A_i + J_i),
+#     M = (I + C_i J_j)^{-1}                                              (their Lemma 8).
+# An element is stored as one (n, Dz, 3 Dz + 2) tensor [A | b | C | J | zeta], zeta = -eta,
+# a prefix (which starts with the prior, so its A, J, zeta are 0) as [b | C] (n, Dz, Dz + 1).
+# Tempering is folded into the measurement: N(a; C z, R / alpha) is, as a function of z,
+# N(sqrt(alpha) a; sqrt(alpha) C z, R) times alpha^{Da/2}, so alpha = 0 makes C = 0 and the
+# element an exact prediction (J = zeta = 0, so M = I).
+
+
+def _combine(Ei: Tensor, Ej: Tensor) -> Tensor:
+    """``Ei ⊗ Ej`` of two batches of elements ``(n, Dz, 3 Dz + 2)``, ``Ei`` the earlier.
+
+    Parts are taken by ``split``, not by slicing: the backward of a slice fills a zero tensor
+    of the whole, once per slice, which here cost as much as the arithmetic.
+    """
+    d = Ei.shape[-2]
+    AbCi, Jzi = Ei.split([2 * d + 1, d + 1], -1)
+    Ai, bi, Ci = AbCi.split([d, 1, d], -1)
+    Aj, bj, Cj, Jj, zj = Ej.split([d, 1, d, d, 1], -1)
+    # X = M [A_i | b_i | C_i]
+    X = torch.linalg.solve_ex(torch.baddbmm(_eye(d, Ei.shape[0], Ei), Ci, Jj), AbCi)[0]
+    AXA, AXb, AXC = torch.bmm(Aj, X).split([d, 1, d], -1)
+    # b = A_j M b_i + A_j M C_i eta_j + b_j
+    b = torch.baddbmm(AXb + bj, AXC, zj, alpha=-1.0)
+    C = torch.baddbmm(Cj, AXC, Aj.mT)
+    # [J | zeta] = [J_i | zeta_i] + (M A_i)^T [J_j A_i | J_j b_i + zeta_j]
+    JAb = torch.cat([torch.bmm(Jj, Ai), torch.baddbmm(zj, Jj, bi)], -1)
+    Jz = torch.baddbmm(Jzi, X.split([d, d + 1], -1)[0].mT, JAb)
+    return torch.cat([AXA, b, C, Jz], -1)
+
+
+def _combine_prefix(Pi: Tensor, Ej: Tensor) -> Tensor:
+    """``Pi ⊗ Ej`` for prefixes ``Pi = [b | C] (n, Dz, Dz + 1)``: :func:`_combine` with
+    ``A_i = J_i = zeta_i = 0``, that is a measurement update by ``(eta_j, J_j)`` followed by
+    the prediction ``(A_j, b_j, C_j)``."""
+    d = Pi.shape[-2]
+    Aj, bj, Cj, Jj, zj = Ej.split([d, 1, d, d, 1], -1)
+    # X = M [b_i | C_i]
+    X = torch.linalg.solve_ex(torch.baddbmm(_eye(d, Pi.shape[0], Pi), Pi.split([1, d], -1)[1],
+                                            Jj), Pi)[0]
+    AXb, AXC = torch.bmm(Aj, X).split([1, d], -1)
+    return torch.cat([torch.baddbmm(AXb + bj, AXC, zj, alpha=-1.0),
+                      torch.baddbmm(Cj, AXC, Aj.mT)], -1)
+
+
+def _prefix_scan(E: Tensor, N: int, n: int) -> Tensor:
+    """All prefixes ``a_1 ⊗ ... ⊗ a_k`` of ``E (N * n, Dz, 3 Dz + 2)`` (N sequences of n
+    elements, time-minor) as ``[b | C] (N * n, Dz, Dz + 1)``.
+
+    The odd/even recursion of Blelloch (1990), as in ``jax.lax.associative_scan``: combine
+    neighbouring pairs, scan the n // 2 pairs (which gives the prefixes at odd positions),
+    then one more combine each gives the even ones: 2n combines in 2 log2(n) rounds.
+    """
+    d, w = E.shape[-2:]
+    if n == 1:
+        return E.split([d, d + 1, d + 1], -1)[1]
+    m = n // 2
+    Ev = E.view(N, n, d, w)
+    left, right = (Ev if n % 2 == 0 else Ev[:, :2 * m]).reshape(N * m, 2, d, w).unbind(1)
+    odd = _prefix_scan(_combine(left, right), N, m).view(N, m, d, d + 1)
+    # positions 0, 2, 4, ...: the first element's own [b | C], then prefix(2i - 1) ⊗ e_2i
+    left = left.view(N, m, d, w)
+    head, tail = left.split([1, m - 1], 1)
+    if n % 2:
+        tail = torch.cat([tail, Ev[:, -1:]], 1)
+    k = tail.shape[1]
+    evens = head.split([d, d + 1, d + 1], -1)[1]
+    if k:
+        pre = odd if k == m else odd.split([k, m - k], 1)[0]
+        even = _combine_prefix(pre.reshape(N * k, d, d + 1), tail.reshape(N * k, d, w))
+        evens = torch.cat([evens, even.view(N, k, d, d + 1)], 1)
+    # interleave evens[0], odd[0], evens[1], odd[1], ...
+    if n % 2:
+        evens, last = evens.split([m, 1], 1)
+        return torch.cat([torch.stack([evens, odd], 2).view(N, 2 * m, d, d + 1), last],
+                         1).view(N * n, d, d + 1)
+    return torch.stack([evens, odd], 2).view(N * n, d, d + 1)
+
+
+def _sqrt_or_zero(alpha: Tensor) -> Tensor:
+    """``sqrt(alpha)`` with a finite gradient (0) where ``alpha = 0``."""
+    keep = alpha > 0
+    return torch.where(keep, torch.where(keep, alpha, torch.ones_like(alpha)).sqrt(),
+                       torch.zeros_like(alpha))
+
+
+def _forward_parallel(p: LGSSMParams, batch: torch.Size, a: Tensor, u: Optional[Tensor],
+                      alpha: Optional[Tensor]) -> _Run:
+    """The filtered moments by :func:`_prefix_scan` of all T elements at once, then the
+    predictions and log-likelihood terms of all steps at once."""
+    T, Dz, Da = a.shape[-2], p.init_mean.shape[-1], a.shape[-1]
+    A, C, R = _flat(p.A, batch, 3), _flat(p.C, batch, 3), _flat(p.R, batch, 3)
+    N = A.shape[0]
+    n = N * T
+    Q, P0 = _flat(p.Q, batch, 2), _flat(p.init_cov, batch, 2)
+    m0 = _flat(p.init_mean, batch, 1).unsqueeze(-1)
+    y = _flat(a, batch, 2).unsqueeze(-1)  # (N, T, Da, 1)
+    H = C.expand(N, T, Da, Dz)
+    if alpha is not None:
+        s = _sqrt_or_zero(_flat(alpha, batch, 1))[..., None, None]
+        H, y = s * C, s * y
+    # step k's prior before its measurement, [Sigma | F | c]: N(F z_{k-1} + c, Sigma); the
+    # first step has no predecessor (F = 0) and N(init_mean, init_cov)
+    SFc = torch.cat([P0.unsqueeze(1), P0.new_zeros(()).expand(N, 1, Dz, Dz), m0.unsqueeze(1)], -1)
+    if T > 1:
+        Bu = (m0.new_zeros(()).expand(N, T - 1, Dz, 1) if u is None
+              else _flat(p.B @ u.unsqueeze(-1), batch, 3).expand(N, T - 1, Dz, 1))
+        SFc = torch.cat([SFc, torch.cat([Q.unsqueeze(1).expand(N, T - 1, Dz, Dz),
+                                         A.expand(N, T - 1, Dz, Dz), Bu], -1)], 1)
+    SFc = SFc.reshape(n, Dz, 2 * Dz + 1)
+    Sig, Fc = SFc.split([Dz, Dz + 1], -1)
+    F, c = Fc.split([Dz, 1], -1)
+    H, R, y = H.reshape(n, Da, Dz), R.expand(N, T, Da, Da).reshape(n, Da, Da), y.reshape(n, Da, 1)
+    # the elements (their Lemma 7), with G = [H Sigma | H F | H c - a], S = H Sigma H^T + R.
+    # S is solved by LU, not Cholesky: for these many tiny matrices the triangular solves
+    # (forward, and the backward of the factorisation) cost five times more
+    G = torch.baddbmm(torch.nn.functional.pad(y, (2 * Dz, 0)), H, SFc, beta=-1.0)
+    X, info = torch.linalg.solve_ex(torch.baddbmm(R, G.split([Dz, Dz + 1], -1)[0], H.mT), G)
+    # with K = Sigma H^T S^{-1} = (S^{-1} H Sigma)^T, the rows of [H Sigma | H F]^T S^{-1}
+    # [H F | H c - a] are K [H F | H c - a] and [J | zeta] = F^T H^T S^{-1} [H F | H c - a]
+    XS, XFc = X.split([Dz, Dz + 1], -1)
+    KG, Jz = torch.bmm(G.split([2 * Dz, 1], -1)[0].mT, XFc).split([Dz, Dz], -2)
+    K = XS.mT
+    # C = (I - K H) Sigma (I - K H)^T + K R K^T (Joseph form)
+    IKH = torch.baddbmm(_eye(Dz, n, y), K, H, alpha=-1.0)
+    Cel = torch.baddbmm(torch.bmm(torch.bmm(K, R), K.mT), torch.bmm(IKH, Sig), IKH.mT)
+    # [A | b] = [F - K H F | c + K (a - H c)]
+    filt = _prefix_scan(torch.cat([Fc - KG, Cel, Jz], -1), N, T).view(N, T, Dz, Dz + 1)
+    # predictions m^-_k = F m_{k-1} + c, P^-_k = F P_{k-1} F^T + Sigma, all k at once
+    prev = torch.cat([filt.new_zeros(()).expand(N, 1, Dz, Dz + 1), filt.split([T - 1, 1], 1)[0]],
+                     1).reshape(n, Dz, Dz + 1)
+    Fm, FP = torch.bmm(F, prev).split([1, Dz], -1)
+    pm = Fm + c
+    pP = torch.baddbmm(Sig, FP, F.mT)
+    # log N(a; C m^-, C P^- C^T + R / alpha) from r = a - H m^-, S = H P^- H^T + R
+    S = torch.baddbmm(R, torch.bmm(H, pP), H.mT)
+    r = torch.baddbmm(y, H, pm, alpha=-1.0)
+    Sr, info2 = torch.linalg.solve_ex(S, r)
+    sign, logdet = torch.linalg.slogdet(S)
+    ll = -0.5 * (Da * _LOG_2PI + logdet + (r * Sr).sum((-2, -1))).view(N, T)
+    if alpha is not None:
+        al = _flat(alpha, batch, 1)
+        keep = al > 0
+        # alpha^{Da/2} of the tempered normaliser; log(1) where alpha == 0 keeps the
+        # discarded branch, and so its gradient, finite
+        ll = torch.where(keep, ll + 0.5 * Da * torch.where(keep, al, torch.ones_like(al)).log(),
+                         torch.zeros_like(ll))
+    ll = ll.sum(-1)
+    # one synchronisation for every failure: a singular or indefinite S, a non-finite result
+    _check_info(torch.stack([info.any(), info2.any(), (sign <= 0).any(),
+                             ~torch.isfinite(ll).all()]), "filter (parallel)")
+    ms, Ps = filt.split([1, Dz], -1)
+    return _Run(batch, ll, ms, _sym(Ps), pm.view(N, T, Dz, 1), _sym(pP).view(N, T, Dz, Dz))
 
 
 def filter(params: LGSSMParams, a: Tensor, u: Optional[Tensor] = None,
-           alpha: Optional[Tensor] = None) -> Filtered:
+           alpha: Optional[Tensor] = None, method: str = "auto") -> Filtered:
     """Kalman filter and exact log-marginal ``log p(a_{1:T} | u_{1:T-1})`` (eq. 9).
 
     ``a (*batch, T, Da)``, ``u (*batch, T-1, Du)`` or ``None``, ``alpha (*batch, T)`` or ``None``
     (all ones); measurement k is tempered to ``N(C_k z_k, R_k / alpha_k)`` (eq. 12) and dropped
-    where ``alpha_k = 0``. Returns :class:`Filtered` (shapes there); the loop is
-    :func:`predict_step` then :func:`update_step` (Särkkä Thm. 4.2) on flattened batches.
+    where ``alpha_k = 0``. Returns :class:`Filtered` (shapes there).
+
+    ``method``: ``"sequential"`` runs :func:`predict_step` then :func:`update_step` (Särkkä
+    Thm. 4.2) step by step on flattened batches; ``"parallel"`` computes the same filter by a
+    log-depth associative scan over time (Särkkä & García-Fernández 2021), a few large batched
+    operations instead of T small ones; ``"auto"`` picks the faster for the problem's size
+    (see :func:`_pick`). Both are exact; they differ by rounding only.
     """
+    if method not in METHODS:
+        raise ValueError(f"method: got {method!r}, expected one of {', '.join(map(repr, METHODS))}")
     p = validate_params(params, a, u, alpha)
-    f, ll, (ms, Ps, pm, pP) = _forward(p, a, u, alpha)
+    run = _forward(p, a, u, alpha, method)
     T, Dz = a.shape[-2], p.init_mean.shape[-1]
-    b = f.batch
-    return Filtered(ll.reshape(b), ms.reshape(*b, T, Dz), Ps.reshape(*b, T, Dz, Dz),
-                    pm.reshape(*b, T, Dz), pP.reshape(*b, T, Dz, Dz))
+    b = run.batch
+    return Filtered(run.log_marginal.reshape(b), run.means.reshape(*b, T, Dz),
+                    run.covs.reshape(*b, T, Dz, Dz), run.pred_means.reshape(*b, T, Dz),
+                    run.pred_covs.reshape(*b, T, Dz, Dz))
 
 
-def _backward_conditionals(f: _Flat, ms: Tensor, Ps: Tensor, pm: Tensor):
+def _backward_conditionals(A: Tensor, Q: Tensor, ms: Tensor, Ps: Tensor, pm: Tensor):
     """``p(z_k | z_{k+1}, a_{1:k}) = N(b_k + G_k z_{k+1}, Sigma_k)`` for k = 1..T-1 at once.
 
     It is the update of ``N(m_k, P_k)`` by the "measurement" ``z_{k+1} = A_k z_k + B_k u_k +
     w, w ~ N(0, Q)``, so the same Joseph-form update serves: ``G_k`` is its gain (the RTS gain,
     Särkkä Thm. 8.2) and ``Sigma_k`` its covariance; ``b_k = m_k - G_k m^-_{k+1}``.
-    ``ms, pm (N, T, Dz, 1)``, ``Ps (N, T, Dz, Dz)``; returns ``(b, G, Sigma)`` with time at
-    dim 1 (length T-1).
+    ``A (N, 1 or T-1, Dz, Dz)``, ``Q (N, Dz, Dz)``, ``ms, pm (N, T, Dz, 1)``, ``Ps (N, T, Dz,
+    Dz)``; returns ``(b, G, Sigma)`` with time at dim 1 (length T-1).
     """
     N, T, Dz = ms.shape[:3]
     n = N * (T - 1)
     mf = ms[:, :-1].reshape(n, Dz, 1)
-    A = f.A.expand(N, T - 1, Dz, Dz).reshape(n, Dz, Dz)
-    Q = f.Q.unsqueeze(1).expand(N, T - 1, Dz, Dz).reshape(n, Dz, Dz)
+    A = A.expand(N, T - 1, Dz, Dz).reshape(n, Dz, Dz)
+    Q = Q.unsqueeze(1).expand(N, T - 1, Dz, Dz).reshape(n, Dz, Dz)
     eye = _eye(Dz, n, Q)
     Sigma, _, G, info = _update(Ps[:, :-1].reshape(n, Dz, Dz), A, Q, A, A.mT, Q, eye, eye)
     _check_info(info, "smoother (A P A^T + Q)")
@@ -541,13 +763,13 @@ def smooth(params: LGSSMParams, filtered: Filtered, u: Optional[Tensor] = None) 
     a_like = filtered.means.new_zeros(()).expand(*filtered.means.shape[:-1], params.C.shape[-2])
     p = validate_params(params, a_like, u)
     batch = filtered.log_marginal.shape
-    f = _flatten(p, batch, T, None)
     ms, pm = (_flat(x, batch, 2).unsqueeze(-1) for x in (filtered.means, filtered.pred_means))
     Ps = _flat(filtered.covs, batch, 3)
     m, P = ms[:, -1], Ps[:, -1]
     out_m, out_P = [m], [P]
     if T > 1:
-        b, G, Sigma = _backward_conditionals(f, ms, Ps, pm)
+        b, G, Sigma = _backward_conditionals(_flat(p.A, batch, 3), _flat(p.Q, batch, 2), ms, Ps,
+                                             pm)
         for bk, Gk, Sk in zip(b.unbind(1)[::-1], G.unbind(1)[::-1], Sigma.unbind(1)[::-1]):
             m = torch.baddbmm(bk, Gk, m)
             P = _sym(torch.baddbmm(Sk, torch.bmm(Gk, P), Gk.mT))
@@ -567,7 +789,8 @@ def sample_posterior(params: LGSSMParams, a: Tensor, u: Optional[Tensor] = None,
     Returns ``z (*sample_shape, *batch, T, Dz)``; gradients flow to every input.
     """
     p = validate_params(params, a, u, alpha)
-    f, _, (ms, Ps, pm, _) = _forward(p, a, u, alpha)
+    run = _forward(p, a, u, alpha, "auto")
+    ms, Ps, pm = run.means, run.covs, run.pred_means
     N, T, Dz = ms.shape[:3]
     sample_shape = torch.Size(sample_shape)
     S = sample_shape.numel()
@@ -576,14 +799,15 @@ def sample_posterior(params: LGSSMParams, a: Tensor, u: Optional[Tensor] = None,
     z = torch.baddbmm(ms[:, -1], torch.linalg.cholesky(Ps[:, -1]), eps[:, -1])
     out = [z]
     if T > 1:
-        b, G, Sigma = _backward_conditionals(f, ms, Ps, pm)
+        b, G, Sigma = _backward_conditionals(_flat(p.A, run.batch, 3), _flat(p.Q, run.batch, 2),
+                                             ms, Ps, pm)
         # chol(Sigma_k) eps_k for all k at once
         noise = (torch.linalg.cholesky(Sigma) @ eps[:, :-1]).unbind(1)
         for k in reversed(range(T - 1)):
             z = torch.baddbmm(b[:, k] + noise[k], G[:, k], z)
             out.append(z)
     z = torch.stack(out[::-1], 1)  # (N, T, Dz, S)
-    return z.permute(3, 0, 1, 2).reshape(*sample_shape, *f.batch, T, Dz)
+    return z.permute(3, 0, 1, 2).reshape(*sample_shape, *run.batch, T, Dz)
 
 
 def predict(params: LGSSMParams, z_mean: Tensor, z_cov: Tensor,
