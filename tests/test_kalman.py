@@ -12,6 +12,8 @@ from lgssm_ppl.kalman import LGSSMParams
 
 BATCH_SHAPES = [(), (4,), (3, 2)]
 F64 = torch.float64
+# the two paths of kalman.filter; "auto" picks one of them
+METHODS = ["sequential", "parallel"]
 
 
 def spd(*shape, n, dtype=F64, g=None, scale=1.0):
@@ -104,10 +106,11 @@ def dense(p, a, u, alpha=None):
 # ----------------------------------------------------------------------------- references
 
 
+@pytest.mark.parametrize("method", METHODS)
 @pytest.mark.parametrize("batch_shape", BATCH_SHAPES, ids=str)
-def test_filter_matches_filterpy(batch_shape):
+def test_filter_matches_filterpy(batch_shape, method):
     p, a, u = system(batch_shape)
-    f = kalman.filter(p, a, u)
+    f = kalman.filter(p, a, u, method=method)
     assert f.log_marginal.shape == batch_shape
     assert f.means.shape == (*batch_shape, 6, 3) and f.covs.shape == (*batch_shape, 6, 3, 3)
     items = flat_items(batch_shape, *p, a, u, f.log_marginal, f.means, f.covs, f.pred_means,
@@ -129,10 +132,11 @@ def test_smoother_matches_filterpy_rts():
         np.testing.assert_allclose(Ps.numpy(), ref[6], rtol=1e-8, atol=1e-10)
 
 
+@pytest.mark.parametrize("method", METHODS)
 @pytest.mark.parametrize("batch_shape", BATCH_SHAPES, ids=str)
-def test_log_marginal_and_smoother_match_dense_gaussian(batch_shape):
+def test_log_marginal_and_smoother_match_dense_gaussian(batch_shape, method):
     p, a, u = system(batch_shape, seed=1)
-    f = kalman.filter(p, a, u)
+    f = kalman.filter(p, a, u, method=method)
     s = kalman.smooth(p, f, u)
     for *q, a_i, u_i, ll, ms, Ps in flat_items(batch_shape, *p, a, u, f.log_marginal, *s):
         logp, mean, covs = dense(LGSSMParams(*q), a_i, u_i)
@@ -163,13 +167,78 @@ def test_gaussian_hmm_without_controls_needs_length():
     torch.testing.assert_close(hmm.log_prob(a), kalman.filter(const, a).log_marginal)
 
 
+@pytest.mark.parametrize("controls", [True, False], ids=["u", "no u"])
+@pytest.mark.parametrize("T", [1, 2, 5, 13, 32])
+def test_parallel_filter_matches_filterpy_at_any_length(T, controls):
+    # the odd/even scan has its own code for odd lengths, for a pair, and for one step
+    p, a, u = system((2,), T=T, seed=20 + T, controls=controls)
+    p = p._replace(A=p.A * 0.5)  # stable over 32 steps
+    f = kalman.filter(p, a, u, method="parallel")
+    for A, B, C, Q, R, m0, P0, a_i, u_i, *ours in flat_items((2,), *p, a, u, *f):
+        ref = filterpy_run(LGSSMParams(A, B, C, Q, R, m0, P0), a_i, u_i)
+        for x, theirs in zip(ours, ref[:5]):
+            np.testing.assert_allclose(x.numpy(), theirs, rtol=1e-8, atol=1e-10)
+
+
+@pytest.mark.parametrize("T", [1, 3, 4, 7, 16])
+@pytest.mark.parametrize("batch_shape", BATCH_SHAPES, ids=str)
+def test_parallel_equals_sequential(batch_shape, T):
+    p, a, u = system(batch_shape, T=T, seed=30 + T)
+    alpha = torch.rand(*batch_shape, T, dtype=F64) * 2
+    alpha[..., ::3] = 0.0
+    for al in (None, alpha):
+        f = kalman.filter(p, a, u, al, method="sequential")
+        g = kalman.filter(p, a, u, al, method="parallel")
+        for x, y in zip(f, g):
+            torch.testing.assert_close(x, y, rtol=1e-10, atol=1e-10)
+
+
+def test_parallel_equals_sequential_float32():
+    # measured: relative log-marginal differences below 2e-7, means 2e-6, covariances 5e-7
+    p, a, u = system((16,), T=200, dtype=torch.float32, seed=40)
+    p = p._replace(A=p.A * 0.5)
+    alpha = torch.rand(16, 200)
+    alpha[:, ::7] = 0.0
+    f = kalman.filter(p, a, u, alpha, method="sequential")
+    g = kalman.filter(p, a, u, alpha, method="parallel")
+    torch.testing.assert_close(g.log_marginal, f.log_marginal, rtol=2e-6, atol=0)
+    for x, y in zip(g[1:], f[1:]):
+        torch.testing.assert_close(x, y, rtol=1e-5, atol=2e-5)
+
+
+def test_auto_picks_the_faster_path():
+    # the decisions bench/kalman.py measured: parallel for long sequences of small states
+    # (sooner with gradients), sequential for the larger state at any length
+    pick = kalman._pick
+    assert pick("auto", 32, 1024, 3, grad=False) == "parallel"
+    assert pick("auto", 32, 32, 3, grad=False) == "sequential"
+    assert pick("auto", 32, 64, 3, grad=True) == "parallel"
+    assert pick("auto", 32, 16, 3, grad=True) == "sequential"
+    assert pick("auto", 32, 1024, 10, grad=True) == "sequential"
+    assert pick("auto", 4, 256, 3, grad=False) == "parallel"
+    assert pick("sequential", 1, 10 ** 6, 1, grad=True) == "sequential"
+    # and "auto" runs exactly that path
+    p, a, u = system((4,), T=300, seed=41)
+    p = p._replace(A=p.A * 0.5)
+    for x, y in zip(kalman.filter(p, a, u), kalman.filter(p, a, u, method="parallel")):
+        assert torch.equal(x, y)
+
+
+def test_unknown_method_raises():
+    p, a, u = system()
+    with pytest.raises(ValueError, match=r"method: got 'scan', expected one of 'auto', "
+                                         r"'sequential', 'parallel'"):
+        kalman.filter(p, a, u, method="scan")
+
+
 # ----------------------------------------------------------------------------- tempering
 
 
-def test_alpha_zero_equals_dropping_the_measurement():
+@pytest.mark.parametrize("method", METHODS)
+def test_alpha_zero_equals_dropping_the_measurement(method):
     p, a, u = system(T=6, seed=3)
     alpha = torch.tensor([1.0, 0.0, 0.5, 1.0, 0.0, 2.0], dtype=F64)
-    f = kalman.filter(p, a, u, alpha)
+    f = kalman.filter(p, a, u, alpha, method=method)
     logp, mean, covs = dense(p, a, u, alpha)
     torch.testing.assert_close(f.log_marginal, logp, rtol=1e-9, atol=1e-9)
     s = kalman.smooth(p, f, u)
@@ -181,29 +250,32 @@ def test_alpha_zero_equals_dropping_the_measurement():
     # changing an absent measurement changes nothing
     a2 = a.clone()
     a2[1] += 100.0
-    torch.testing.assert_close(kalman.filter(p, a2, u, alpha).log_marginal, f.log_marginal)
+    torch.testing.assert_close(kalman.filter(p, a2, u, alpha, method=method).log_marginal,
+                               f.log_marginal)
 
 
-def test_alpha_one_equals_no_alpha():
+@pytest.mark.parametrize("method", METHODS)
+def test_alpha_one_equals_no_alpha(method):
     p, a, u = system((4,), seed=4)
-    f1 = kalman.filter(p, a, u, torch.ones(4, 6, dtype=F64))
-    f0 = kalman.filter(p, a, u)
+    f1 = kalman.filter(p, a, u, torch.ones(4, 6, dtype=F64), method=method)
+    f0 = kalman.filter(p, a, u, method=method)
     for x, y in zip(f1, f0):
         torch.testing.assert_close(x, y, rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.parametrize("method", METHODS)
 @pytest.mark.parametrize("dtype", [torch.float32, F64], ids=str)
-def test_tiny_alpha_is_finite_and_tends_to_dropping(dtype):
+def test_tiny_alpha_is_finite_and_tends_to_dropping(dtype, method):
     p, a, u = system((2,), dtype=dtype, seed=5)
     leaves = LGSSMParams(*(x.clone().requires_grad_() for x in p))
     alpha = torch.ones(2, 6, dtype=dtype)
     alpha[:, 2] = 1e-8
-    f = kalman.filter(leaves, a, u, alpha)
+    f = kalman.filter(leaves, a, u, alpha, method=method)
     f.log_marginal.sum().backward()
     assert torch.isfinite(f.log_marginal).all()
     assert all(torch.isfinite(x.grad).all() for x in leaves)
     alpha[:, 2] = 0.0
-    g = kalman.filter(p, a, u, alpha)
+    g = kalman.filter(p, a, u, alpha, method=method)
     tol = 1e-5 if dtype == torch.float32 else 1e-6
     torch.testing.assert_close(f.means.detach(), g.means, rtol=tol, atol=tol)
     if dtype == F64:  # and it is the exact tempered density
@@ -219,7 +291,8 @@ def test_tiny_alpha_is_finite_and_tends_to_dropping(dtype):
                                atol=1e-3)
 
 
-def test_alpha_zero_gradients_are_finite():
+@pytest.mark.parametrize("method", METHODS)
+def test_alpha_zero_gradients_are_finite(method):
     p, a, u = system((3,), seed=6)
     leaves = LGSSMParams(*(x.clone().requires_grad_() for x in p))
     a = a.clone().requires_grad_()
@@ -227,7 +300,7 @@ def test_alpha_zero_gradients_are_finite():
     with torch.no_grad():
         alpha[:, 0] = 0
         alpha[1, 3] = 0
-    f = kalman.filter(leaves, a, u, alpha)
+    f = kalman.filter(leaves, a, u, alpha, method=method)
     (f.log_marginal.sum() + f.means.sum() + f.covs.sum()).backward()
     for x in (*leaves, a, alpha):
         assert torch.isfinite(x.grad).all()
@@ -254,13 +327,14 @@ def test_update_step_alpha_zero_is_exact():
 # ----------------------------------------------------------------------------- numerics
 
 
-def test_large_covariances_float32_match_float64():
+@pytest.mark.parametrize("method", METHODS)
+def test_large_covariances_float32_match_float64(method):
     p, a, u = system((4,), seed=8)
     p = p._replace(init_cov=1e4 * torch.eye(3, dtype=F64).expand(4, 3, 3),
                    Q=p.Q * 1e3)
     f64 = kalman.filter(p, a * 100, u)
     p32 = LGSSMParams(*(x.float() for x in p))
-    f32 = kalman.filter(p32, (a * 100).float(), u.float())
+    f32 = kalman.filter(p32, (a * 100).float(), u.float(), method=method)
     for x in f32:
         assert torch.isfinite(x).all()
     torch.testing.assert_close(f32.log_marginal.double(), f64.log_marginal, rtol=1e-4, atol=1e-2)
@@ -270,7 +344,8 @@ def test_large_covariances_float32_match_float64():
     assert (torch.linalg.eigvalsh(f32.covs.double()) > -1e-3).all()
 
 
-def test_gradcheck_log_marginal_and_smoother():
+@pytest.mark.parametrize("method", METHODS)
+def test_gradcheck_log_marginal_and_smoother(method):
     p, a, u = system(T=4, Dz=2, Da=1, Du=1, seed=9)
     alpha = torch.tensor([1.0, 0.5, 0.0, 2.0], dtype=F64)
 
@@ -278,7 +353,7 @@ def test_gradcheck_log_marginal_and_smoother():
         sym = lambda M: M @ M.mT  # noqa: E731  keep covariances SPD under perturbation
         q = LGSSMParams(A, B, C, sym(Q), sym(R), m0, sym(P0))
         alpha_full = torch.where(alpha > 0, al, alpha)
-        f = kalman.filter(q, a, u, alpha_full)
+        f = kalman.filter(q, a, u, alpha_full, method=method)
         return (f.log_marginal, *kalman.smooth(q, f, u))
 
     roots = [torch.linalg.cholesky(x) for x in (p.Q, p.R, p.init_cov)]
@@ -331,8 +406,9 @@ def test_posterior_samples_are_reparameterised():
     assert torch.isfinite(A.grad).all() and A.grad.abs().sum() > 0
 
 
+@pytest.mark.parametrize("method", METHODS)
 @pytest.mark.parametrize("batch_shape", BATCH_SHAPES, ids=str)
-def test_predict_rollout_matches_steps(batch_shape):
+def test_predict_rollout_matches_steps(batch_shape, method):
     p, _, u = system(batch_shape, T=5, seed=13)
     means, covs = kalman.predict(p, p.init_mean, p.init_cov, u)
     assert means.shape == (*batch_shape, 4, 3) and covs.shape == (*batch_shape, 4, 3, 3)
@@ -343,7 +419,7 @@ def test_predict_rollout_matches_steps(batch_shape):
         torch.testing.assert_close(covs[..., k, :, :], P)
     # open-loop prediction is the filter with every measurement absent
     f = kalman.filter(p, torch.zeros(*batch_shape, 5, 2, dtype=F64), u,
-                      torch.zeros(*batch_shape, 5, dtype=F64))
+                      torch.zeros(*batch_shape, 5, dtype=F64), method=method)
     torch.testing.assert_close(f.pred_means[..., 1:, :], means)
     torch.testing.assert_close(f.pred_covs[..., 1:, :, :], covs)
 
@@ -351,20 +427,21 @@ def test_predict_rollout_matches_steps(batch_shape):
 # ----------------------------------------------------------------------------- shapes
 
 
+@pytest.mark.parametrize("method", METHODS)
 @pytest.mark.parametrize("batch_shape", BATCH_SHAPES, ids=str)
-def test_constant_and_unbatched_params_broadcast(batch_shape):
+def test_constant_and_unbatched_params_broadcast(batch_shape, method):
     p, a, u = system(seed=14)  # unbatched
     const = p._replace(A=p.A[0], B=p.B[0], C=p.C[0], R=p.R[0])  # 2-D shorthand
     a_b = a.expand(*batch_shape, *a.shape) + torch.randn(*batch_shape, *a.shape, dtype=F64)
     u_b = u.expand(*batch_shape, *u.shape)
-    f = kalman.filter(const, a_b, u_b)
+    f = kalman.filter(const, a_b, u_b, method=method)
     assert f.log_marginal.shape == batch_shape and f.covs.shape == (*batch_shape, 6, 3, 3)
     expanded = LGSSMParams(
         A=const.A.expand(*batch_shape, 5, 3, 3), B=const.B.expand(*batch_shape, 5, 3, 2),
         C=const.C.expand(*batch_shape, 6, 2, 3), Q=p.Q.expand(*batch_shape, 3, 3),
         R=const.R.expand(*batch_shape, 6, 2, 2), init_mean=p.init_mean.expand(*batch_shape, 3),
         init_cov=p.init_cov.expand(*batch_shape, 3, 3))
-    for x, y in zip(f, kalman.filter(expanded, a_b, u_b)):
+    for x, y in zip(f, kalman.filter(expanded, a_b, u_b, method=method)):
         torch.testing.assert_close(x, y, rtol=1e-12, atol=1e-12)
     s = kalman.smooth(const, f, u_b)
     assert s.means.shape == (*batch_shape, 6, 3) and s.covs.shape == (*batch_shape, 6, 3, 3)
@@ -396,9 +473,10 @@ def test_filter_is_built_from_the_steps():
     torch.testing.assert_close(f.log_marginal, total)
 
 
-def test_float32_runs_in_float32():
+@pytest.mark.parametrize("method", METHODS)
+def test_float32_runs_in_float32(method):
     p, a, u = system((2,), dtype=torch.float32, seed=17)
-    f = kalman.filter(p, a, u)
+    f = kalman.filter(p, a, u, method=method)
     assert all(x.dtype == torch.float32 for x in f)
     f64 = kalman.filter(LGSSMParams(*(x.double() for x in p)), a.double(), u.double())
     torch.testing.assert_close(f.log_marginal.double(), f64.log_marginal, rtol=1e-4, atol=1e-4)
