@@ -5,17 +5,22 @@ on random time-varying systems (per-step A, B, C, R), float32, one thread, it pr
 of
 
 - ``filter`` forward (no autograd) and forward+backward (``log_marginal.sum().backward()`` to
-  A, B, C, R, Q and the initial state),
+  A, B, C, R, Q and the initial state), for each path: ``method="sequential"``, ``"parallel"``
+  and ``"auto"`` (with the path it picked),
 - a filterpy ``KalmanFilter.predict/update`` loop over the batch (forward; float64 NumPy),
 - Pyro ``GaussianHMM.log_prob`` on the same inputs, built by ``kalman.to_gaussian_hmm``
   (construction included, as for ``filter`` whose input validation is included),
 
-and the speed-ups. Methods are timed round-robin in one process so load from other processes hits
-them alike; each figure is a median. The three log-marginals are checked to agree first.
+and the speed-ups of ``filter`` (auto): filterpy / auto forward, GaussianHMM / auto fwd+bwd.
+Methods are timed round-robin in one process so load from other processes hits them alike;
+each figure is a median. The log-marginals of all paths are checked to agree first.
 
-    python bench/kalman.py              # all rows, about 1-2 minutes
-    python bench/kalman.py --T 16 64    # chosen lengths
-    python bench/kalman.py --clock cpu  # process CPU time, for a machine shared with others
+``--sweep`` prints instead the ratio parallel / sequential over batch sizes, state sizes and
+lengths: the measurements behind the rule ``method="auto"`` uses (``kalman._pick``).
+
+    python bench/kalman.py --clock cpu          # all rows, about 3 minutes
+    python bench/kalman.py --T 16 64            # chosen lengths
+    python bench/kalman.py --sweep --clock cpu  # the auto rule's measurements
 """
 from __future__ import annotations
 
@@ -32,6 +37,13 @@ from lgssm_ppl import kalman
 SHAPES = {  # name: (B, nominal T, Dz, Da, Du)
     "pendulum": (32, 32, 3, 2, 1),
     "large": (32, 15, 10, 4, 2),
+}
+PATHS = ("sequential", "parallel", "auto")
+SWEEP = {  # (B, Dz, Da, Du): lengths
+    (4, 3, 2, 1): (16, 64, 256),
+    (32, 3, 2, 1): (16, 32, 64, 128, 256),
+    (32, 6, 3, 2): (16, 64, 256),
+    (32, 10, 4, 2): (15, 64, 256),
 }
 
 
@@ -75,18 +87,17 @@ def filterpy_loop(params, a, u):
     return out
 
 
-def with_grad(params, a, u):
-    leaves = kalman.LGSSMParams(*(x.detach().clone().requires_grad_() for x in params))
-    return leaves, a, u
+def with_grad(params):
+    return kalman.LGSSMParams(*(x.detach().clone().requires_grad_() for x in params))
 
 
-def ours_fwd(params, a, u):
+def ours_fwd(params, a, u, method):
     with torch.no_grad():
-        return kalman.filter(params, a, u).log_marginal
+        return kalman.filter(params, a, u, method=method).log_marginal
 
 
-def ours_fwd_bwd(params, a, u):
-    kalman.filter(params, a, u).log_marginal.sum().backward()
+def ours_fwd_bwd(params, a, u, method):
+    kalman.filter(params, a, u, method=method).log_marginal.sum().backward()
 
 
 def hmm_fwd(params, a, u):
@@ -96,6 +107,12 @@ def hmm_fwd(params, a, u):
 
 def hmm_fwd_bwd(params, a, u):
     kalman.to_gaussian_hmm(params, u).log_prob(a).sum().backward()
+
+
+def picked(params, a, grad):
+    """The path ``method="auto"`` takes for these inputs, with or without autograd."""
+    N = a.shape[:-2].numel()
+    return kalman._pick("auto", N, a.shape[-2], params.init_mean.shape[-1], grad)[:3]
 
 
 def time_round_robin(fns, budget_s, warm_up, clock=time.perf_counter):
@@ -123,6 +140,60 @@ def time_round_robin(fns, budget_s, warm_up, clock=time.perf_counter):
     return [statistics.median(t) for t in times]
 
 
+def check_agree(name, T, params, a, u, with_filterpy=True):
+    """All paths (and filterpy, GaussianHMM) give the same log-marginals, to float32 rounding."""
+    refs = {m: ours_fwd(params, a, u, m).double().numpy() for m in PATHS}
+    refs["GaussianHMM"] = hmm_fwd(params, a, u).double().numpy()
+    if with_filterpy:
+        refs["filterpy"] = filterpy_loop(params, a, u)
+    base = refs["sequential"]
+    scale = np.abs(base).max()
+    for k, v in refs.items():
+        if np.abs(v - base).max() > 1e-3 * scale:
+            raise SystemExit(f"{name} T={T}: log-marginals disagree (sequential {base[:3]}, "
+                             f"{k} {v[:3]})")
+
+
+def main_table(args, clock):
+    print("| shape (B, Dz, Da, Du) | T | filterpy fwd | seq fwd | par fwd | auto fwd | speed-up "
+          "| seq fwd+bwd | par fwd+bwd | auto fwd+bwd | HMM fwd | HMM fwd+bwd | HMM/auto fwd+bwd |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for name, (B, T0, Dz, Da, Du) in SHAPES.items():
+        for T in args.T or [T0, 16, 64, 256, 1024]:
+            params, a, u = make_problem(B, T, Dz, Da, Du)
+            check_agree(name, T, params, a, u)
+            g = with_grad(params)
+            fns = [lambda: filterpy_loop(params, a, u)]
+            fns += [lambda m=m: ours_fwd(params, a, u, m) for m in PATHS]
+            fns += [lambda m=m: ours_fwd_bwd(g, a, u, m) for m in PATHS]
+            fns += [lambda: hmm_fwd(params, a, u), lambda: hmm_fwd_bwd(g, a, u)]
+            # filterpy costs about 100 us per step: at long T one round exceeds the budget
+            t_fp, t_sf, t_pf, t_af, t_sb, t_pb, t_ab, t_h, t_hb = (
+                1e3 * x for x in time_round_robin(fns, args.budget, [False] + [True] * 8, clock))
+            print(f"| {name} ({B}, {Dz}, {Da}, {Du}) | {T} | {t_fp:.1f} | {t_sf:.2f} | {t_pf:.2f} "
+                  f"| {t_af:.2f} ({picked(params, a, False)}) | {t_fp / t_af:.0f}x | {t_sb:.2f} "
+                  f"| {t_pb:.2f} | {t_ab:.2f} ({picked(params, a, True)}) | {t_h:.2f} "
+                  f"| {t_hb:.2f} | {t_hb / t_ab:.2f} |", flush=True)
+
+
+def main_sweep(args, clock):
+    print("| B | Dz | Da | T | seq fwd | par fwd | par/seq | auto | seq fwd+bwd | par fwd+bwd "
+          "| par/seq | auto |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|---:|---|")
+    for (B, Dz, Da, Du), lengths in SWEEP.items():
+        for T in lengths:
+            params, a, u = make_problem(B, T, Dz, Da, Du)
+            check_agree("sweep", T, params, a, u, with_filterpy=False)
+            g = with_grad(params)
+            fns = [lambda m=m: ours_fwd(params, a, u, m) for m in PATHS[:2]]
+            fns += [lambda m=m: ours_fwd_bwd(g, a, u, m) for m in PATHS[:2]]
+            sf, pf, sb, pb = (1e3 * x for x in time_round_robin(fns, args.budget, [True] * 4,
+                                                                clock))
+            print(f"| {B} | {Dz} | {Da} | {T} | {sf:.2f} | {pf:.2f} | {pf / sf:.2f} "
+                  f"| {picked(params, a, False)} | {sb:.2f} | {pb:.2f} | {pb / sb:.2f} "
+                  f"| {picked(params, a, True)} |", flush=True)
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--T", type=int, nargs="+", default=None,
@@ -133,33 +204,16 @@ def main():
                         help="wall: elapsed time; cpu: this process's CPU time, which on a "
                              "machine shared with other busy processes is closer to what an "
                              "idle one would show (everything here runs on one thread)")
+    parser.add_argument("--sweep", action="store_true",
+                        help="time parallel against sequential over batch, state size and T "
+                             "(the measurements behind method='auto') instead")
     args = parser.parse_args()
     clock = time.perf_counter if args.clock == "wall" else time.process_time
     torch.set_num_threads(1)
     print(f"torch {torch.__version__}, float32, 1 thread, {args.clock} clock; ms per call, median; "
-          "speed-up = filterpy / ours (forward), HMM/ours = GaussianHMM / ours (fwd+bwd)\n")
-    print("| shape (B, Dz, Da, Du) | T | filterpy fwd | ours fwd | speed-up | ours fwd+bwd "
-          "| HMM fwd | HMM fwd+bwd | HMM/ours fwd+bwd |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
-    for name, (B, T0, Dz, Da, Du) in SHAPES.items():
-        for T in args.T or [T0, 16, 64, 256, 1024]:
-            params, a, u = make_problem(B, T, Dz, Da, Du)
-            ref = filterpy_loop(params, a, u)
-            ours = ours_fwd(params, a, u).double().numpy()
-            hmm = hmm_fwd(params, a, u).double().numpy()
-            scale = np.abs(ref).max()
-            if max(np.abs(ours - ref).max(), np.abs(hmm - ref).max()) > 1e-3 * scale:
-                raise SystemExit(f"{name} T={T}: log-marginals disagree (filterpy {ref[:3]}, "
-                                 f"ours {ours[:3]}, GaussianHMM {hmm[:3]})")
-            g = with_grad(params, a, u)
-            # filterpy costs about 100 us per step: at long T one round exceeds the budget
-            t_fp, t_f, t_fb, t_h, t_hb = time_round_robin([
-                lambda: filterpy_loop(params, a, u), lambda: ours_fwd(params, a, u),
-                lambda: ours_fwd_bwd(*g), lambda: hmm_fwd(params, a, u),
-                lambda: hmm_fwd_bwd(*g)], args.budget, [False, True, True, True, True], clock)
-            print(f"| {name} ({B}, {Dz}, {Da}, {Du}) | {T} | {t_fp * 1e3:.1f} | {t_f * 1e3:.2f} "
-                  f"| {t_fp / t_f:.0f}x | {t_fb * 1e3:.2f} | {t_h * 1e3:.2f} | {t_hb * 1e3:.2f} "
-                  f"| {t_hb / t_fb:.2f} |", flush=True)
+          "auto (seq|par): the path method='auto' took; speed-up = filterpy / auto (forward), "
+          "HMM/auto = GaussianHMM / auto (fwd+bwd)\n")
+    (main_sweep if args.sweep else main_table)(args, clock)
 
 
 if __name__ == "__main__":
