@@ -1,7 +1,15 @@
 """The UR10 reacher experiment (section IV-B; paper/reference-settings.md, shared/ur10.md).
 
 Episode count follows the released collection script (1024; the supplementary says 700).
-The dynamics network's warm-up uses the same 1024 epochs as the pendulum.
+The dynamics network's warm-up uses the same 1024 epochs as the pendulum. The episodes are the
+task's default exploration, u ~ N(0, 0.2²) rad/s (the released script: 0.1; tasks/ur10.py says
+why).
+
+    lgssm collect ur10 --episodes 1024 --out logs/ur10/episodes --workers 2
+    lgssm train ur10 --data logs/ur10/episodes --out logs/ur10/run \
+        train.max_time_s=3300 train.dynamics_warmup_steps=300     # one CPU hour
+    lgssm calibrate logs/ur10/run/checkpoint.pt
+    lgssm control logs/ur10/run/checkpoint.pt --task ur10 --experiment   # section IV-B
 """
 from lgssm_ppl.config import DataConfig, RunConfig, TrainConfig
 from lgssm_ppl.model import ModelConfig

@@ -50,12 +50,16 @@ HOME = np.deg2rad([0.0, -90.0, -70.0, -90.0, 90.0, 0.0])
 # and inside the camera frame (tests/test_ur10.py checks both).
 WORKSPACE_LOW = np.deg2rad([-120.0, -110.0])
 WORKSPACE_HIGH = np.deg2rad([-60.0, -30.0])
-# Random starts are drawn this far inside the box, so an exploration episode (whose drift has
-# a standard deviation of about 0.3 rad over 15 frames) rarely reaches a wall.
+# Random starts are drawn this far inside the box. At the default exploration a quarter of the
+# frames lie within 0.02 rad of a wall (the data show the arm stopped by it, too).
 START_MARGIN = np.deg2rad(10.0)
 
 SPEED_LIMIT = 0.5  # rad/s on joints 2 and 3 (section IV-B)
-EXPLORATION_STD = 0.1  # rad/s, u ~ N(0, 0.1²) per joint (reference-settings.md)
+# rad/s per joint. The released collection script uses 0.1, but the controller commands up to
+# the 0.5 rad/s limit: a one-hour model trained on 0.1 drove the arm away from every goal
+# (costs 3x those of holding the start), one trained on 0.2 reaches all six goals (notes of
+# issue #6). About 11 % of the draws then exceed 0.3 rad/s.
+EXPLORATION_STD = 0.2
 ACTION_REPEAT = 3  # each exploration draw is held for 3 steps
 
 # Luma of ITU-R BT.601, the usual RGB -> grayscale weights.
@@ -68,8 +72,8 @@ class UR10ReacherTask(Task):
 
     Args:
         image_size: image side in pixels (64 in the paper).
-        exploration_std: std of the exploration speeds in rad/s (default 0.1, the released
-            collection script's; wider exploration shows the model the speeds MPC commands).
+        exploration_std: std of the exploration speeds in rad/s (default 0.2, twice the
+            released collection script's 0.1, so the data show the speeds MPC commands).
 
     Attributes:
         model, data: the ``mujoco.MjModel`` / ``mujoco.MjData`` being simulated (read them; the
@@ -205,7 +209,7 @@ class UR10ReacherTask(Task):
 
     def exploration_policy(self, rng: np.random.Generator) -> Callable[[int], np.ndarray]:
         """``u ~ N(0, s² I)`` rad/s held for 3 steps, clipped to ±0.5 rad/s; ``s`` is the
-        ``exploration_std`` option (0.1 by default, as the released collection script)."""
+        ``exploration_std`` option (0.2 by default; the released collection script uses 0.1)."""
         return gaussian_exploration(
             rng, self._exploration_std, self._low, self._high, repeat=ACTION_REPEAT,
             rest=self._exploration_rest)

@@ -258,21 +258,21 @@ def test_exploration_is_held_gaussian_within_bounds(task):
     np.testing.assert_array_equal(u[0::3], u[1::3])
     np.testing.assert_array_equal(u[0::3], u[2::3])
     draws = u[0::3]
-    np.testing.assert_allclose(draws.std(axis=0), 0.1, rtol=0.06)
+    # the default 0.2 rad/s; the clip at 0.5 (2.5 sigma) narrows the spread by about 2 %
+    np.testing.assert_allclose(draws.std(axis=0), 0.2, rtol=0.06)
     np.testing.assert_allclose(draws.mean(axis=0), 0.0, atol=0.01)
     assert np.all(np.abs(u) <= 0.5)
 
 
-def test_wider_exploration_option_and_its_validation():
-    wide = TASKS.create("ur10", exploration_std=0.2)
+def test_exploration_std_option_and_its_validation():
+    released = TASKS.create("ur10", exploration_std=0.1)  # the released collection script's
     try:
-        policy = wide.exploration_policy(np.random.default_rng(0))
+        policy = released.exploration_policy(np.random.default_rng(0))
         draws = np.stack([policy(k) for k in range(3 * 2000)])[0::3]
-        # the clip at the 0.5 rad/s speed limit (2.5 sigma) barely narrows the spread
-        np.testing.assert_allclose(draws.std(axis=0), 0.2, rtol=0.06)
-        assert np.all(np.abs(draws) <= 0.5) and np.any(np.abs(draws) == 0.5)
+        np.testing.assert_allclose(draws.std(axis=0), 0.1, rtol=0.06)
+        assert np.all(np.abs(draws) < 0.5)
     finally:
-        wide.close()
+        released.close()
     for bad in (0.0, -0.1, 0.6, "fast"):
         with pytest.raises(ValueError, match="exploration_std"):
             TASKS.create("ur10", exploration_std=bad)
@@ -290,10 +290,10 @@ def test_rest_blocks_are_zero_and_the_default_draws_are_unchanged(task):
         resting.close()
     zero = np.all(draws == 0.0, axis=1)
     assert abs(zero.mean() - 0.3) < 0.03
-    np.testing.assert_allclose(draws[~zero].std(axis=0), 0.1, rtol=0.06)
-    # rest=0 draws no extra numbers: the paper's exploration sequence is what it was
+    np.testing.assert_allclose(draws[~zero].std(axis=0), 0.2, rtol=0.06)
+    # rest=0 draws no extra numbers: the exploration sequence is what it was without the option
     rng = np.random.default_rng(5)
-    expected = np.clip(rng.normal(0.0, np.full(2, 0.1), size=(4, 2)), -0.5, 0.5)
+    expected = np.clip(rng.normal(0.0, np.full(2, 0.2), size=(4, 2)), -0.5, 0.5)
     policy = task.exploration_policy(np.random.default_rng(5))
     np.testing.assert_array_equal(np.stack([policy(3 * i) for i in range(4)]), expected)
 
