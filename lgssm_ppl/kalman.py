@@ -16,13 +16,16 @@ column vectors (``A @ z``); :func:`to_gaussian_hmm` is the one place that transp
 update is written with ``S' = alpha C P C^T + R`` so no ``R / alpha`` is ever formed.
 
 The single-step functions :func:`predict_step` and :func:`update_step` are public so that a
-model whose matrices depend on the filtered state (eq. 7) can run its own loop; :func:`filter`
-is built from them. They do not validate their inputs (they sit in hot loops); the sequence
-functions do, through :func:`validate_params`.
+model whose matrices depend on the filtered state (eq. 7) can run its own loop;
+:func:`filter`'s sequential path is built from them. Its parallel path computes the same
+filter by an associative scan over time, 2 log2(T) rounds of large batched operations instead
+of T rounds of small ones. The step functions do not validate their inputs (they sit in hot
+loops); the sequence functions do, through :func:`validate_params`.
 
 References: Särkkä, *Bayesian Filtering and Smoothing* (2013), Thm. 4.2 (filter), Thm. 8.2
-(RTS smoother); Frühwirth-Schnatter (1994) / Carter & Kohn (1994) for forward-filtering
-backward-sampling.
+(RTS smoother); Särkkä & García-Fernández, "Temporal parallelization of Bayesian smoothers",
+IEEE TAC 66(1), 2021 (parallel filter); Frühwirth-Schnatter (1994) / Carter & Kohn (1994) for
+forward-filtering backward-sampling.
 """
 from __future__ import annotations
 
@@ -436,7 +439,6 @@ class _Flat(NamedTuple):
     Q: Tensor                # (N, Dz, Dz)
     m0: Tensor               # (N, Dz, 1)
     P0: Tensor               # (N, Dz, Dz)
-    A: Tensor                # (N, 1 or T-1, Dz, Dz)
     C: Tensor                # (N, 1 or T, Da, Dz)
     R: Tensor                # (N, 1 or T, Da, Da)
 
@@ -449,7 +451,7 @@ def _flatten(p: LGSSMParams, batch: torch.Size, T: int, u: Optional[Tensor]) -> 
         Bus = _flat(p.B @ u.unsqueeze(-1), batch, 3).unbind(1)
     return _Flat(batch, _steps(A, T - 1), _steps(A.mT.contiguous(), T - 1), Bus, _steps(C, T),
                  _steps(R, T), _flat(p.Q, batch, 2), _flat(p.init_mean, batch, 1).unsqueeze(-1),
-                 _flat(p.init_cov, batch, 2), A, C, R)
+                 _flat(p.init_cov, batch, 2), C, R)
 
 
 class _Run(NamedTuple):
@@ -465,8 +467,8 @@ class _Run(NamedTuple):
 
 
 def _pick(method: str, N: int, T: int, Dz: int, grad: bool) -> str:
-    """The path ``method="auto"`` takes, by a cost model measured on one CPU thread (the sweep
-    over batch size, Dz and T quoted in bench/kalman.py's docstring).
+    """The path ``method="auto"`` takes for N sequences of length T with Dz-dimensional
+    states, by a cost model measured on one CPU thread (``python bench/kalman.py --sweep``).
 
     The sequential filter costs about ``T (a + b N)`` for N sequences: ``a`` is the dispatch
     overhead of its ~16 small operations per step. The parallel one costs about ``c + d N T``:
@@ -539,13 +541,14 @@ def _forward_sequential(p: LGSSMParams, batch: torch.Size, a: Tensor, u: Optiona
                 _sym(torch.stack(pP, 1)))
 
 
-# The parallel filter (Särkkä & García-Fernández, "Temporal parallelization of Bayesian
-# smoothers", IEEE TAC 2021, Sec. IV): step k is the element a_k = (A, b, C, eta, J) of
-#     p(z_k | z_{k-1}, a_k) = N(A z_{k-1} + b, C),   p(a_k | z_{k-1}) ∝ exp(eta^T z - z^T J z / 2),
+# The parallel filter (Särkkä & García-Fernández 2021, Sec. IV): step k is the element
+# a_k = (A, b, C, eta, J) of the prior-free step
+#     p(z_k | z_{k-1}, a_k) = N(A z_{k-1} + b, C),
+#     p(a_k | z_{k-1}) ∝ exp(eta^T z_{k-1} - z_{k-1}^T J z_{k-1} / 2),
 # and the filtered p(z_k | a_{1:k}) = N(b, C) of a_1 ⊗ ... ⊗ a_k, for the associative
 #     a_i ⊗ a_j = (A_j M A_i, A_j M (b_i + C_i eta_j) + b_j, A_j M C_i A_j^T + C_j,
 #                  A_i^T M^T (eta_j - J_j b_i) + eta_i, A_i^T M^T J_j A_i + J_i),
-#     M = (I + C_i J_j)^{-1}                                              (their Lemma 8).
+#     M = (I + C_i J_j)^{-1}.
 # An element is stored as one (n, Dz, 3 Dz + 2) tensor [A | b | C | J | zeta], zeta = -eta,
 # a prefix (which starts with the prior, so its A, J, zeta are 0) as [b | C] (n, Dz, Dz + 1).
 # Tempering is folded into the measurement: N(a; C z, R / alpha) is, as a function of z,
@@ -561,7 +564,7 @@ def _combine(Ei: Tensor, Ej: Tensor) -> Tensor:
     """
     d = Ei.shape[-2]
     AbCi, Jzi = Ei.split([2 * d + 1, d + 1], -1)
-    Ai, bi, Ci = AbCi.split([d, 1, d], -1)
+    Abi, Ci = AbCi.split([d + 1, d], -1)
     Aj, bj, Cj, Jj, zj = Ej.split([d, 1, d, d, 1], -1)
     # X = M [A_i | b_i | C_i]
     X = torch.linalg.solve_ex(torch.baddbmm(_eye(d, Ei.shape[0], Ei), Ci, Jj), AbCi)[0]
@@ -570,8 +573,8 @@ def _combine(Ei: Tensor, Ej: Tensor) -> Tensor:
     b = torch.baddbmm(AXb + bj, AXC, zj, alpha=-1.0)
     C = torch.baddbmm(Cj, AXC, Aj.mT)
     # [J | zeta] = [J_i | zeta_i] + (M A_i)^T [J_j A_i | J_j b_i + zeta_j]
-    JAb = torch.cat([torch.bmm(Jj, Ai), torch.baddbmm(zj, Jj, bi)], -1)
-    Jz = torch.baddbmm(Jzi, X.split([d, d + 1], -1)[0].mT, JAb)
+    JA, Jb = torch.bmm(Jj, Abi).split([d, 1], -1)
+    Jz = torch.baddbmm(Jzi, X.split([d, d + 1], -1)[0].mT, torch.cat([JA, Jb + zj], -1))
     return torch.cat([AXA, b, C, Jz], -1)
 
 
@@ -593,7 +596,7 @@ def _prefix_scan(E: Tensor, N: int, n: int) -> Tensor:
     """All prefixes ``a_1 ⊗ ... ⊗ a_k`` of ``E (N * n, Dz, 3 Dz + 2)`` (N sequences of n
     elements, time-minor) as ``[b | C] (N * n, Dz, Dz + 1)``.
 
-    The odd/even recursion of Blelloch (1990), as in ``jax.lax.associative_scan``: combine
+    The odd/even recursion of ``jax.lax.associative_scan`` (Blelloch 1990): combine
     neighbouring pairs, scan the n // 2 pairs (which gives the prefixes at odd positions),
     then one more combine each gives the even ones: 2n combines in 2 log2(n) rounds.
     """
@@ -657,9 +660,9 @@ def _forward_parallel(p: LGSSMParams, batch: torch.Size, a: Tensor, u: Optional[
     Sig, Fc = SFc.split([Dz, Dz + 1], -1)
     F, c = Fc.split([Dz, 1], -1)
     H, R, y = H.reshape(n, Da, Dz), R.expand(N, T, Da, Da).reshape(n, Da, Da), y.reshape(n, Da, 1)
-    # the elements (their Lemma 7), with G = [H Sigma | H F | H c - a], S = H Sigma H^T + R.
+    # the elements, with G = [H Sigma | H F | H c - a] and S = H Sigma H^T + R.
     # S is solved by LU, not Cholesky: for these many tiny matrices the triangular solves
-    # (forward, and the backward of the factorisation) cost five times more
+    # (forward, and the backward of the factorisation) cost four to five times more
     G = torch.baddbmm(torch.nn.functional.pad(y, (2 * Dz, 0)), H, SFc, beta=-1.0)
     X, info = torch.linalg.solve_ex(torch.baddbmm(R, G.split([Dz, Dz + 1], -1)[0], H.mT), G)
     # with K = Sigma H^T S^{-1} = (S^{-1} H Sigma)^T, the rows of [H Sigma | H F]^T S^{-1}
@@ -709,9 +712,12 @@ def filter(params: LGSSMParams, a: Tensor, u: Optional[Tensor] = None,
 
     ``method``: ``"sequential"`` runs :func:`predict_step` then :func:`update_step` (Särkkä
     Thm. 4.2) step by step on flattened batches; ``"parallel"`` computes the same filter by a
-    log-depth associative scan over time (Särkkä & García-Fernández 2021), a few large batched
-    operations instead of T small ones; ``"auto"`` picks the faster for the problem's size
-    (see :func:`_pick`). Both are exact; they differ by rounding only.
+    log-depth associative scan over time (Särkkä & García-Fernández 2021): 2 log2(T) rounds
+    of large batched operations instead of T rounds of small ones, at about twice the
+    arithmetic. ``"auto"`` takes the parallel path for long sequences of few, small states
+    (from shorter T when autograd records the call), the sequential one otherwise, by a cost
+    model measured with ``bench/kalman.py --sweep``. Both are exact and equally robust in
+    float32 (Joseph-form covariances); they differ by rounding only.
     """
     if method not in METHODS:
         raise ValueError(f"method: got {method!r}, expected one of {', '.join(map(repr, METHODS))}")
@@ -785,8 +791,9 @@ def sample_posterior(params: LGSSMParams, a: Tensor, u: Optional[Tensor] = None,
     sampling: ``z_T ~ N(m_T, P_T)``, then ``z_k = b_k + G_k z_{k+1} + chol(Sigma_k) eps_k``
     (see :func:`_backward_conditionals`).
 
-    ``a (*batch, T, Da)``, ``u (*batch, T-1, Du)``, ``alpha (*batch, T)`` as in :func:`filter`.
-    Returns ``z (*sample_shape, *batch, T, Dz)``; gradients flow to every input.
+    ``a (*batch, T, Da)``, ``u (*batch, T-1, Du)``, ``alpha (*batch, T)`` as in :func:`filter`
+    (whose ``method="auto"`` path runs the forward pass). Returns ``z (*sample_shape, *batch,
+    T, Dz)``; gradients flow to every input.
     """
     p = validate_params(params, a, u, alpha)
     run = _forward(p, a, u, alpha, "auto")

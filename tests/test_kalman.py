@@ -363,6 +363,21 @@ def test_gradcheck_log_marginal_and_smoother(method):
     assert torch.autograd.gradcheck(fn, inputs)
 
 
+@pytest.mark.parametrize("T", [3, 5])
+def test_gradcheck_parallel_odd_lengths(T):
+    # the odd/even scan's backward through its odd-length branches
+    p, a, u = system(T=T, Dz=2, Da=1, Du=1, seed=19)
+    alpha = torch.rand(T, dtype=F64) + 0.5
+
+    def fn(A, B, C, Q, m0, a, u, al):
+        f = kalman.filter(LGSSMParams(A, B, C, Q @ Q.mT, p.R, m0, p.init_cov), a, u, al,
+                          method="parallel")
+        return f.log_marginal, f.means, f.covs, f.pred_means, f.pred_covs
+
+    inputs = (p.A, p.B, p.C, torch.linalg.cholesky(p.Q), p.init_mean, a, u, alpha)
+    assert torch.autograd.gradcheck(fn, tuple(x.clone().requires_grad_() for x in inputs))
+
+
 def test_gradcheck_update_and_predict_steps():
     p, a, u = system((3,), Dz=2, Da=2, Du=1, seed=10)
 
