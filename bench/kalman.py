@@ -210,9 +210,11 @@ def main():
     args = parser.parse_args()
     clock = time.perf_counter if args.clock == "wall" else time.process_time
     torch.set_num_threads(1)
-    print(f"torch {torch.__version__}, float32, 1 thread, {args.clock} clock; ms per call, median; "
-          "auto (seq|par): the path method='auto' took; speed-up = filterpy / auto (forward), "
-          "HMM/auto = GaussianHMM / auto (fwd+bwd)\n")
+    legend = ("par/seq = parallel / sequential; auto: the path method='auto' takes" if args.sweep
+              else "auto (seq|par): the path method='auto' took; speed-up = filterpy / auto "
+                   "(forward), HMM/auto = GaussianHMM / auto (fwd+bwd)")
+    print(f"torch {torch.__version__}, float32, 1 thread, {args.clock} clock; ms per call, "
+          f"median; {legend}\n")
     (main_sweep if args.sweep else main_table)(args, clock)
 
 
