@@ -10,7 +10,9 @@ thread, the medians of the step's parts (wall ms; ``lin`` and ``qp`` are the pla
 linearisations and QP solves, summed over its rounds) and of the re-linearisation rounds per
 plan. The ``conv_bf16`` model is what the training recipes build: its conv nets use bf16 only
 in training mode, so in the controller (eval mode) it runs as fast as the fp32 one.
-Run: ``python bench/control_step.py [--steps 40] [--repeats 2]``.
+``--checkpoint CKPT`` adds a row for a trained UR10 checkpoint (with its ``L_train``), whose plans
+run as many re-linearisation rounds as that model needs.
+Run: ``python bench/control_step.py [--steps 40] [--repeats 2] [--checkpoint CKPT]``.
 """
 from __future__ import annotations
 
@@ -49,6 +51,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=40, help="control steps per run")
     parser.add_argument("--repeats", type=int, default=2, help="runs per configuration")
+    parser.add_argument("--checkpoint", default=None,
+                        help="also time a trained UR10 checkpoint (with alpha)")
     args = parser.parse_args()
     torch.set_num_threads(1)
 
@@ -60,6 +64,8 @@ def main() -> None:
     task = TASKS.create("ur10")
     configs = [("alpha, conv_bf16=True", True, True), ("alpha, conv_bf16=False", True, False),
                ("no alpha", False, False)]
+    if args.checkpoint:
+        configs.append(("checkpoint, alpha", True, None))
     print(f"UR10 shape Dz={CONFIG.model.z_dim} Da={CONFIG.model.a_dim} Du={CONFIG.model.u_dim}, "
           f"T=9, osqp backend, {args.steps - 3} timed steps x {args.repeats} runs, 1 thread")
     # On a shared machine wall time includes waiting for a core; the thread's CPU time does not.
@@ -69,10 +75,19 @@ def main() -> None:
     try:
         for label, use_alpha, bf16 in configs:
             torch.manual_seed(0)
-            model = LatentDynamicsModel(dataclasses.replace(CONFIG.model, conv_bf16=bf16))
+            L_train = 100.0
+            if bf16 is None:
+                from lgssm_ppl.train import load_checkpoint
+
+                model, meta = load_checkpoint(args.checkpoint)
+                L_train = meta["L_train"]
+                if L_train is None:
+                    raise SystemExit(f"{args.checkpoint}: run lgssm calibrate on it first")
+            else:
+                model = LatentDynamicsModel(dataclasses.replace(CONFIG.model, conv_bf16=bf16))
             # without alpha and without L_train the decoder is not run at all
-            policy = MPCPolicy(model, 100.0 if use_alpha else None, mpc_config_for(task, horizon=9),
-                               use_alpha=use_alpha)
+            policy = MPCPolicy(model, L_train if use_alpha else None,
+                               mpc_config_for(task, horizon=9), use_alpha=use_alpha)
             policy.set_goal(goal_images(task, task.goal_state(), 3))
             runs = [_measure(policy, task, args.steps) for _ in range(args.repeats)]
             t = {key: np.concatenate([r[key] for r in runs]) for key in runs[0]}
