@@ -92,7 +92,7 @@ def test_recipes_round_trip_through_plain_dicts(name):
 def test_recipes_hold_the_papers_settings():
     p, u = load_recipe("pendulum"), load_recipe("ur10")
     assert (p.model.z_dim, p.model.a_dim, p.model.u_dim, p.model.num_bases, p.model.rnn_hidden) == (3, 2, 1, 15, 128)
-    assert (p.data.episodes, p.data.frames, p.data.window) == (2048, 32, 16)
+    assert (p.data.episodes, p.data.frames, p.data.window) == (2048, 32, 31)
     assert (p.model.Q_init, p.model.init_cov, p.model.R_init) == (0.08, 20.0, 1.0)
     assert (u.model.z_dim, u.model.a_dim, u.model.u_dim, u.model.R_init) == (10, 4, 2, 0.03)
     assert (u.data.episodes, u.data.frames, u.data.window) == (1024, 15, 6)
