@@ -37,6 +37,7 @@ import torch
 from torch import Tensor
 
 from lgssm_ppl import kalman
+from lgssm_ppl._atomic import atomic_write_text
 from lgssm_ppl.dynamics import DynamicsState
 from lgssm_ppl.mpc import LatentMPC, MPCConfig, MPCSolveError
 
@@ -694,11 +695,7 @@ def run_control_experiment(ckpt: str | os.PathLike, task: str = "ur10",
 
 
 def _write_json(path: str, obj) -> None:
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1)
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(obj, indent=1))
 
 
 # --------------------------------------------------------------------------- CLI

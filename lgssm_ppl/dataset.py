@@ -9,7 +9,8 @@ seen in training.
 The first use of a directory decodes every ``episode_*.mcap`` (CRCs checked) into
 ``DIR/.lgssm_cache/`` (uint8 images in one ``.npy``, read memory-mapped); later uses only
 compare file names, sizes and modification times with the cache's index and rebuild it when
-any differ. Unfinished ``.mcap.part`` files are not training data and are ignored.
+any differ (under a file lock, so concurrent processes build it once). Unfinished
+``.mcap.part`` files are not training data and are ignored.
 """
 from __future__ import annotations
 
@@ -22,6 +23,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from lgssm_ppl._atomic import atomic_write, atomic_write_text, file_lock
 from lgssm_ppl.mcap_log import read_episode
 
 __all__ = ["EpisodeDataset", "split_episodes"]
@@ -77,10 +79,8 @@ def _build_cache(root: str, files: list[str], cache_dir: str) -> dict:
         "states": np.concatenate([s for _, _, s in episodes]),
     }
     for name, array in arrays.items():
-        tmp = os.path.join(cache_dir, f"{name}-{token}.npy.tmp")
-        with open(tmp, "wb") as fh:
-            np.save(fh, array)
-        os.replace(tmp, os.path.join(cache_dir, f"{name}-{token}.npy"))
+        atomic_write(os.path.join(cache_dir, f"{name}-{token}.npy"), lambda fh: np.save(fh, array),
+                     fsync=False)
     index = {
         "version": _CACHE_VERSION,
         "token": token,
@@ -88,10 +88,7 @@ def _build_cache(root: str, files: list[str], cache_dir: str) -> dict:
         "offsets": np.concatenate([[0], np.cumsum(lengths)]).tolist(),
         "metadata": reference[1],
     }
-    tmp = os.path.join(cache_dir, "index.json.tmp")
-    with open(tmp, "w") as fh:
-        json.dump(index, fh)
-    os.replace(tmp, os.path.join(cache_dir, "index.json"))
+    atomic_write_text(os.path.join(cache_dir, "index.json"), json.dumps(index))
     for stale in glob.glob(os.path.join(cache_dir, "*.npy")):
         if token not in os.path.basename(stale):
             os.remove(stale)
@@ -127,7 +124,13 @@ class EpisodeDataset(Dataset):
         cache_dir = os.path.join(root, _CACHE_DIR)
         index = self._load_index(cache_dir)
         if index is None or index["files"] != _fingerprint(files):
-            index = _build_cache(root, files, cache_dir)
+            # Several processes (the ranks of one torchrun job, two jobs on one directory) may
+            # find the cache stale at once: the first to take the lock builds it, the others
+            # then find it fresh.
+            with file_lock(os.path.join(cache_dir, ".lock")):
+                index = self._load_index(cache_dir)
+                if index is None or index["files"] != _fingerprint(files):
+                    index = _build_cache(root, files, cache_dir)
         token = index["token"]
         self.images, self.actions, self.states = (
             np.load(os.path.join(cache_dir, f"{name}-{token}.npy"), mmap_mode="r")

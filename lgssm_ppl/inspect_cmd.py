@@ -11,6 +11,7 @@ import warnings
 
 import numpy as np
 
+from lgssm_ppl._atomic import atomic_write
 from lgssm_ppl.mcap_log import Episode, TruncatedLogWarning, read_episode
 
 __all__ = ["summarize", "contact_sheet"]
@@ -83,10 +84,10 @@ def contact_sheet(episode: Episode, out: str | os.PathLike, columns: int = _COLU
                  f"corruption={meta.get('corruption')}", fontsize=8)
     fig.tight_layout(rect=(0, 0, 1, 0.97), pad=0.3)
     out = os.fspath(out)
-    tmp = out + ".tmp.png"
-    fig.savefig(tmp, dpi=100)
-    plt.close(fig)
-    os.replace(tmp, out)
+    try:
+        atomic_write(out, lambda f: fig.savefig(f, dpi=100, format="png"))
+    finally:
+        plt.close(fig)
     return out
 
 

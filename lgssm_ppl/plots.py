@@ -6,7 +6,6 @@ so the same figure can be drawn from a live experiment or from a results file.
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 from typing import Mapping, Sequence
 
@@ -16,6 +15,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.patches import Ellipse, Rectangle  # noqa: E402
+
+from lgssm_ppl._atomic import atomic_write  # noqa: E402
 
 __all__ = [
     "plot_prediction_strip",
@@ -34,18 +35,10 @@ _DPI = 110
 
 def _save(fig, path) -> Path:
     """Write ``fig`` as PNG to ``path`` via a temp file + ``os.replace`` and close it."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".png.tmp")
-    os.close(fd)
     try:
-        fig.savefig(tmp, dpi=_DPI, format="png", bbox_inches="tight")
-        os.replace(tmp, path)
+        return atomic_write(path, lambda f: fig.savefig(f, dpi=_DPI, format="png", bbox_inches="tight"))
     finally:
         plt.close(fig)
-        if os.path.exists(tmp):
-            os.remove(tmp)
-    return path
 
 
 def _frames(name: str, x) -> np.ndarray:

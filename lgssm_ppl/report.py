@@ -10,31 +10,16 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from pathlib import Path
 from typing import Any, Sequence
+
+from lgssm_ppl._atomic import atomic_write_text
 
 __all__ = ["make_section", "write_section", "read_sections", "write_report", "markdown_table", "atomic_write_text"]
 
 RESULTS_DIR = "results"
 REPORT_NAME = "report.md"
 _SECTION_KEYS = {"name", "title", "order", "text", "tables", "figures", "data"}
-
-
-def atomic_write_text(path, text: str) -> Path:
-    """Write ``text`` to ``path`` through a temp file in the same folder and ``os.replace``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-    return path
 
 
 def _jsonable(value: Any) -> Any:

@@ -27,7 +27,6 @@ import os
 import platform
 import random
 import sys
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,6 +37,7 @@ import torch
 import torch.distributed as torch_dist
 from torch import nn
 
+from lgssm_ppl._atomic import atomic_write
 from lgssm_ppl.config import RESUMABLE_KEYS, RunConfig, diff_configs
 
 __all__ = [
@@ -135,22 +135,6 @@ def _setup_process(device: str) -> _Process:
 def _barrier(proc: _Process) -> None:
     if proc.distributed:
         torch_dist.barrier()
-
-
-def _atomic_write_bytes(path: Path, write) -> None:
-    """Call ``write(file)`` on a temp file beside ``path``, fsync it, then rename it to ``path``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
 
 
 def _versions() -> dict[str, str]:
@@ -374,7 +358,7 @@ def save_checkpoint(path: str | os.PathLike, model: nn.Module, config: RunConfig
         **meta,
     }
     path = Path(path)
-    _atomic_write_bytes(path, lambda f: torch.save(state, f))
+    atomic_write(path, lambda f: torch.save(state, f))
     return path
 
 
@@ -520,7 +504,7 @@ def calibrate(checkpoint: str | os.PathLike, data_dir: str | os.PathLike | None 
         raise FileNotFoundError(f"no episodes (*.mcap) in {str(root)!r}; pass --data DIR")
     L_train = measure_L_train(model, _calibration_set(meta["config"], root), device=device, progress=progress)
     state["L_train"] = L_train
-    _atomic_write_bytes(path, lambda f: torch.save(state, f))
+    atomic_write(path, lambda f: torch.save(state, f))
     return L_train
 
 
@@ -554,7 +538,7 @@ def _truncate_curves(path: Path, step: int) -> None:
     """Keep only the records up to ``step`` (those a resumed run will not write again)."""
     kept = [r for r in read_curves(path) if r.get("step", 0) <= step]
     text = "".join(json.dumps(r) + "\n" for r in kept)
-    _atomic_write_bytes(path, lambda f: f.write(text.encode()))
+    atomic_write(path, lambda f: f.write(text.encode()))
 
 
 def _plot_curves(records: Sequence[Mapping[str, Any]], path: Path, warmup: int) -> None:
@@ -589,16 +573,10 @@ def _plot_curves(records: Sequence[Mapping[str, Any]], path: Path, warmup: int) 
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".png")
-    os.close(fd)
     try:
-        fig.savefig(tmp, dpi=100)
-        os.replace(tmp, path)
+        atomic_write(path, lambda f: fig.savefig(f, dpi=100, format="png"), fsync=False)
     finally:
         plt.close(fig)
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
 
 
 def _terms(model: nn.Module, x: torch.Tensor, u: torch.Tensor, kl_scale: float) -> dict[str, float]:

@@ -90,3 +90,41 @@ def test_clear_errors(tmp_path, root):
     write(root / "episode_00010.mcap", T=12, seed=0, task="ur10", Du=2)
     with pytest.raises(ValueError, match="mixes episodes of different tasks"):
         EpisodeDataset(root, window=4)
+
+
+_RACE = """
+import hashlib, os, sys, time
+from lgssm_ppl.dataset import EpisodeDataset
+go = sys.argv[2]
+while not os.path.exists(go):
+    time.sleep(0.001)
+ds = EpisodeDataset(sys.argv[1], window=12, split="all")
+print(hashlib.sha256(ds.images.tobytes()).hexdigest(), len(ds))
+"""
+
+
+def test_concurrent_processes_build_one_consistent_cache(root, tmp_path):
+    """The ranks of a torchrun job open the same fresh directory at once: every process must
+    get the same arrays and the cache must hold exactly one set (the first CI failure of
+    round two was two ranks renaming one shared temp file)."""
+    import subprocess
+    import sys
+
+    go = tmp_path / "go"
+    procs = [subprocess.Popen([sys.executable, "-c", _RACE, str(root), str(go)],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for _ in range(4)]
+    import time
+
+    time.sleep(3.0)  # let every process import torch and reach the start line
+    go.touch()
+    results = [p.communicate(timeout=120) for p in procs]
+    assert [p.returncode for p in procs] == [0] * 4, [err for _, err in results]
+    digests = {out.split()[0] for out, _ in results}
+    assert len(digests) == 1
+    cache = root / ".lgssm_cache"
+    assert len(list(cache.glob("*.npy"))) == 3 and not list(cache.glob("*.tmp"))
+    expected = np.concatenate([read_episode(root / f"episode_{i:05d}.mcap").images for i in range(10)])
+    import hashlib
+
+    assert digests == {hashlib.sha256(np.ascontiguousarray(expected).tobytes()).hexdigest()}
