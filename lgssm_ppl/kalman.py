@@ -53,7 +53,7 @@ __all__ = [
 _LOG_2PI = math.log(2.0 * math.pi)
 
 #: the paths :func:`filter` can take
-METHODS = ("auto", "sequential", "parallel")
+METHODS = ("auto", "sequential", "parallel", "fused")
 
 
 class LGSSMParams(NamedTuple):
@@ -347,9 +347,13 @@ def _update(P: Tensor, C: Tensor, R: Tensor, aC: Tensor, aCt: Tensor, aR: Tensor
 def _check_info(info: Tensor, where: str) -> None:
     """Raise where any of ``info`` (factorisation codes or flags, one synchronisation) is set."""
     if info.any():
-        raise ValueError(f"{where}: the innovation covariance alpha C P C^T + R lost positive-"
-                         "definiteness numerically; expected a well-conditioned R (scale the "
-                         "measurements, or use float64, or method='sequential')")
+        raise _not_pd(where)
+
+
+def _not_pd(where: str) -> ValueError:
+    return ValueError(f"{where}: the innovation covariance alpha C P C^T + R lost positive-"
+                      "definiteness numerically; expected a well-conditioned R (scale the "
+                      "measurements, or use float64, or method='sequential')")
 
 
 def _log_lik(r: Tensor, L_inv: Tensor, alpha: Optional[Tensor]) -> Tensor:
@@ -492,9 +496,117 @@ def _forward(p: LGSSMParams, a: Tensor, u: Optional[Tensor], alpha: Optional[Ten
     batch = _batch_shape(p, *extra)
     grad = torch.is_grad_enabled() and any(
         x is not None and x.requires_grad for x in (*p, a, u, alpha))
-    if _pick(method, batch.numel(), a.shape[-2], p.init_mean.shape[-1], grad) == "parallel":
+    Dz, Du = p.init_mean.shape[-1], 0 if u is None else u.shape[-1]
+    path = _path(method, batch.numel(), a.shape[-2], Dz, a.shape[-1], Du, grad, a.device)
+    if path == "fused":
+        return _forward_fused(p, batch, a, u, alpha)
+    if path == "parallel":
         return _forward_parallel(p, batch, a, u, alpha)
     return _forward_sequential(p, batch, a, u, alpha)
+
+
+def _path(method: str, N: int, T: int, Dz: int, Da: int, Du: int, grad: bool,
+          device: torch.device) -> str:
+    """The path :func:`filter` takes: ``method`` unless it is ``"auto"``. ``auto`` takes the
+    fused C kernel where it can run (no gradient recorded, CPU, the kernel built) and pays
+    (:func:`_fused_pays`), else the torch path of :func:`_pick`. ``"fused"`` where it cannot
+    run raises a ``ValueError`` that says why."""
+    if method in ("fused", "auto"):
+        why = _fused_unusable(device, Dz, Da, Du, grad)
+        if method == "fused":
+            if why:
+                raise ValueError(f"method='fused': {why}; use method='auto' (which falls back "
+                                 "to the torch paths) or 'sequential'")
+            return "fused"
+        if why is None and _fused_pays(N, Dz):
+            return "fused"
+    return _pick(method, N, T, Dz, grad)
+
+
+# The fused path: the whole forward pass in one call of a C kernel (lgssm_ppl/native/kf.c),
+# the sequential path's maths with every small product written out, in double precision
+# whatever the storage type. It has no backward, so it serves calls that record no gradient
+# (control, evaluation, replay); under autograd ``auto`` takes the torch paths.
+
+_FUSED_MAX_DIM = 32  # kf.c's KF_MAX: its work arrays live on the stack
+
+
+def _fused_unusable(device: torch.device, Dz: int, Da: int, Du: int, grad: bool) -> Optional[str]:
+    """Why the fused kernel cannot run this call, or None where it can."""
+    if grad:
+        return "it has no backward pass and this call records gradients"
+    if device.type != "cpu":
+        return f"it runs on the CPU and the inputs are on {device}"
+    if max(Dz, Da, Du) > _FUSED_MAX_DIM:
+        return f"it handles dimensions up to {_FUSED_MAX_DIM}, got Dz={Dz}, Da={Da}, Du={Du}"
+    from lgssm_ppl import native
+
+    if native.library() is None:
+        return f"the C kernel is unavailable: {native.unavailable_reason()}"
+    return None
+
+
+def _fused_pays(N: int, Dz: int) -> bool:
+    """Whether the fused kernel beats the torch paths (one CPU thread, ``bench/kalman.py
+    --sweep``). Its loops cost about 3 ns x N Dz^3 per step; a torch step costs ~45 µs of
+    dispatch plus arithmetic that batched BLAS does faster for large matrices. So it wins at
+    every size measured with Dz <= 12 (N from 1 to 4096), and for larger states while
+    N Dz^3 stays small (Dz = 14 at N = 4, not at N = 32; Dz = 20 loses at N = 8)."""
+    return Dz <= 12 or N * Dz ** 3 <= 40_000
+
+
+def _strided(x: Tensor, batch: torch.Size, event: int, timed: bool) -> tuple[Tensor, int, int]:
+    """``x (*b, *event)`` broadcast to ``batch`` and flattened to ``(N, *event)``, with the
+    dims after its batch (and time, where ``timed``) axis contiguous, and the element strides
+    of its batch and time axes (0 where broadcast or of length 1)."""
+    x = _flat(x, batch, event)
+    if x.numel():
+        if not x[(0,) * (2 if timed else 1)].is_contiguous():
+            x = x.contiguous()
+    sn = x.stride(0) if x.shape[0] > 1 else 0
+    sk = x.stride(1) if timed and x.shape[1] > 1 else 0
+    return x, sn, sk
+
+
+def _forward_fused(p: LGSSMParams, batch: torch.Size, a: Tensor, u: Optional[Tensor],
+                   alpha: Optional[Tensor]) -> _Run:
+    from lgssm_ppl import native
+
+    T, Dz, Da = a.shape[-2], p.init_mean.shape[-1], a.shape[-1]
+    N = batch.numel()
+    dtype = a.dtype
+    A, sAn, sAk = _strided(p.A, batch, 3, True)
+    C, sCn, sCk = _strided(p.C, batch, 3, True)
+    R, sRn, sRk = _strided(p.R, batch, 3, True)
+    Q, sQn, _ = _strided(p.Q, batch, 2, False)
+    m0, smn, _ = _strided(p.init_mean, batch, 1, False)
+    P0, sPn, _ = _strided(p.init_cov, batch, 2, False)
+    aa, san, sak = _strided(a, batch, 2, True)
+    Du, B, sBn, sBk, uu, sun, suk = 0, None, 0, 0, None, 0, 0
+    if u is not None:
+        Du = u.shape[-1]
+        B, sBn, sBk = _strided(p.B, batch, 3, True)
+        uu, sun, suk = _strided(u, batch, 2, True)
+    al, sln, slk = None, 0, 0
+    if alpha is not None:
+        al, sln, slk = _strided(alpha, batch, 1, True)
+    ll = torch.empty(N, dtype=dtype)
+    ms, pm = torch.empty(N, T, Dz, 1, dtype=dtype), torch.empty(N, T, Dz, 1, dtype=dtype)
+    Ps, pP = torch.empty(N, T, Dz, Dz, dtype=dtype), torch.empty(N, T, Dz, Dz, dtype=dtype)
+
+    def ptr(x):
+        return None if x is None or x.numel() == 0 else x.data_ptr()
+
+    kernel = native.library().kf_forward_f64 if dtype == torch.float64 else \
+        native.library().kf_forward_f32
+    failed = kernel(N, T, Dz, Da, Du, ptr(A), sAn, sAk, ptr(B), sBn, sBk, ptr(uu), sun, suk,
+                    ptr(C), sCn, sCk, ptr(R), sRn, sRk, ptr(Q), sQn, ptr(m0), smn, ptr(P0), sPn,
+                    ptr(aa), san, sak, ptr(al), sln, slk, ptr(ll), ptr(ms), ptr(Ps), ptr(pm),
+                    ptr(pP))
+    if failed:
+        n, k = divmod(failed - 1, T)
+        raise _not_pd(f"filter (fused: sequence {n} of the flattened batch, step {k})")
+    return _Run(batch, ll, ms, Ps, pm, pP)
 
 
 def _forward_sequential(p: LGSSMParams, batch: torch.Size, a: Tensor, u: Optional[Tensor],

@@ -1,6 +1,7 @@
 """Tests of lgssm_ppl.kalman against filterpy, a dense joint Gaussian, Pyro's GaussianHMM,
 finite differences and Monte Carlo."""
 import math
+import os
 
 import numpy as np
 import pytest
@@ -12,8 +13,9 @@ from lgssm_ppl.kalman import LGSSMParams
 
 BATCH_SHAPES = [(), (4,), (3, 2)]
 F64 = torch.float64
-# the two paths of kalman.filter; "auto" picks one of them
-METHODS = ["sequential", "parallel"]
+# the paths of kalman.filter ("auto" picks one); "fused" (the C kernel) has no backward
+METHODS = ["sequential", "parallel", "fused"]
+GRAD_METHODS = ["sequential", "parallel"]
 
 
 def spd(*shape, n, dtype=F64, g=None, scale=1.0):
@@ -217,17 +219,40 @@ def test_auto_picks_the_faster_path():
     assert pick("auto", 32, 1024, 10, grad=True) == "sequential"
     assert pick("auto", 4, 256, 3, grad=False) == "parallel"
     assert pick("sequential", 1, 10 ** 6, 1, grad=True) == "sequential"
-    # and "auto" runs exactly that path
+    # and "auto" runs exactly that path where the fused kernel does not take the call
     p, a, u = system((4,), T=300, seed=41)
-    p = p._replace(A=p.A * 0.5)
+    p = LGSSMParams(*(x.clone().requires_grad_() for x in p._replace(A=p.A * 0.5)))
     for x, y in zip(kalman.filter(p, a, u), kalman.filter(p, a, u, method="parallel")):
         assert torch.equal(x, y)
+
+
+def test_auto_takes_the_fused_kernel_without_gradients(monkeypatch):
+    path = kalman._path
+    cpu = torch.device("cpu")
+    assert path("auto", 32, 32, 3, 2, 1, False, cpu) == "fused"
+    assert path("auto", 32, 16, 3, 2, 1, True, cpu) == "sequential"   # autograd records
+    assert path("auto", 32, 1024, 3, 2, 1, True, cpu) == "parallel"
+    assert path("auto", 4096, 256, 3, 2, 1, False, cpu) == "fused"
+    assert path("auto", 32, 256, 16, 8, 2, False, cpu) == "sequential"  # BLAS wins
+    assert path("auto", 4, 256, 14, 6, 2, False, cpu) == "fused"
+    assert path("auto", 1, 16, 40, 2, 1, False, cpu) == "sequential"   # over kf.c's 32
+    assert path("sequential", 32, 32, 3, 2, 1, False, cpu) == "sequential"
+    p, a, u = system((4,), seed=42)
+    for x, y in zip(kalman.filter(p, a, u), kalman.filter(p, a, u, method="fused")):
+        assert torch.equal(x, y)
+    # the fused path refuses what it cannot do, naming the reason and the way out
+    with pytest.raises(ValueError, match="method='fused': it has no backward pass"):
+        kalman.filter(p._replace(A=p.A.clone().requires_grad_()), a, u, method="fused")
+    with pytest.raises(ValueError, match=r"dimensions up to 32, got Dz=40"):
+        path("fused", 1, 4, 40, 2, 1, False, cpu)
+    with pytest.raises(ValueError, match="runs on the CPU"):
+        path("fused", 1, 4, 3, 2, 1, False, torch.device("meta"))
 
 
 def test_unknown_method_raises():
     p, a, u = system()
     with pytest.raises(ValueError, match=r"method: got 'scan', expected one of 'auto', "
-                                         r"'sequential', 'parallel'"):
+                                         r"'sequential', 'parallel', 'fused'"):
         kalman.filter(p, a, u, method="scan")
 
 
@@ -267,13 +292,15 @@ def test_alpha_one_equals_no_alpha(method):
 @pytest.mark.parametrize("dtype", [torch.float32, F64], ids=str)
 def test_tiny_alpha_is_finite_and_tends_to_dropping(dtype, method):
     p, a, u = system((2,), dtype=dtype, seed=5)
-    leaves = LGSSMParams(*(x.clone().requires_grad_() for x in p))
+    grad = method != "fused"  # the fused kernel has no backward
+    leaves = LGSSMParams(*(x.clone().requires_grad_(grad) for x in p))
     alpha = torch.ones(2, 6, dtype=dtype)
     alpha[:, 2] = 1e-8
     f = kalman.filter(leaves, a, u, alpha, method=method)
-    f.log_marginal.sum().backward()
     assert torch.isfinite(f.log_marginal).all()
-    assert all(torch.isfinite(x.grad).all() for x in leaves)
+    if grad:
+        f.log_marginal.sum().backward()
+        assert all(torch.isfinite(x.grad).all() for x in leaves)
     alpha[:, 2] = 0.0
     g = kalman.filter(p, a, u, alpha, method=method)
     tol = 1e-5 if dtype == torch.float32 else 1e-6
@@ -291,7 +318,7 @@ def test_tiny_alpha_is_finite_and_tends_to_dropping(dtype, method):
                                atol=1e-3)
 
 
-@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("method", GRAD_METHODS)
 def test_alpha_zero_gradients_are_finite(method):
     p, a, u = system((3,), seed=6)
     leaves = LGSSMParams(*(x.clone().requires_grad_() for x in p))
@@ -344,7 +371,7 @@ def test_large_covariances_float32_match_float64(method):
     assert (torch.linalg.eigvalsh(f32.covs.double()) > -1e-3).all()
 
 
-@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("method", GRAD_METHODS)
 def test_gradcheck_log_marginal_and_smoother(method):
     p, a, u = system(T=4, Dz=2, Da=1, Du=1, seed=9)
     alpha = torch.tensor([1.0, 0.5, 0.0, 2.0], dtype=F64)
@@ -551,3 +578,116 @@ def test_bad_params_type_and_filtered_type():
     with pytest.raises(ValueError, match=r"params\.A: got shape \(5, 3, 3\), expected a time "
                        r"axis \(dim -3\) of length 1 or 3"):
         kalman.predict(p, p.init_mean, p.init_cov, u[:3])
+
+
+# ----------------------------------------------------------------------------- the fused kernel
+
+
+def test_fused_reads_strided_and_broadcast_inputs():
+    """kf.c indexes its inputs by batch and time strides: transposed, sliced and expanded
+    views must give what the sequential path gives on contiguous copies."""
+    p, a, u = system((4,), T=7, seed=50)
+    alpha = torch.rand(4, 7, dtype=F64)
+    alpha[:, 3] = 0.0
+    big = torch.rand(7, 2 * 4, dtype=F64)
+    big[:, ::2] = alpha.T
+    views = LGSSMParams(
+        A=p.A.mT.contiguous().mT,              # column-major matrices: copied by _strided
+        B=p.B[:, :, :, :].clone()[..., :2],
+        C=p.C[:1, :1].expand(4, 7, 2, 3),      # constant and shared: strides 0
+        Q=p.Q, R=p.R[:, ::1],
+        init_mean=torch.cat([p.init_mean, p.init_mean], -1)[..., ::2],  # strided vector
+        init_cov=p.init_cov)
+    a_view = torch.cat([a, a], -1)[..., ::2]    # strided measurements
+    alpha_view = big[:, ::2].T                  # (4, 7) with strides (2, 8)
+    assert not a_view.is_contiguous() and not alpha_view.is_contiguous()
+    f = kalman.filter(views, a_view, u, alpha_view, method="fused")
+    ref = kalman.filter(LGSSMParams(*(x.contiguous() for x in views)), a_view.contiguous(),
+                        u, alpha_view.contiguous(), method="sequential")
+    for x, y in zip(f, ref):
+        torch.testing.assert_close(x, y, rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("T", [1, 2, 9])
+@pytest.mark.parametrize("controls", ["u", "B only", "none"])
+def test_fused_matches_filterpy_without_controls_and_at_short_lengths(T, controls):
+    p, a, u = system((3,), T=T, seed=51 + T)
+    if controls == "B only":
+        u = None
+    elif controls == "none":
+        p, u = p._replace(B=None), None
+    f = kalman.filter(p, a, u, method="fused")
+    for *q, a_i, u_i, ll, ms, Ps, pm, pP in flat_items((3,), *p, a, u, *f):
+        ref = filterpy_run(LGSSMParams(*q), a_i, u_i)
+        for ours, theirs in zip((ll, ms, Ps, pm, pP), ref[:5]):
+            np.testing.assert_allclose(ours.numpy(), theirs, rtol=1e-8, atol=1e-10)
+
+
+def test_fused_float32_accumulates_in_double():
+    """The kernel computes in double whatever the storage type, so in float32 it is at least
+    as close to the float64 filter as the torch path, at T = 256."""
+    p, a, u = system((8,), T=256, seed=53)
+    p = p._replace(A=p.A * 0.6)
+    f64 = kalman.filter(p, a, u, method="sequential")
+    p32, a32, u32 = LGSSMParams(*(x.float() for x in p)), a.float(), u.float()
+    fused = kalman.filter(p32, a32, u32, method="fused")
+    torch_path = kalman.filter(p32, a32, u32, method="sequential")
+    assert all(x.dtype == torch.float32 for x in fused)
+    err = {name: [(getattr(g, name).double() - getattr(f64, name)).abs().max().item()
+                  for g in (fused, torch_path)] for name in ("log_marginal", "means", "covs")}
+    for name, (e_fused, e_torch) in err.items():
+        assert e_fused <= e_torch * 1.01 + 1e-7, err
+
+
+def test_fused_reports_a_numerical_failure():
+    # covariances that overflow double at the first prediction: the kernel stops there and
+    # names the sequence and step
+    p, a, u = system((2,), T=4, seed=54)
+    p = p._replace(A=1e200 * torch.eye(3, dtype=F64).expand(2, 3, 3, 3))
+    with pytest.raises(ValueError, match=r"fused: sequence 0 of the flattened batch, step 1\).*"
+                                         r"lost positive-definiteness"):
+        kalman.filter(p, a, u, method="fused")
+
+
+def test_without_the_kernel_auto_falls_back(monkeypatch):
+    from lgssm_ppl import native
+
+    p, a, u = system((2,), seed=55)
+    monkeypatch.setattr(native, "_tried", True)
+    monkeypatch.setattr(native, "_lib", None)
+    monkeypatch.setattr(native, "_reason", "no C compiler found (set $CC, or install gcc or clang)")
+    for x, y in zip(kalman.filter(p, a, u), kalman.filter(p, a, u, method="sequential")):
+        assert torch.equal(x, y)
+    with pytest.raises(ValueError, match=r"the C kernel is unavailable: no C compiler found"):
+        kalman.filter(p, a, u, method="fused")
+
+
+_BUILD = """
+import os, sys
+from lgssm_ppl import native
+lib = native.library()
+print(lib is not None, native.unavailable_reason())
+print(sorted(os.listdir(os.environ["LGSSM_CACHE_DIR"])) if os.path.isdir(os.environ["LGSSM_CACHE_DIR"]) else [])
+"""
+
+
+def test_kernel_builds_into_the_cache_and_reports_a_broken_compiler(tmp_path):
+    import subprocess
+    import sys
+
+    def run(**env):
+        full = {**os.environ, "LGSSM_CACHE_DIR": str(tmp_path / "cache"), **env}
+        out = subprocess.run([sys.executable, "-c", _BUILD], env=full, capture_output=True,
+                             text=True, timeout=120)
+        assert out.returncode == 0, out.stderr
+        return out.stdout.splitlines()
+
+    ok, files = run()
+    assert ok.startswith("True None")
+    built = [f for f in eval(files) if f.endswith(".so")]
+    assert len(built) == 1 and built[0].startswith("kf-")
+    assert run()[0].startswith("True")  # loads what is there
+    off = run(LGSSM_NATIVE="0")
+    assert off[0] == "False turned off by LGSSM_NATIVE=0"
+    broken = run(CC="false", LGSSM_CACHE_DIR=str(tmp_path / "other"))
+    assert broken[0].startswith("False could not build or load") and "failed" in broken[0]

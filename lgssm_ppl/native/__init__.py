@@ -1,0 +1,129 @@
+"""Fused CPU kernels (plain C, ``kf.c``), compiled on first use and called through ctypes.
+
+Eager PyTorch spends about 3 µs dispatching each small operation, and a Kalman step is some
+16 of them, so a filter over small states is bound by dispatch, not arithmetic. The C kernel
+runs a whole forward pass of :func:`lgssm_ppl.kalman.filter` in one call. It has no
+backward: ``filter`` uses it only where no gradient is recorded (see ``method="fused"``).
+
+The library is built with the system C compiler (``$CC``, else ``cc``) into
+``$LGSSM_CACHE_DIR`` (default ``$XDG_CACHE_HOME/lgssm-ppl`` or ``~/.cache/lgssm-ppl``),
+under a file name that hashes the sources and flags, so an edited kernel is rebuilt. It
+needs no Python or torch headers. Where no compiler works, :func:`library` returns None,
+:func:`unavailable_reason` says why, and ``filter`` uses its torch paths.
+``LGSSM_NATIVE=0`` turns the kernel off.
+"""
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import warnings
+from pathlib import Path
+from typing import Optional
+
+from lgssm_ppl._atomic import file_lock
+
+__all__ = ["library", "unavailable_reason", "cache_dir"]
+
+_HERE = Path(__file__).resolve().parent
+_SOURCES = ("kf.c", "kf_body.h")
+_FLAGS = ("-O3", "-std=c99", "-shared", "-fPIC")
+
+_lib: Optional[ctypes.CDLL] = None
+_reason: Optional[str] = None
+_tried = False
+
+
+def cache_dir() -> Path:
+    """Where compiled kernels are kept: ``$LGSSM_CACHE_DIR``, else the user cache folder."""
+    if os.environ.get("LGSSM_CACHE_DIR"):
+        return Path(os.environ["LGSSM_CACHE_DIR"])
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "lgssm-ppl"
+
+
+def _compiler() -> Optional[str]:
+    cc = os.environ.get("CC") or "cc"
+    return shutil.which(cc) or shutil.which("gcc") or shutil.which("clang")
+
+
+def _build(cc: str, target: Path) -> None:
+    """Compile the sources into ``target`` atomically (a temp file, then a rename)."""
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        cmd = [cc, *_FLAGS, "-o", tmp, str(_HERE / "kf.c"), "-lm"]
+        done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+        if done.returncode != 0:
+            detail = done.stderr.strip() or done.stdout.strip()
+            raise RuntimeError(f"`{' '.join(cmd)}` failed with exit code {done.returncode}"
+                               + (f": {detail}" if detail else ""))
+        os.replace(tmp, target)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def _bind(lib: ctypes.CDLL) -> ctypes.CDLL:
+    long, ptr = ctypes.c_long, ctypes.c_void_p
+    for name in ("kf_forward_f32", "kf_forward_f64"):
+        fn = getattr(lib, name)
+        # N, T, Dz, Da, Du; A, B, u, C, R with (ptr, sn, sk); Q, m0, P0 with (ptr, sn);
+        # a, alpha with (ptr, sn, sk); five output pointers
+        fn.argtypes = [long] * 5 + [ptr, long, long] * 5 + [ptr, long] * 3 + [ptr, long, long] * 2 \
+            + [ptr] * 5
+        fn.restype = long
+    lib.kf_max_dim.restype = long
+    return lib
+
+
+def _load() -> ctypes.CDLL:
+    """Build the library where its cached copy is missing, then load it; raises why not."""
+    cc = _compiler()
+    if cc is None:
+        raise RuntimeError("no C compiler found (set $CC, or install gcc or clang)")
+    digest = hashlib.sha256()
+    for name in _SOURCES:
+        digest.update((_HERE / name).read_bytes())
+    digest.update(" ".join((*_FLAGS, platform.machine(), platform.system())).encode())
+    target = cache_dir() / f"kf-{digest.hexdigest()[:16]}.so"
+    try:
+        if not target.exists():
+            # concurrent first uses (DataLoader workers, torchrun ranks) build it once
+            with file_lock(target.with_suffix(".lock")):
+                if not target.exists():
+                    _build(cc, target)
+        return _bind(ctypes.CDLL(str(target)))
+    except (OSError, RuntimeError, subprocess.SubprocessError) as exc:
+        raise RuntimeError(f"could not build or load {target}: {exc}") from None
+
+
+def library() -> Optional[ctypes.CDLL]:
+    """The loaded kernel library, building it on first use; None where it cannot be built
+    (with one ``RuntimeWarning`` that says why, unless ``LGSSM_NATIVE=0``)."""
+    global _lib, _reason, _tried
+    if _tried:
+        return _lib
+    _tried = True
+    if os.environ.get("LGSSM_NATIVE", "1").strip().lower() in ("0", "false", "no", "off"):
+        _reason = "turned off by LGSSM_NATIVE=0"
+        return None
+    try:
+        _lib = _load()
+    except RuntimeError as exc:
+        _reason = str(exc)
+        warnings.warn(f"lgssm_ppl: the fused Kalman kernel is unavailable ({_reason}); filters "
+                      "that record no gradient use the slower torch paths. Set LGSSM_NATIVE=0 "
+                      "to go without it quietly.", RuntimeWarning, stacklevel=2)
+    return _lib
+
+
+def unavailable_reason() -> Optional[str]:
+    """Why :func:`library` returned None (None while it is available or not yet tried)."""
+    library()
+    return _reason
