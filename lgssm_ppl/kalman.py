@@ -19,8 +19,11 @@ The single-step functions :func:`predict_step` and :func:`update_step` are publi
 model whose matrices depend on the filtered state (eq. 7) can run its own loop;
 :func:`filter`'s sequential path is built from them. Its parallel path computes the same
 filter by an associative scan over time, 2 log2(T) rounds of large batched operations instead
-of T rounds of small ones. The step functions do not validate their inputs (they sit in hot
-loops); the sequence functions do, through :func:`validate_params`.
+of T rounds of small ones. Its fused path runs the sequential maths in one call of a C kernel
+(:mod:`lgssm_ppl.native`, compiled on first use), with no per-operation dispatch; it has no
+backward, so ``method="auto"`` takes it only where no gradient is recorded. The step functions
+do not validate their inputs (they sit in hot loops); the sequence functions do, through
+:func:`validate_params`.
 
 References: Särkkä, *Bayesian Filtering and Smoothing* (2013), Thm. 4.2 (filter), Thm. 8.2
 (RTS smoother); Särkkä & García-Fernández, "Temporal parallelization of Bayesian smoothers",
@@ -494,8 +497,7 @@ def _forward(p: LGSSMParams, a: Tensor, u: Optional[Tensor], alpha: Optional[Ten
     extra = [a.shape[:-2]] + ([] if u is None else [u.shape[:-2]]) + (
         [] if alpha is None else [alpha.shape[:-1]])
     batch = _batch_shape(p, *extra)
-    grad = torch.is_grad_enabled() and any(
-        x is not None and x.requires_grad for x in (*p, a, u, alpha))
+    grad = _records_gradient((*p, a, u, alpha))
     Dz, Du = p.init_mean.shape[-1], 0 if u is None else u.shape[-1]
     path = _path(method, batch.numel(), a.shape[-2], Dz, a.shape[-1], Du, grad, a.device)
     if path == "fused":
@@ -503,6 +505,19 @@ def _forward(p: LGSSMParams, a: Tensor, u: Optional[Tensor], alpha: Optional[Ten
     if path == "parallel":
         return _forward_parallel(p, batch, a, u, alpha)
     return _forward_sequential(p, batch, a, u, alpha)
+
+
+def _records_gradient(xs) -> bool:
+    """Whether autograd (backward or forward mode) or a torch.func transform sees this call:
+    the fused kernel reads raw memory, so it must not take such a call."""
+    if torch.is_grad_enabled() and any(x is not None and x.requires_grad for x in xs):
+        return True
+    if torch._C._are_functorch_transforms_active():
+        return True
+    from torch.autograd import forward_ad
+
+    return forward_ad._current_level >= 0 and any(
+        x is not None and forward_ad.unpack_dual(x).tangent is not None for x in xs)
 
 
 def _path(method: str, N: int, T: int, Dz: int, Da: int, Du: int, grad: bool,
@@ -534,7 +549,8 @@ _FUSED_MAX_DIM = 32  # kf.c's KF_MAX: its work arrays live on the stack
 def _fused_unusable(device: torch.device, Dz: int, Da: int, Du: int, grad: bool) -> Optional[str]:
     """Why the fused kernel cannot run this call, or None where it can."""
     if grad:
-        return "it has no backward pass and this call records gradients"
+        return ("it has no derivatives and this call records gradients (autograd, forward-mode "
+                "AD or a torch.func transform)")
     if device.type != "cpu":
         return f"it runs on the CPU and the inputs are on {device}"
     if max(Dz, Da, Du) > _FUSED_MAX_DIM:
@@ -826,10 +842,15 @@ def filter(params: LGSSMParams, a: Tensor, u: Optional[Tensor] = None,
     Thm. 4.2) step by step on flattened batches; ``"parallel"`` computes the same filter by a
     log-depth associative scan over time (Särkkä & García-Fernández 2021): 2 log2(T) rounds
     of large batched operations instead of T rounds of small ones, at about twice the
-    arithmetic. ``"auto"`` takes the parallel path for long sequences of few, small states
-    (from shorter T when autograd records the call), the sequential one otherwise, by a cost
-    model measured with ``bench/kalman.py --sweep``. Both are exact and equally robust in
-    float32 (Joseph-form covariances); they differ by rounding only.
+    arithmetic. ``"fused"`` runs the sequential maths in one call of a C kernel
+    (:mod:`lgssm_ppl.native`) in double precision whatever the dtype, on the CPU, for
+    dimensions up to 32 and without autograd (it raises a ``ValueError`` saying which of
+    these fails). ``"auto"`` takes the fused path where it can run and pays (states up to 12
+    dimensions at any batch size, larger ones in small batches), else the parallel path for
+    long sequences of few, small states (from shorter T when autograd records the call) and
+    the sequential one otherwise, by cost models measured with ``bench/kalman.py --sweep``.
+    All are exact and equally robust in float32 (Joseph-form covariances); they differ by
+    rounding only.
     """
     if method not in METHODS:
         raise ValueError(f"method: got {method!r}, expected one of {', '.join(map(repr, METHODS))}")

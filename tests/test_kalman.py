@@ -241,12 +241,29 @@ def test_auto_takes_the_fused_kernel_without_gradients(monkeypatch):
     for x, y in zip(kalman.filter(p, a, u), kalman.filter(p, a, u, method="fused")):
         assert torch.equal(x, y)
     # the fused path refuses what it cannot do, naming the reason and the way out
-    with pytest.raises(ValueError, match="method='fused': it has no backward pass"):
+    with pytest.raises(ValueError, match="method='fused': it has no derivatives"):
         kalman.filter(p._replace(A=p.A.clone().requires_grad_()), a, u, method="fused")
     with pytest.raises(ValueError, match=r"dimensions up to 32, got Dz=40"):
         path("fused", 1, 4, 40, 2, 1, False, cpu)
     with pytest.raises(ValueError, match="runs on the CPU"):
         path("fused", 1, 4, 3, 2, 1, False, torch.device("meta"))
+
+
+def test_forward_mode_ad_is_not_taken_by_the_fused_kernel():
+    """Dual tensors do not require grad, yet carry tangents the kernel would drop: auto must
+    take a torch path and give the directional derivative finite differences give."""
+    import torch.autograd.forward_ad as fwAD
+
+    p, a, u = system((2,), seed=43)
+    da = torch.randn_like(a)
+    with fwAD.dual_level():
+        ll = kalman.filter(p, fwAD.make_dual(a, da), u).log_marginal
+        tangent = fwAD.unpack_dual(ll).tangent
+    assert tangent is not None
+    h = 1e-6
+    fd = (kalman.filter(p, a + h * da, u).log_marginal
+          - kalman.filter(p, a - h * da, u).log_marginal) / (2 * h)
+    torch.testing.assert_close(tangent, fd, rtol=1e-6, atol=1e-6)
 
 
 def test_unknown_method_raises():

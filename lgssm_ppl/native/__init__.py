@@ -6,9 +6,10 @@ runs a whole forward pass of :func:`lgssm_ppl.kalman.filter` in one call. It has
 backward: ``filter`` uses it only where no gradient is recorded (see ``method="fused"``).
 
 The library is built with the system C compiler (``$CC``, else ``cc``) into
-``$LGSSM_CACHE_DIR`` (default ``$XDG_CACHE_HOME/lgssm-ppl`` or ``~/.cache/lgssm-ppl``),
-under a file name that hashes the sources and flags, so an edited kernel is rebuilt. It
-needs no Python or torch headers. Where no compiler works, :func:`library` returns None,
+``$LGSSM_CACHE_DIR`` (default ``$XDG_CACHE_HOME/lgssm-ppl`` or ``~/.cache/lgssm-ppl``; where
+that is not writable, a folder of the user's in the temp directory), under a file name that
+hashes the sources and flags, so an edited kernel is rebuilt. It needs no Python or torch
+headers. Where no compiler works, :func:`library` returns None,
 :func:`unavailable_reason` says why, and ``filter`` uses its torch paths.
 ``LGSSM_NATIVE=0`` turns the kernel off.
 """
@@ -91,16 +92,23 @@ def _load() -> ctypes.CDLL:
     for name in _SOURCES:
         digest.update((_HERE / name).read_bytes())
     digest.update(" ".join((*_FLAGS, platform.machine(), platform.system())).encode())
-    target = cache_dir() / f"kf-{digest.hexdigest()[:16]}.so"
-    try:
-        if not target.exists():
-            # concurrent first uses (DataLoader workers, torchrun ranks) build it once
-            with file_lock(target.with_suffix(".lock")):
-                if not target.exists():
-                    _build(cc, target)
-        return _bind(ctypes.CDLL(str(target)))
-    except (OSError, RuntimeError, subprocess.SubprocessError) as exc:
-        raise RuntimeError(f"could not build or load {target}: {exc}") from None
+    name = f"kf-{digest.hexdigest()[:16]}.so"
+    errors = []
+    # the user cache, else (a read-only home) a folder of this user's in the temp directory
+    for folder in (cache_dir(), Path(tempfile.gettempdir()) / f"lgssm-ppl-{os.getuid()}"):
+        target = folder / name
+        try:
+            if not target.exists():
+                # concurrent first uses (DataLoader workers, torchrun ranks) build it once
+                with file_lock(target.with_suffix(".lock")):
+                    if not target.exists():
+                        _build(cc, target)
+            return _bind(ctypes.CDLL(str(target)))
+        except (OSError, RuntimeError, subprocess.SubprocessError) as exc:
+            errors.append(f"could not build or load {target}: {exc}")
+            if isinstance(exc, RuntimeError):
+                break  # the compiler failed: another folder will not help
+    raise RuntimeError("; ".join(errors))
 
 
 def library() -> Optional[ctypes.CDLL]:
