@@ -249,6 +249,8 @@ def test_auto_takes_the_fused_kernel_without_gradients(monkeypatch):
         path("fused", 1, 4, 3, 2, 1, False, torch.device("meta"))
 
 
+# torch's first forward-mode AD call scripts its jvp decompositions, with torch's own warning
+@pytest.mark.filterwarnings("ignore:`torch.jit.script` is deprecated:DeprecationWarning")
 def test_forward_mode_ad_is_not_taken_by_the_fused_kernel():
     """Dual tensors do not require grad, yet carry tangents the kernel would drop: auto must
     take a torch path and give the directional derivative finite differences give."""
