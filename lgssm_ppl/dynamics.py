@@ -349,10 +349,16 @@ def rollout(dynamics: LinearGaussianDynamics, mean: Tensor, cov: Optional[Tensor
     mean propagation MPC linearises around (eq. 14).
 
     ``cov=None`` propagates the mean alone (``covs`` is then ``None``): the matrices depend on
-    the mean only, so ``means, a_means, A, B`` are the same, for about half the cost."""
+    the mean only, so ``means, a_means, A, B`` are the same, for about half the cost. Where
+    no gradient is recorded, the GRU plugins run that loop in one call of a C kernel
+    (:func:`_fused_rollout`): the MPC's re-linearisation, up to ten times per control step."""
     if not isinstance(u, Tensor) or u.dim() < 2 or u.shape[-1] != dynamics.u_dim:
         got = tuple(u.shape) if isinstance(u, Tensor) else type(u).__name__
         raise ValueError(f"u: got {got}, expected (*batch, H, {dynamics.u_dim})")
+    if cov is None:
+        fused = _fused_rollout(dynamics, mean, state, u)
+        if fused is not None:
+            return fused
     Q = None if cov is None else dynamics.Q.to(mean.dtype)
     # the GRU plugins need mean and u with one batch shape; constant dynamics broadcast them.
     # Computed once: torch.broadcast_shapes costs more than a step's arithmetic.
@@ -376,3 +382,66 @@ def rollout(dynamics: LinearGaussianDynamics, mean: Tensor, cov: Optional[Tensor
                    torch.stack([A.expand(*batch, Dz, Dz) for A in out["A"]], -3),
                    torch.stack([B.expand(*batch, Dz, dynamics.u_dim) for B in out["B"]], -3),
                    DynamicsState(h, a))
+
+
+def _fused_rollout(dynamics: LinearGaussianDynamics, mean: Tensor, state: DynamicsState,
+                   u: Tensor) -> Optional[Rollout]:
+    """The mean-only :func:`rollout` of a GRU plugin in one call of the C kernel
+    (``lgssm_ppl/native/rollout_body.h``, arithmetic in double), or None where that cannot
+    run: other plugins, gradients recorded, not the CPU, mixed dtypes, no kernel. It does in
+    C what eager torch does in ~20 dispatched operations per horizon step."""
+    h, a = state
+    if not isinstance(dynamics, _GRUDynamics) or h is None or a is None:
+        return None
+    g = dynamics.gru
+    weights = (g.weight_ih_l0, g.bias_ih_l0, g.weight_hh_l0, g.bias_hh_l0,
+               dynamics.to_logits.weight, dynamics.to_logits.bias,
+               dynamics.A_bases, dynamics.B_bases, dynamics.C_bases)
+    tensors = (mean, u, h, a, *weights)
+    dtype = mean.dtype
+    if (any(x is None or x.dtype != dtype or x.device.type != "cpu" for x in tensors)
+            or dtype not in (torch.float32, torch.float64)
+            or kalman._records_gradient(tensors)):
+        return None
+    from lgssm_ppl import native
+
+    lib = native.library()
+    if lib is None:
+        return None
+    Dz, Da, Du, H, K = (dynamics.z_dim, dynamics.a_dim, dynamics.u_dim, dynamics.rnn_hidden,
+                        dynamics.num_bases)
+    T = u.shape[-2]
+    batch = mean.shape[:-1]
+    if not (batch == u.shape[:-2] == h.shape[:-1] == a.shape[:-1]):
+        batch = torch.broadcast_shapes(batch, u.shape[:-2], h.shape[:-1], a.shape[:-1])
+    N = batch.numel()
+
+    def flat(x, *tail):
+        return x.expand(*batch, *tail).reshape(N, *tail).contiguous()
+
+    inputs = [flat(mean, Dz), flat(a, Da), flat(h, H), flat(u, T, Du)]
+    out = [torch.empty(N, *shape, dtype=dtype) for shape in
+           ((T, Dz), (T, Da), (T, Dz, Dz), (T, Dz, Du), (H,), (Da,))]
+    In = (Da if dynamics.reads_measurement else Dz) + Du
+    work = torch.empty(8 * H + K + 2 * (Dz + Da) + In, dtype=torch.float64)
+    fn = lib.gru_rollout_f64 if dtype == torch.float64 else lib.gru_rollout_f32
+    fn(N, T, Dz, Da, Du, H, K, int(dynamics.reads_measurement),
+       *(x.data_ptr() for x in inputs), *_kernel_weights(dynamics, weights)[1],
+       *(x.data_ptr() for x in out), work.data_ptr())
+    means, a_means, A, B, h_out, a_out = (x.reshape(*batch, *x.shape[1:]) for x in out)
+    return Rollout(means, None, a_means, A, B, DynamicsState(h_out, a_out))
+
+
+def _kernel_weights(dynamics: "_GRUDynamics", weights: tuple[Tensor, ...]
+                    ) -> tuple[tuple[Tensor, ...], list[int]]:
+    """The weights in the kernel's layout (``W_ih^T, b_ih, W_hh^T, b_hh, W_l^T, b_l`` and the
+    three bases, contiguous) and their addresses, cached until a weight changes in place or is
+    replaced (an optimiser step bumps ``_version``)."""
+    key = tuple((w.data_ptr(), w._version) for w in weights)
+    cached = dynamics.__dict__.get("_kernel_weights")
+    if cached is None or cached[0] != key:
+        laid = tuple(w.detach().t().contiguous() if i in (0, 2, 4) else w.detach().contiguous()
+                     for i, w in enumerate(weights))
+        cached = (key, laid, [w.data_ptr() for w in laid])
+        dynamics.__dict__["_kernel_weights"] = cached
+    return cached[1], cached[2]

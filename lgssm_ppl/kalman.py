@@ -538,12 +538,12 @@ def _path(method: str, N: int, T: int, Dz: int, Da: int, Du: int, grad: bool,
     return _pick(method, N, T, Dz, grad)
 
 
-# The fused path: the whole forward pass in one call of a C kernel (lgssm_ppl/native/kf.c),
+# The fused path: the whole forward pass in one call of a C kernel (lgssm_ppl/native/kernels.c),
 # the sequential path's maths with every small product written out, in double precision
 # whatever the storage type. It has no backward, so it serves calls that record no gradient
 # (control, evaluation, replay); under autograd ``auto`` takes the torch paths.
 
-_FUSED_MAX_DIM = 32  # kf.c's KF_MAX: its work arrays live on the stack
+_FUSED_MAX_DIM = 32  # kernels.c's KF_MAX: its work arrays live on the stack
 
 
 def _fused_unusable(device: torch.device, Dz: int, Da: int, Du: int, grad: bool) -> Optional[str]:

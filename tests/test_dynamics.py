@@ -132,3 +132,50 @@ def test_mean_only_rollout_is_the_same_trajectory(name, batch_shape):
     for key in ("means", "a_means", "A", "B"):
         assert torch.equal(getattr(mean_only, key), getattr(full, key)), key
     assert torch.equal(mean_only.state.a, full.state.a)
+
+
+@pytest.mark.parametrize("name", ["gru_filtered", "gru_measurement"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64], ids=str)
+@pytest.mark.parametrize("batch_shape", BATCH_SHAPES, ids=str)
+def test_fused_mean_rollout_matches_the_torch_loop(name, dtype, batch_shape):
+    """Without autograd the GRU plugins' mean-only rollout runs in the C kernel
+    (native/rollout_body.h); it must give the torch loop's trajectory, matrices and state."""
+    from lgssm_ppl import dynamics as dynamics_module
+
+    torch.manual_seed(5)
+    dyn = DYNAMICS.create(name, ModelConfig(z_dim=3, a_dim=2, u_dim=2, num_bases=5,
+                                            rnn_hidden=16)).to(dtype)
+    f = filter_sequential(dyn, torch.randn(*batch_shape, 3, 2, dtype=dtype),
+                          torch.randn(*batch_shape, 2, 2, dtype=dtype))
+    uf = torch.randn(*batch_shape, 7, 2, dtype=dtype)
+    z0 = f.means[..., -1, :].detach()
+    state = type(f.state)(f.state.h.detach(), f.state.a.detach())
+    with torch.no_grad():
+        assert dynamics_module._fused_rollout(dyn, z0, state, uf) is not None  # the kernel ran
+        fused = rollout(dyn, z0, None, state, uf)
+    reference = rollout(dyn, z0, None, state, uf)  # autograd records: the torch loop
+    assert reference.A.requires_grad and not fused.A.requires_grad
+    tol = dict(rtol=1e-5, atol=1e-5) if dtype == torch.float32 else dict(rtol=1e-12, atol=1e-12)
+    for key in ("means", "a_means", "A", "B"):
+        x, y = getattr(fused, key), getattr(reference, key)
+        assert x.shape == y.shape and x.dtype == dtype, key
+        torch.testing.assert_close(x, y.detach(), **tol)
+    torch.testing.assert_close(fused.state.h, reference.state.h.detach(), **tol)
+    torch.testing.assert_close(fused.state.a, reference.state.a.detach(), **tol)
+
+
+def test_fused_rollout_sees_weight_updates_and_broadcasts():
+    torch.manual_seed(6)
+    dyn = DYNAMICS.create("gru_filtered", CFG)
+    f = filter_sequential(dyn, torch.randn(4, 3, 2), torch.randn(4, 2, 2))
+    state = type(f.state)(f.state.h.detach(), f.state.a.detach())
+    z0, uf = f.means[:, -1].detach(), torch.randn(5, 2)  # one plan for the whole batch
+    with torch.no_grad():
+        before = rollout(dyn, z0, None, state, uf.expand(4, 5, 2))
+        dyn.A_bases.mul_(0.5)           # in place, as an optimiser step: the cache must notice
+        dyn.gru.weight_hh_l0.add_(0.1)
+        after = rollout(dyn, z0, None, state, uf.expand(4, 5, 2))
+    reference = rollout(dyn, z0, None, state, uf.expand(4, 5, 2))
+    assert not torch.allclose(before.means, after.means)
+    torch.testing.assert_close(after.means, reference.means.detach(), rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(after.A, reference.A.detach(), rtol=1e-5, atol=1e-5)

@@ -235,7 +235,7 @@ def test_auto_takes_the_fused_kernel_without_gradients(monkeypatch):
     assert path("auto", 4096, 256, 3, 2, 1, False, cpu) == "fused"
     assert path("auto", 32, 256, 16, 8, 2, False, cpu) == "sequential"  # BLAS wins
     assert path("auto", 4, 256, 14, 6, 2, False, cpu) == "fused"
-    assert path("auto", 1, 16, 40, 2, 1, False, cpu) == "sequential"   # over kf.c's 32
+    assert path("auto", 1, 16, 40, 2, 1, False, cpu) == "sequential"   # over kernels.c's 32
     assert path("sequential", 32, 32, 3, 2, 1, False, cpu) == "sequential"
     p, a, u = system((4,), seed=42)
     for x, y in zip(kalman.filter(p, a, u), kalman.filter(p, a, u, method="fused")):
@@ -603,7 +603,7 @@ def test_bad_params_type_and_filtered_type():
 
 
 def test_fused_reads_strided_and_broadcast_inputs():
-    """kf.c indexes its inputs by batch and time strides: transposed, sliced and expanded
+    """kernels.c indexes its inputs by batch and time strides: transposed, sliced and expanded
     views must give what the sequential path gives on contiguous copies."""
     p, a, u = system((4,), T=7, seed=50)
     alpha = torch.rand(4, 7, dtype=F64)

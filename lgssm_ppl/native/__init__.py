@@ -1,9 +1,11 @@
-"""Fused CPU kernels (plain C, ``kf.c``), compiled on first use and called through ctypes.
+"""Fused CPU kernels (plain C, ``kernels.c``), compiled on first use and called through ctypes.
 
 Eager PyTorch spends about 3 µs dispatching each small operation, and a Kalman step is some
-16 of them, so a filter over small states is bound by dispatch, not arithmetic. The C kernel
-runs a whole forward pass of :func:`lgssm_ppl.kalman.filter` in one call. It has no
-backward: ``filter`` uses it only where no gradient is recorded (see ``method="fused"``).
+16 of them, so a filter over small states is bound by dispatch, not arithmetic. The kernels
+run a whole loop in one call: a forward pass of :func:`lgssm_ppl.kalman.filter`
+(``kf_body.h``), and the mean-only rollout of the GRU dynamics that the MPC re-linearises
+around (``rollout_body.h``, :func:`lgssm_ppl.dynamics.rollout`). They have no backward: the
+callers use them only where no gradient is recorded.
 
 The library is built with the system C compiler (``$CC``, else ``cc``) into
 ``$LGSSM_CACHE_DIR`` (default ``$XDG_CACHE_HOME/lgssm-ppl`` or ``~/.cache/lgssm-ppl``; where
@@ -31,8 +33,12 @@ from lgssm_ppl._atomic import file_lock
 __all__ = ["library", "unavailable_reason", "cache_dir"]
 
 _HERE = Path(__file__).resolve().parent
-_SOURCES = ("kf.c", "kf_body.h")
+_SOURCES = ("kernels.c", "kf_body.h", "rollout_body.h")
 _FLAGS = ("-O3", "-std=c99", "-shared", "-fPIC")
+# tuned for the CPU that builds it (the GRU rollout's mat-vecs run ~25% faster with AVX);
+# the cache name hashes the CPU's model and flags, so a home folder shared by different
+# machines keeps one build per CPU, and a compiler that refuses the flag builds without it
+_NATIVE = "-march=native"
 
 _lib: Optional[ctypes.CDLL] = None
 _reason: Optional[str] = None
@@ -52,14 +58,28 @@ def _compiler() -> Optional[str]:
     return shutil.which(cc) or shutil.which("gcc") or shutil.which("clang")
 
 
+def _cpu_signature() -> str:
+    """The CPU's model name and feature flags (Linux), else the platform's processor."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            lines = [ln for ln in f.read().splitlines()
+                     if ln.startswith(("model name", "flags", "Features", "CPU part"))]
+        return "\n".join(sorted(set(lines)))
+    except OSError:
+        return platform.processor()
+
+
 def _build(cc: str, target: Path) -> None:
     """Compile the sources into ``target`` atomically (a temp file, then a rename)."""
     target.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
     os.close(fd)
     try:
-        cmd = [cc, *_FLAGS, "-o", tmp, str(_HERE / "kf.c"), "-lm"]
-        done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+        for flags in ((*_FLAGS, _NATIVE), _FLAGS):
+            cmd = [cc, *flags, "-o", tmp, str(_HERE / "kernels.c"), "-lm"]
+            done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+            if done.returncode == 0:
+                break
         if done.returncode != 0:
             detail = done.stderr.strip() or done.stdout.strip()
             raise RuntimeError(f"`{' '.join(cmd)}` failed with exit code {done.returncode}"
@@ -79,6 +99,12 @@ def _bind(lib: ctypes.CDLL) -> ctypes.CDLL:
         fn.argtypes = [long] * 5 + [ptr, long, long] * 5 + [ptr, long] * 3 + [ptr, long, long] * 2 \
             + [ptr] * 5
         fn.restype = long
+    for name in ("gru_rollout_f32", "gru_rollout_f64"):
+        fn = getattr(lib, name)
+        # N, T, Dz, Da, Du, H, K, reads_a; z0, a0, h0, u; WihT, bih, WhhT, bhh, WlT, bl;
+        # Ab, Bb, Cb; six output pointers; work
+        fn.argtypes = [long] * 8 + [ptr] * 4 + [ptr] * 6 + [ptr] * 3 + [ptr] * 6 + [ptr]
+        fn.restype = None
     lib.kf_max_dim.restype = long
     return lib
 
@@ -91,7 +117,8 @@ def _load() -> ctypes.CDLL:
     digest = hashlib.sha256()
     for name in _SOURCES:
         digest.update((_HERE / name).read_bytes())
-    digest.update(" ".join((*_FLAGS, platform.machine(), platform.system())).encode())
+    digest.update(" ".join((*_FLAGS, _NATIVE, platform.machine(), platform.system(),
+                            _cpu_signature())).encode())
     name = f"kf-{digest.hexdigest()[:16]}.so"
     errors = []
     # the user cache, else (a read-only home) a folder of this user's in the temp directory

@@ -1,6 +1,6 @@
 /* The fused Kalman filter forward pass, for one storage type.
  *
- * Included by kf.c twice, with REAL (the storage type of every input and output) and FN
+ * Included by kernels.c twice, with REAL (the storage type of every input and output) and FN
  * (the function's name) defined: once for float, once for double. Arithmetic is in double
  * whatever REAL is. The maths is that of lgssm_ppl.kalman's sequential path (Joseph-form
  * update of N(C z, R / alpha); alpha = 0 skips the update exactly), one sequence at a time,

@@ -1,4 +1,5 @@
-/* Fused CPU kernels for lgssm_ppl.kalman, compiled on first use by lgssm_ppl.native.
+/* Fused CPU kernels for lgssm_ppl.kalman (the filter) and lgssm_ppl.dynamics (the MPC's
+ * mean rollout), compiled on first use by lgssm_ppl.native.
  *
  * Plain C99 with no Python or torch headers: the functions take raw pointers and element
  * strides and are called through ctypes, so the build needs only a C compiler.
@@ -14,11 +15,17 @@ long kf_max_dim(void) { return KF_MAX; }
 #define REAL float
 #define FN kf_forward_f32
 #include "kf_body.h"
+#undef FN
+#define FN gru_rollout_f32
+#include "rollout_body.h"
 #undef REAL
 #undef FN
 
 #define REAL double
 #define FN kf_forward_f64
 #include "kf_body.h"
+#undef FN
+#define FN gru_rollout_f64
+#include "rollout_body.h"
 #undef REAL
 #undef FN
