@@ -11,12 +11,16 @@ linearisations and QP solves, summed over its rounds) and of the re-linearisatio
 plan. The ``conv_bf16`` model is what the training recipes build: its conv nets use bf16 only
 in training mode, so in the controller (eval mode) it runs as fast as the fp32 one.
 ``--checkpoint CKPT`` adds a row for a trained UR10 checkpoint (with its ``L_train``), whose plans
-run as many re-linearisation rounds as that model needs.
+run as many re-linearisation rounds as that model needs. Each round's linearisation is the GRU
+plugin's mean rollout, which runs in the C kernel of ``lgssm_ppl/native`` (no gradient is
+recorded); the row ``..., torch loops`` times the same checkpoint with the kernels off
+(``lgssm_ppl.native.disabled()``), in the same process.
 Run: ``python bench/control_step.py [--steps 40] [--repeats 2] [--checkpoint CKPT]``.
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import time
 
@@ -65,18 +69,18 @@ def main() -> None:
     configs = [("alpha, conv_bf16=True", True, True), ("alpha, conv_bf16=False", True, False),
                ("no alpha", False, False)]
     if args.checkpoint:
-        configs.append(("checkpoint, alpha", True, None))
+        configs += [("checkpoint, alpha", True, None), ("checkpoint, torch loops", True, "torch")]
     print(f"UR10 shape Dz={CONFIG.model.z_dim} Da={CONFIG.model.a_dim} Du={CONFIG.model.u_dim}, "
           f"T=9, osqp backend, {args.steps - 3} timed steps x {args.repeats} runs, 1 thread")
     # On a shared machine wall time includes waiting for a core; the thread's CPU time does not.
-    header = (f"{'configuration':<22} {'step ms':>8} {'p90':>6} {'cpu ms':>7} {'measure':>8} "
+    header = (f"{'configuration':<24} {'step ms':>8} {'p90':>6} {'cpu ms':>7} {'measure':>8} "
               f"{'filter':>7} {'plan':>6} {'lin':>5} {'qp':>5} {'iters':>6}")
     print(header)
     try:
         for label, use_alpha, bf16 in configs:
             torch.manual_seed(0)
             L_train = 100.0
-            if bf16 is None:
+            if bf16 in (None, "torch"):
                 from lgssm_ppl.train import load_checkpoint
 
                 model, meta = load_checkpoint(args.checkpoint)
@@ -89,9 +93,12 @@ def main() -> None:
             policy = MPCPolicy(model, L_train if use_alpha else None,
                                mpc_config_for(task, horizon=9), use_alpha=use_alpha)
             policy.set_goal(goal_images(task, task.goal_state(), 3))
-            runs = [_measure(policy, task, args.steps) for _ in range(args.repeats)]
+            from lgssm_ppl import native
+
+            with native.disabled() if bf16 == "torch" else contextlib.nullcontext():
+                runs = [_measure(policy, task, args.steps) for _ in range(args.repeats)]
             t = {key: np.concatenate([r[key] for r in runs]) for key in runs[0]}
-            print(f"{label:<22} {np.median(t['step']):>8.2f} {np.percentile(t['step'], 90):>6.2f} "
+            print(f"{label:<24} {np.median(t['step']):>8.2f} {np.percentile(t['step'], 90):>6.2f} "
                   f"{np.median(t['cpu']):>7.2f} {np.median(t['measure']):>8.2f} "
                   f"{np.median(t['filter']):>7.2f} {np.median(t['plan']):>6.2f} "
                   f"{np.median(t['lin']):>5.2f} {np.median(t['qp']):>5.2f} "

@@ -179,3 +179,18 @@ def test_fused_rollout_sees_weight_updates_and_broadcasts():
     assert not torch.allclose(before.means, after.means)
     torch.testing.assert_close(after.means, reference.means.detach(), rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(after.A, reference.A.detach(), rtol=1e-5, atol=1e-5)
+
+
+def test_native_disabled_runs_the_torch_loop():
+    from lgssm_ppl import dynamics as dynamics_module, native
+
+    torch.manual_seed(7)
+    dyn = DYNAMICS.create("gru_filtered", CFG)
+    f = filter_sequential(dyn, torch.randn(2, 3, 2), torch.randn(2, 2, 2))
+    state = type(f.state)(f.state.h.detach(), f.state.a.detach())
+    with torch.no_grad():
+        with native.disabled():
+            assert dynamics_module._fused_rollout(dyn, f.means[:, -1], state,
+                                                  torch.randn(2, 4, 2)) is None
+            assert "disabled()" in native.unavailable_reason()
+        assert native.library() is not None and native.unavailable_reason() is None

@@ -17,6 +17,7 @@ headers. Where no compiler works, :func:`library` returns None,
 """
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import hashlib
 import os
@@ -26,11 +27,11 @@ import subprocess
 import tempfile
 import warnings
 from pathlib import Path
-from typing import Optional
+from typing import Iterator, Optional
 
 from lgssm_ppl._atomic import file_lock
 
-__all__ = ["library", "unavailable_reason", "cache_dir"]
+__all__ = ["library", "unavailable_reason", "cache_dir", "disabled"]
 
 _HERE = Path(__file__).resolve().parent
 _SOURCES = ("kernels.c", "kf_body.h", "rollout_body.h")
@@ -43,6 +44,7 @@ _NATIVE = "-march=native"
 _lib: Optional[ctypes.CDLL] = None
 _reason: Optional[str] = None
 _tried = False
+_disabled = 0
 
 
 def cache_dir() -> Path:
@@ -142,6 +144,8 @@ def library() -> Optional[ctypes.CDLL]:
     """The loaded kernel library, building it on first use; None where it cannot be built
     (with one ``RuntimeWarning`` that says why, unless ``LGSSM_NATIVE=0``)."""
     global _lib, _reason, _tried
+    if _disabled:
+        return None
     if _tried:
         return _lib
     _tried = True
@@ -158,7 +162,21 @@ def library() -> Optional[ctypes.CDLL]:
     return _lib
 
 
+@contextlib.contextmanager
+def disabled() -> Iterator[None]:
+    """Run the ``with`` block on the torch paths, as if the kernels were missing (no warning):
+    for benchmarks that time both side by side, and for checking a result against the loop."""
+    global _disabled
+    _disabled += 1
+    try:
+        yield
+    finally:
+        _disabled -= 1
+
+
 def unavailable_reason() -> Optional[str]:
     """Why :func:`library` returned None (None while it is available or not yet tried)."""
+    if _disabled:
+        return "turned off by lgssm_ppl.native.disabled()"
     library()
     return _reason
