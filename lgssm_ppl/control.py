@@ -39,7 +39,7 @@ from torch import Tensor
 from lgssm_ppl import kalman
 from lgssm_ppl._atomic import atomic_write_text
 from lgssm_ppl.dynamics import DynamicsState
-from lgssm_ppl.mpc import LatentMPC, MPCConfig, MPCSolveError
+from lgssm_ppl.mpc import LatentMPC, MPCConfig, MPCSolveError, OffsetEstimator
 
 __all__ = [
     "FilterState",
@@ -91,12 +91,15 @@ class FilterState(NamedTuple):
       constant dynamics); with ``a`` it is the :class:`lgssm_ppl.dynamics.DynamicsState` that
       continues filtering and that :meth:`LatentDynamicsModel.linearize` starts from
     - ``a (*b, Da)``: the last measurement ``a_k``
+    - ``pred_mean (*b, Dz)``: the one-step prediction ``E[z_k | a_{0:k-1}]`` that frame k
+      updated (``None`` at frame 0); ``mean - pred_mean`` is the filter's correction
     """
 
     mean: Tensor
     cov: Tensor
     h: Optional[Tensor]
     a: Tensor
+    pred_mean: Optional[Tensor] = None
 
 
 def filter_step(dynamics, state: Optional[FilterState], a: Tensor, u_prev: Optional[Tensor],
@@ -121,6 +124,7 @@ def filter_step(dynamics, state: Optional[FilterState], a: Tensor, u_prev: Optio
     Returns:
         the :class:`FilterState` after frame k.
     """
+    pred = None
     if state is None:
         batch = a.shape[:-1]
         C, h = dynamics.initial(batch)
@@ -134,9 +138,10 @@ def filter_step(dynamics, state: Optional[FilterState], a: Tensor, u_prev: Optio
         # z_{k|k-1} = N(A m + B u, A P A^T + Q)
         mean, cov = kalman.predict_step(state.mean, state.cov, A, B, u_prev,
                                         dynamics.Q.to(a.dtype))
+        pred = mean
     # p(z_k | a_{0:k}) with R_k = R / alpha_k
     mean, cov, _ = kalman.update_step(mean, cov, a, C, dynamics.R.to(a.dtype), alpha)
-    return FilterState(mean, cov, h, a)
+    return FilterState(mean, cov, h, a, pred)
 
 
 # --------------------------------------------------------------------------- the policy
@@ -174,13 +179,19 @@ class MPCPolicy:
             matrix at the goal: distance in the measurement space ``a``, which ignores latent
             directions the images do not determine; ``Q_mpc`` must then be a scalar or
             ``(Da,)``/``(Da, Da)``).
+        offset_free: gain in (0, 1] of offset-free MPC (:class:`lgssm_ppl.mpc.OffsetEstimator`):
+            the filter's corrections of its one-step predictions, averaged with this weight
+            and with each frame's ``alpha``, are added to the plan's model, so a drift the
+            model predicts and the system does not show is not steered against. 0 (default)
+            plans with the model as learned, as the paper does.
 
     Call :meth:`set_goal` before the first episode (the goal latent stays until set again).
 
     ``act`` returns ``extra`` topics: ``/latent`` (filtered mean, covariance diagonal),
     ``/alpha`` (weight used, novelty score, reconstruction error) and, on planning frames,
     ``/mpc/plan`` (planned controls ``(T, Du)``, predicted latents ``(T+1, Dz)``, cost,
-    iterations, converged, reason, per-solve statuses, QP and model times, step timings).
+    iterations, converged, reason, per-solve statuses, QP and model times, step timings, and
+    the latent ``offset (Dz,)`` the plan's model carried: zeros without ``offset_free``).
     A QP the solver fails on is logged with ``reason = "solver_error"`` and an ``error``
     message (no ``cost``), and the previous plan, shifted, is used instead (zero control if
     there is none): never an unchecked control.
@@ -189,7 +200,8 @@ class MPCPolicy:
     name = "latent_mpc"
 
     def __init__(self, model, L_train: Optional[float], mpc_config: MPCConfig,
-                 use_alpha: bool = True, history: int = 1, cost: str = DEFAULT_COST):
+                 use_alpha: bool = True, history: int = 1, cost: str = DEFAULT_COST,
+                 offset_free: float = 0.0):
         c = model.config
         if cost not in COSTS:
             raise ValueError(f"cost: expected one of {COSTS}, got {cost!r}")
@@ -209,6 +221,7 @@ class MPCPolicy:
         self.use_alpha = bool(use_alpha)
         self.history = int(history)
         self.cost = cost
+        self.offset = None if not offset_free else OffsetEstimator(c.z_dim, offset_free)
         self.mpc = LatentMPC(c.z_dim, c.u_dim, mpc_config)
         self.config = mpc_config
         self.z_goal: Optional[np.ndarray] = None
@@ -302,6 +315,8 @@ class MPCPolicy:
         if self.z_goal is None:
             raise ValueError("MPCPolicy has no goal: call set_goal(goal images) first")
         self.mpc.reset()
+        if self.offset is not None:
+            self.offset.reset()
         self._state = None
         self._u_prev = None
         self._u_held = np.clip(np.zeros(c.u_dim), lo, hi)
@@ -323,6 +338,9 @@ class MPCPolicy:
         # a batch of one frame: (1, Da), (1,)
         self._state = filter_step(self.model.dynamics, None if k == 0 else self._state, a,
                                   self._u_prev, weight)
+        if self.offset is not None and self._state.pred_mean is not None:
+            self.offset.update((self._state.mean - self._state.pred_mean)[0].double().numpy(),
+                               float(weight[0]))
         t2 = time.perf_counter()
         extra = {
             "/latent": {"step": k, "mean": self._state.mean[0].tolist(),
@@ -362,8 +380,10 @@ class MPCPolicy:
             # warm start: the previous plan (solved or fallback) shifted by one plan step
             u_init = np.concatenate([self._plan_u[1:], self._plan_u[-1:]])
             z_shifted = np.concatenate([z0[None], self._plan_z[2:], self._plan_z[-1:]])
+        offset = None if self.offset is None else self.offset.d.copy()
+        logged = np.zeros(self.mpc.n) if offset is None else offset
         try:
-            plan = self.mpc.plan(z0, self.z_goal, linearize, u_init)
+            plan = self.mpc.plan(z0, self.z_goal, linearize, u_init, offset=offset)
         except MPCSolveError as err:
             warnings.warn(f"MPC solve failed at frame {k} ({err}); using the previous plan "
                           "shifted by one step", RuntimeWarning, stacklevel=3)
@@ -375,14 +395,16 @@ class MPCPolicy:
             return {"step": k, "u": self._plan_u, "z": self._plan_z, "converged": False,
                     "iterations": 0, "reason": "solver_error", "error": str(err),
                     "delta_u": [], "statuses": [], "solver_iters": [],
-                    "qp_time_s": 0.0, "linearize_time_s": 0.0, "total_time_s": 0.0}
+                    "qp_time_s": 0.0, "linearize_time_s": 0.0, "total_time_s": 0.0,
+                    "offset": logged.tolist()}
         self._plan_u, self._plan_z = plan.u, plan.z
         return {"step": k, "u": plan.u, "z": plan.z, "cost": plan.cost,
                 "converged": plan.converged, "iterations": plan.iterations,
                 "reason": plan.reason, "delta_u": list(plan.delta_u),
                 "statuses": list(plan.statuses), "solver_iters": list(plan.solver_iters),
                 "qp_time_s": float(sum(plan.solve_times_s)),
-                "linearize_time_s": plan.linearize_time_s, "total_time_s": plan.total_time_s}
+                "linearize_time_s": plan.linearize_time_s, "total_time_s": plan.total_time_s,
+                "offset": logged.tolist()}
 
 
 def goal_images(task, goal_state: np.ndarray, frames: int = DEFAULT_GOAL_FRAMES) -> np.ndarray:
@@ -568,7 +590,8 @@ def run_control(ckpt: str | os.PathLike, task_name: str, out_dir: str | os.PathL
                 goal=None, corruption=None, use_alpha: bool = True, history: int = 1,
                 cost: str = DEFAULT_COST,
                 goal_frames: int = DEFAULT_GOAL_FRAMES, mpc_overrides: Optional[dict] = None,
-                task_options: Optional[dict] = None, progress: bool = True) -> list[dict]:
+                task_options: Optional[dict] = None, progress: bool = True,
+                offset_free: float = 0.0) -> list[dict]:
     """Closed-loop episodes logged to ``out_dir/control/episode_NNNNN.mcap``.
 
     Episode ``i`` has seed ``seed + i`` (corruption schedule; random start for tasks without
@@ -595,7 +618,8 @@ def run_control(ckpt: str | os.PathLike, task_name: str, out_dir: str | os.PathL
             raise ValueError(f"need episodes >= 1 and steps >= 1, got {episodes} and {steps}")
         goal = _goal_state(task, goal)
         policy = MPCPolicy(model, L_train, mpc_config_for(task, **(mpc_overrides or {})),
-                           use_alpha=use_alpha, history=history, cost=cost)
+                           use_alpha=use_alpha, history=history, cost=cost,
+                           offset_free=offset_free)
         recorder = _Recorder(policy)
         out = os.path.join(os.fspath(out_dir), "control")
         rows = []
@@ -618,8 +642,8 @@ def run_control_experiment(ckpt: str | os.PathLike, task: str = "ur10",
                            seed: int = 0, steps: int = DEFAULT_STEPS, goal=None,
                            kind: str = "obstruction", history: int = 1, cost: str = DEFAULT_COST,
                            goal_frames: int = DEFAULT_GOAL_FRAMES,
-                           mpc_overrides: Optional[dict] = None, progress: bool = True
-                           ) -> list[dict]:
+                           mpc_overrides: Optional[dict] = None, progress: bool = True,
+                           offset_free: float = 0.0) -> list[dict]:
     """The ablation of section IV-B: every trial x occlusion class x repeat, with and without
     alpha, under the same seed (so the same corruption schedule and rectangles).
 
@@ -662,7 +686,8 @@ def run_control_experiment(ckpt: str | os.PathLike, task: str = "ur10",
         goal = _goal_state(env, goal)
         config = mpc_config_for(env, **(mpc_overrides or {}))
         recorders = {flag: _Recorder(MPCPolicy(model, L_train, config, use_alpha=flag,
-                                               history=history, cost=cost))
+                                               history=history, cost=cost,
+                                               offset_free=offset_free))
                      for flag in (True, False)}
         jobs = [(t, c, r) for t in range(len(trials)) for c in range(len(occlusion_classes))
                 for r in range(repeats)]
@@ -775,14 +800,15 @@ def _cli_control(args: argparse.Namespace) -> int:
             args.checkpoint, args.task, occlusion_classes=_classes(args.classes),
             repeats=args.repeats, out_dir=out, seed=args.seed, steps=args.steps, goal=goal,
             kind=corruption.kind if corruption else "obstruction", history=args.history,
-            cost=args.cost, goal_frames=args.goal_frames, mpc_overrides=overrides)
+            cost=args.cost, goal_frames=args.goal_frames, mpc_overrides=overrides,
+            offset_free=args.offset_free)
         print(format_experiment(rows))
         return 0
     rows = run_control(
         args.checkpoint, args.task, out, episodes=args.episodes, steps=args.steps,
         seed=args.seed, goal=goal, corruption=corruption, use_alpha=not args.no_alpha,
         history=args.history, cost=args.cost, goal_frames=args.goal_frames,
-        mpc_overrides=overrides)
+        mpc_overrides=overrides, offset_free=args.offset_free)
     print(format_table(rows))
     return 0
 
@@ -830,6 +856,11 @@ def add_cli(subparsers) -> None:
     p.add_argument("--u-max", type=float, default=None, metavar="BOUND",
                    help="plan within |u_j| <= BOUND, inside the task's bounds (default: the "
                         "task's bounds); e.g. the speeds the training data explored")
+    p.add_argument("--offset-free", type=float, default=0.0, metavar="GAIN",
+                   help="offset-free MPC: add the filter's averaged corrections (weight GAIN "
+                        "in (0, 1], each frame's also by its alpha) to the plan's model, so a "
+                        "drift the model predicts at rest is not steered against (default 0: "
+                        "off, the paper's controller)")
     p.add_argument("--history", type=int, default=1,
                    help="frames filtered before the first plan, T_i (default 1)")
     p.add_argument("--goal-frames", type=int, default=DEFAULT_GOAL_FRAMES,

@@ -41,6 +41,7 @@ import scipy.sparse as sp
 __all__ = [
     "MPCConfig",
     "MPCSolveError",
+    "OffsetEstimator",
     "QPSolution",
     "Plan",
     "LatentMPC",
@@ -328,13 +329,29 @@ def lqr_finite_horizon(A, B, Q, R, T: int | None = None, z_goal=None):
     return K, k
 
 
-def _rollout(z0: np.ndarray, A: np.ndarray, B: np.ndarray, u: np.ndarray) -> np.ndarray:
+def _rollout(z0: np.ndarray, A: np.ndarray, B: np.ndarray, u: np.ndarray,
+             offset: np.ndarray | None = None) -> np.ndarray:
     z = np.empty((A.shape[0] + 1, z0.shape[0]))
     z[0] = z0
     for k in range(A.shape[0]):
-        # z_{k+1} = A_k z_k + B_k u_k  (eq. 14 constraint)
+        # z_{k+1} = A_k z_k + B_k u_k (+ c_k)  (eq. 14 constraint)
         z[k + 1] = A[k] @ z[k] + B[k] @ u[k]
+        if offset is not None:
+            z[k + 1] += offset[k]
     return z
+
+
+def compose_offset(A: np.ndarray, c: np.ndarray, r: int) -> np.ndarray:
+    """Per-plan-step offsets of a constant per-step offset ``c (Dz,)`` under action repeat:
+    ``c̃ = A_{r-1} ⋯ A_1 c + … + A_{r-1} c + c`` for each group of ``r`` steps of ``A (T*r, Dz,
+    Dz)``; returns ``(T, Dz)`` (``c`` repeated when ``r = 1``)."""
+    A = np.asarray(A, dtype=np.float64)
+    T, n = A.shape[0] // r, A.shape[1]
+    out = np.zeros((T, n))
+    for i in range(T):
+        for j in range(r):
+            out[i] = A[i * r + j] @ out[i] + c
+    return out
 
 
 def _cost(z: np.ndarray, u: np.ndarray, z_goal: np.ndarray, Q: np.ndarray, R: np.ndarray) -> float:
@@ -354,6 +371,7 @@ class _Problem(NamedTuple):
     R: np.ndarray
     lo: np.ndarray
     hi: np.ndarray
+    offset: np.ndarray | None = None  # (T, Dz) added to each step, or None
 
 
 def _finish(prob: _Problem, u: np.ndarray, predict: Callable[[np.ndarray], np.ndarray],
@@ -384,7 +402,7 @@ def _bound_tol(config: MPCConfig, lo: np.ndarray, hi: np.ndarray) -> float:
 
 
 def naive_cvxpy_solve(z0, z_goal, A, B, config: MPCConfig, solver: str | None = None,
-                      **solver_opts) -> QPSolution:
+                      offset=None, **solver_opts) -> QPSolution:
     """Eq. 14 built from scratch in cvxpy and solved once, as the authors' controller does.
 
     States and controls are both variables, with one equality constraint per step; nothing is
@@ -394,6 +412,8 @@ def naive_cvxpy_solve(z0, z_goal, A, B, config: MPCConfig, solver: str | None = 
     Args:
         z0, z_goal: ``(Dz,)``; A: ``(T, Dz, Dz)``; B: ``(T, Dz, Du)``; config: weights and bounds
         (its ``horizon`` must equal ``T``); solver: a cvxpy solver name, default cvxpy's choice;
+        offset: ``(T, Dz)`` or ``(Dz,)`` added to every step's dynamics (see
+        :meth:`LatentMPC.solve`), or None;
         solver_opts: passed to ``Problem.solve`` (e.g. tighter tolerances for a reference).
     """
     import cvxpy as cp
@@ -411,6 +431,7 @@ def naive_cvxpy_solve(z0, z_goal, A, B, config: MPCConfig, solver: str | None = 
     Q = _weight(config.Q_mpc, n, "Q_mpc", definite=False)
     R = _weight(config.R_mpc, m, "R_mpc", definite=True)
     lo, hi = _bounds(config, m)
+    off = _offset(offset, T, n)
 
     z = cp.Variable((T + 1, n))
     u = cp.Variable((T, m))
@@ -418,7 +439,8 @@ def naive_cvxpy_solve(z0, z_goal, A, B, config: MPCConfig, solver: str | None = 
     constraints = [z[0] == z0]
     for k in range(T):
         cost += cp.quad_form(z[k + 1] - zg, Q) + cp.quad_form(u[k], R)
-        constraints.append(z[k + 1] == A[k] @ z[k] + B[k] @ u[k])
+        constraints.append(z[k + 1] == A[k] @ z[k] + B[k] @ u[k]
+                           + (0 if off is None else off[k]))
     for j in range(m):
         if np.isfinite(lo[j]):
             constraints.append(u[:, j] >= lo[j])
@@ -427,10 +449,62 @@ def naive_cvxpy_solve(z0, z_goal, A, B, config: MPCConfig, solver: str | None = 
     problem = cp.Problem(cp.Minimize(cost), constraints)
     problem.solve(solver=solver, **solver_opts)
     status = _cvxpy_status(problem)
-    prob = _Problem(z0, zg, A, B, Q, R, lo, hi)
+    prob = _Problem(z0, zg, A, B, Q, R, lo, hi, off)
     iters = problem.solver_stats.num_iters or 0
-    return _finish(prob, np.asarray(u.value), lambda u_: _rollout(z0, A, B, u_), status, iters,
+    return _finish(prob, np.asarray(u.value), lambda u_: _rollout(z0, A, B, u_, off), status, iters,
                    problem.solver_stats.solver_name, t0, _bound_tol(config, lo, hi))
+
+
+def _offset(offset, T: int, n: int) -> np.ndarray | None:
+    """``offset`` as ``(T, Dz)`` float64 (a ``(Dz,)`` one repeated), or None; checks it."""
+    if offset is None:
+        return None
+    c = np.asarray(offset, dtype=np.float64)
+    if c.shape == (n,):
+        c = np.broadcast_to(c, (T, n))
+    if c.shape != (T, n) or not np.all(np.isfinite(c)):
+        raise ValueError(f"offset: got shape {c.shape}, expected finite ({n},) or ({T}, {n}): "
+                         "a latent offset added to every step's dynamics")
+    return c
+
+
+class OffsetEstimator:
+    """The disturbance estimate of offset-free MPC (Muske & Badgwell 2002; Pannocchia &
+    Rawlings 2003), in latent space.
+
+    A learned model can predict motion where the system has none (the UR10 model predicts a
+    drift at rest). The controller then holds the *predicted* latent at the goal by steering
+    the real system away from it, and settles at an offset. The filter's correction of each
+    one-step prediction, ``e_k = m_{k|k} - m_{k|k-1}``, measures that error: at a standstill
+    under a drift ``δ`` it is exactly ``-δ``. Its running average ``d`` is added to every step
+    of the MPC's model (:meth:`LatentMPC.plan`'s ``offset``), which then predicts no drift::
+
+        d <- d + gain * w_k * (e_k - d),    w_k = min(1, alpha_k)
+
+    Weighting by ``alpha`` keeps a corrupted frame, whose update the filter already
+    discounts, from pulling ``d`` towards 0.
+
+    Args:
+        n: latent dimension; gain: the averaging weight in (0, 1] (1: the last correction).
+    """
+
+    def __init__(self, n: int, gain: float):
+        if not 0.0 < gain <= 1.0:
+            raise ValueError(f"offset-free gain must be in (0, 1], got {gain!r}")
+        self.n, self.gain = int(n), float(gain)
+        self.d = np.zeros(self.n)
+
+    def reset(self) -> None:
+        """Forget the estimate (start of a new episode)."""
+        self.d = np.zeros(self.n)
+
+    def update(self, innovation, weight: float = 1.0) -> np.ndarray:
+        """Fold in one correction ``m_{k|k} - m_{k|k-1}`` ``(Dz,)`` with its frame's ``alpha``;
+        returns the new estimate ``d (Dz,)``."""
+        e = _as_array(innovation, (self.n,), "innovation", "m_{k|k} - m_{k|k-1} (Dz,)")
+        w = min(1.0, max(0.0, float(weight)))
+        self.d = self.d + self.gain * w * (e - self.d)
+        return self.d
 
 
 def _cvxpy_status(problem) -> str:
@@ -533,16 +607,22 @@ class LatentMPC:
 
     # ------------------------------------------------------------------ condensing
 
-    def _condense(self, z0: np.ndarray, A: np.ndarray, B: np.ndarray) -> np.ndarray:
-        """Fill ``M = [Φ z0 | Γ]`` ``(T, Dz, 1 + T*Du)`` in place (one matmul per step)."""
+    def _condense(self, z0: np.ndarray, A: np.ndarray, B: np.ndarray,
+                  offset: np.ndarray | None = None) -> np.ndarray:
+        """Fill ``M = [Φ z0 | Γ]`` ``(T, Dz, 1 + T*Du)`` in place (one matmul per step); with
+        an ``offset (T, Dz)`` the first column is the free response ``z_{k+1} = A_k z_k + c_k``."""
         m, M = self.m, self._M
         M[0, :, 0] = A[0] @ z0
         M[0, :, 1:1 + m] = B[0]
+        if offset is not None:
+            M[0, :, 0] += offset[0]
         for k in range(1, A.shape[0]):
             # (Φ z0)_k = A_k (Φ z0)_{k-1};  Γ_{kj} = A_k Γ_{k-1,j} (j < k);  Γ_{kk} = B_k
             # (full width: the columns right of block k-1 are zero, so stay zero)
             np.matmul(A[k], M[k - 1], out=M[k])
             M[k, :, 1 + k * m:1 + (k + 1) * m] = B[k]
+            if offset is not None:
+                M[k, :, 0] += offset[k]
         return M
 
     def _predict(self, z0: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -554,14 +634,14 @@ class LatentMPC:
 
     # ------------------------------------------------------------------ public
 
-    def _problem(self, z0, z_goal, A, B, source: str) -> _Problem:
+    def _problem(self, z0, z_goal, A, B, source: str, offset=None) -> _Problem:
         T, n, m = self.config.horizon, self.n, self.m
         A, B = _check_dynamics(A, B, T, n, m, source)
         z0 = _as_array(z0, (n,), "z0", "the initial latent (Dz,)")
         zg = _as_array(z_goal, (n,), "z_goal", "the goal latent (Dz,)")
-        return _Problem(z0, zg, A, B, self.Q, self.R, self.lo, self.hi)
+        return _Problem(z0, zg, A, B, self.Q, self.R, self.lo, self.hi, _offset(offset, T, n))
 
-    def solve(self, z0, z_goal, A, B, warm_u=None) -> QPSolution:
+    def solve(self, z0, z_goal, A, B, warm_u=None, offset=None) -> QPSolution:
         """Solve eq. 14 once for the given dynamics.
 
         Args:
@@ -569,18 +649,21 @@ class LatentMPC:
             A: ``(T, Dz, Dz)``, B: ``(T, Dz, Du)`` with ``T = config.horizon`` (plan steps).
             warm_u: ``(T, Du)`` initial guess for the solver (the osqp backend warm-starts from
                 it; the cvxpy backend always warm-starts from its previous solution).
+            offset: ``(T, Dz)`` or ``(Dz,)`` latent offsets ``c_k`` of affine dynamics
+                ``z_{k+1} = A_k z_k + B_k u_k + c_k`` (an estimated disturbance, see
+                :class:`OffsetEstimator`), or None.
         Returns:
             :class:`QPSolution`. Raises :class:`MPCSolveError` when the solver fails.
         """
         t0 = time.perf_counter()
-        prob = self._problem(z0, z_goal, A, B, "solve():")
+        prob = self._problem(z0, z_goal, A, B, "solve():", offset)
         if warm_u is not None:
             warm_u = _as_array(warm_u, (self.config.horizon, self.m), "warm_u")
         return self._solve(prob, warm_u, t0)
 
     def _solve(self, prob: _Problem, warm_u: np.ndarray | None, t0: float) -> QPSolution:
         """:meth:`solve` on validated inputs; ``t0`` is when the caller's clock started."""
-        M = self._condense(prob.z0, prob.A, prob.B)
+        M = self._condense(prob.z0, prob.A, prob.B, prob.offset)
         Gam = M[:, :, 1:]
         T, n, nu = self.config.horizon, self.n, self._nu
         c = M[:, :, 0] - prob.z_goal  # (T, Dz): Φ z0 - Z_g
@@ -626,7 +709,7 @@ class LatentMPC:
         """Forget the previous plan (start of a new episode)."""
         self._last_u = None
 
-    def plan(self, z0, z_goal, linearize: Linearize, u_init=None) -> Plan:
+    def plan(self, z0, z_goal, linearize: Linearize, u_init=None, offset=None) -> Plan:
         """Re-linearise and re-solve eq. 14 until the plan settles (section III-C).
 
         Round i: ``A, B = linearize(z0, u_i)``; ``v = solve(z0, z_goal, A, B, warm_u=u_i)``;
@@ -643,6 +726,9 @@ class LatentMPC:
                 are passed repeated ``r`` times and the matrices composed per plan step).
             u_init: ``(T, Du)`` first guess (clipped to the bounds); default: the previous plan
                 shifted by one step (its last control repeated), or zeros after :meth:`reset`.
+            offset: ``(Dz,)`` constant latent offset added to every environment step of the
+                model (offset-free MPC: the negative of the drift the model predicts and the
+                system does not show, from :class:`OffsetEstimator`), or None.
         Returns:
             :class:`Plan`.
         """
@@ -651,6 +737,8 @@ class LatentMPC:
         T, m, r = cfg.horizon, self.m, cfg.action_repeat
         z0 = _as_array(z0, (self.n,), "z0", "the initial latent (Dz,)")
         z_goal = _as_array(z_goal, (self.n,), "z_goal", "the goal latent (Dz,)")
+        if offset is not None:
+            offset = _as_array(offset, (self.n,), "offset", "a latent offset (Dz,)")
         if u_init is not None:
             u = _as_array(u_init, (T, m), "u_init")
         elif self._last_u is not None:
@@ -668,9 +756,10 @@ class LatentMPC:
             lin_time += time.perf_counter() - t_lin
             t_solve = time.perf_counter()
             A, B = _check_dynamics(A, B, T * r, self.n, m, "linearize() returned")
+            off = None if offset is None else compose_offset(A, offset, r)
             if r > 1:
                 A, B = compose_action_repeat(A, B, r)
-            prob = _Problem(z0, z_goal, A, B, self.Q, self.R, self.lo, self.hi)
+            prob = _Problem(z0, z_goal, A, B, self.Q, self.R, self.lo, self.hi, off)
             sol = self._solve(prob, u, t_solve)
             delta = float(np.max(np.abs(sol.u - u)))
             if deltas and delta >= deltas[-1]:
@@ -683,7 +772,7 @@ class LatentMPC:
             else:
                 # a convex combination of two points in the box stays in the box
                 u = u + beta * (sol.u - u)
-                z = _rollout(z0, A, B, u)
+                z = _rollout(z0, A, B, u, off)
                 cost = _cost(z, u, z_goal, prob.Q, prob.R)
             deltas.append(delta)
             if delta < cfg.tol:

@@ -483,3 +483,27 @@ def test_measurement_cost_weighs_the_goal_measurement(task):
     np.testing.assert_array_equal(latent.mpc.Q, np.eye(model.config.z_dim))
     with pytest.raises(ValueError, match="cost: expected one of"):
         _policy(task, model=model, cost="pixels")
+
+
+def test_offset_free_policy_logs_the_offset_it_plans_with(checkpoint, tmp_path, capsys):
+    """--offset-free: the filter's corrections feed OffsetEstimator, and every /mpc/plan logs
+    the offset its model carried (zeros without it)."""
+    threads = torch.get_num_threads()
+    try:
+        for gain, name in (("0.5", "with"), ("0", "without")):
+            assert main(["control", str(checkpoint), "--task", "pendulum", "--steps", "4",
+                         "--horizon", "3", "--offset-free", gain,
+                         "--out", str(tmp_path / name)]) == 0
+        assert main(["control", str(checkpoint), "--task", "pendulum", "--steps", "2",
+                     "--offset-free", "1.5", "--out", str(tmp_path / "bad")]) == 2
+    finally:
+        torch.set_num_threads(threads)
+    assert "offset-free gain must be in (0, 1]" in capsys.readouterr().err
+    with_ = _payloads(read_episode(tmp_path / "with" / "control" / "episode_00000.mcap"),
+                      "/mpc/plan")
+    without = _payloads(read_episode(tmp_path / "without" / "control" / "episode_00000.mcap"),
+                        "/mpc/plan")
+    offsets = [np.asarray(p["offset"]) for p in with_]
+    assert offsets[0].shape == (SMOKE.model.z_dim,)
+    assert np.allclose(offsets[0], 0.0) and np.abs(offsets[-1]).max() > 0  # learns from frame 1
+    assert all(np.allclose(p["offset"], 0.0) for p in without)

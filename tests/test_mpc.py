@@ -8,7 +8,9 @@ from lgssm_ppl.mpc import (
     LatentMPC,
     MPCConfig,
     MPCSolveError,
+    OffsetEstimator,
     compose_action_repeat,
+    compose_offset,
     lqr_finite_horizon,
     naive_cvxpy_solve,
 )
@@ -346,3 +348,90 @@ def test_damping_settles_a_plan_that_cycles_without_it(backend):
 def test_damping_out_of_range_is_an_error(damping):
     with pytest.raises(ValueError, match="damping must be in"):
         MPCConfig(damping=damping)
+
+
+# ----------------------------------------------------------------------------- offset-free MPC
+
+
+@pytest.mark.parametrize("seed", range(3), ids=str)
+def test_offset_qp_agrees_with_clarabel(seed):
+    """Affine dynamics z' = A z + B u + c: both backends against the naive build (Clarabel),
+    whose constraint carries c explicitly."""
+    z0, z_goal, A, B = bounded_problem(seed)
+    c = np.random.default_rng(100 + seed).normal(size=(9, 10)) * 0.3
+    cfg = MPCConfig(u_min=-0.5, u_max=0.5)
+    ref = naive_cvxpy_solve(z0, z_goal, A, B, cfg, solver=cp.CLARABEL, offset=c,
+                            **CLARABEL_TIGHT)
+    plain = naive_cvxpy_solve(z0, z_goal, A, B, cfg, solver=cp.CLARABEL, **CLARABEL_TIGHT)
+    assert not np.allclose(ref.u, plain.u, atol=1e-3)  # the offset matters
+    for b in BACKENDS:
+        sol = LatentMPC(10, 2, dataclasses.replace(cfg, backend=b)).solve(z0, z_goal, A, B,
+                                                                          offset=c)
+        np.testing.assert_allclose(sol.u, ref.u, atol=1e-6)
+        assert sol.cost == pytest.approx(ref.cost, rel=1e-8)
+        # the predicted latents follow the affine model
+        z = z0.copy()
+        for k in range(9):
+            z = A[k] @ z + B[k] @ sol.u[k] + c[k]
+            np.testing.assert_allclose(sol.z[k + 1], z, atol=1e-9)
+    with pytest.raises(ValueError, match=r"offset: got shape \(3,\), expected finite \(10,\)"):
+        LatentMPC(10, 2, cfg).solve(z0, z_goal, A, B, offset=np.zeros(3))
+
+
+def test_compose_offset_matches_stepping():
+    rng = np.random.default_rng(7)
+    A = rng.normal(size=(6, 3, 3)) * 0.5
+    c = rng.normal(size=3)
+    out = compose_offset(A, c, 3)
+    for i in range(2):
+        z = np.zeros(3)
+        for j in range(3):
+            z = A[3 * i + j] @ z + c
+        np.testing.assert_allclose(out[i], z)
+    np.testing.assert_allclose(compose_offset(A, c, 1), np.tile(c, (6, 1)))
+
+
+def _closed_loop(gain, steps=60):
+    """A plant z' = z + B u controlled through a model that predicts a drift
+    (A_model = 1.05 I), with the filter replaced by exact observation of z."""
+    n, T = 2, 9
+    B = 0.5 * np.eye(n)
+    A_model = 1.05 * np.eye(n)
+    goal = np.array([1.0, -0.5])
+    mpc = LatentMPC(n, n, MPCConfig(horizon=T, Q_mpc=1.0, R_mpc=0.1, u_min=-1.0, u_max=1.0))
+    est = OffsetEstimator(n, gain) if gain else None
+    z, predicted = np.zeros(n), None
+
+    def linearize(z0, u):
+        return np.repeat(A_model[None], len(u), 0), np.repeat(B[None], len(u), 0)
+
+    for _ in range(steps):
+        if est is not None and predicted is not None:
+            est.update(z - predicted)
+        plan = mpc.plan(z, goal, linearize, offset=None if est is None else est.d)
+        u = plan.u[0]
+        predicted = A_model @ z + B @ u  # the filter's one-step prediction (no offset)
+        z = z + B @ u                    # the plant
+    return np.abs(z - goal).max(), est
+
+
+def test_offset_free_mpc_removes_the_model_drift_offset():
+    error_without, _ = _closed_loop(0.0)
+    error_with, est = _closed_loop(0.5)
+    assert error_without > 0.02    # the drifting model holds the plant away from the goal
+    assert error_with < 1e-4
+    # at rest the estimate is minus the predicted drift at the goal
+    np.testing.assert_allclose(est.d, -0.05 * np.array([1.0, -0.5]), atol=1e-4)
+
+
+def test_offset_estimator_weights_and_checks():
+    est = OffsetEstimator(2, 0.5)
+    np.testing.assert_allclose(est.update([1.0, 2.0]), [0.5, 1.0])
+    np.testing.assert_allclose(est.update([1.0, 2.0], weight=0.0), [0.5, 1.0])  # a dropped frame
+    np.testing.assert_allclose(est.update([1.0, 2.0], weight=3.0), [0.75, 1.5])  # capped at 1
+    est.reset()
+    np.testing.assert_allclose(est.d, 0.0)
+    with pytest.raises(ValueError, match=r"gain must be in \(0, 1\]"):
+        OffsetEstimator(2, 0.0)
+    with pytest.raises(ValueError, match="innovation must have shape"):
+        est.update([1.0])
