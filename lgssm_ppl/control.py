@@ -70,8 +70,14 @@ DEFAULT_COST = "measurement"
 DEFAULT_STEPS = 24
 DEFAULT_HORIZON = 9
 # Goal window: one rendered goal image repeated, filtered with zero controls (section III-C
-# allows T_g > 1); a few frames let the filter settle on an at-rest goal latent.
-DEFAULT_GOAL_FRAMES = 3
+# allows T_g > 1). It must be long enough for the filter to settle: when the arm rests at the
+# goal for the rest of an episode, the filtered latent converges to the stationary mean of
+# that image, and a goal latent filtered from fewer frames differs from it, so the controller
+# steers the arm away until the two match. Measured on the one-hour UR10 model (clean images,
+# 6 starts): 3 frames gave median tracking cost 0.91 and a creep to 0.19 rad after reaching
+# the goal; 10 frames 0.46 / 0.10 rad; 25 frames 0.44 / 0.02 rad; 50 and 100 frames 0.47 /
+# 0.06 rad.
+DEFAULT_GOAL_FRAMES = 25
 # Occlusion classes (N_o occurrences of D frames) of the experiment: section IV-B varies both
 # without listing the values; these span single short to repeated longer occlusions.
 DEFAULT_CLASSES = ((1, 1), (1, 2), (2, 1), (2, 2), (3, 2))
