@@ -1,4 +1,4 @@
-"""``lgssm demo``: the whole pipeline on a laptop CPU, from simulator to report, in ~10 minutes.
+"""``lgssm demo``: the whole pipeline on a laptop CPU, from simulator to report, in 4-10 minutes.
 
 1. collect pendulum exploration episodes (training), held-out clean validation episodes, and
    validation episodes with logged obstructions (MCAP, ``/camera/image_clean`` alongside);
@@ -48,12 +48,16 @@ class DemoSettings:
     workers: int = 2
 
 
-# ~1.5 min collection, 6.5 min training, ~1 min experiments on 2 cores. A step of the demo
-# model (32 windows of 16 frames) costs ~0.08 s of one idle core, so the 390 s reach a few
-# thousand steps: the KL weight is 1 from step 500 and the dynamics network trains for most of
-# the run. On a loaded machine the fixed time budget buys fewer steps (the schedule is in steps).
-FULL = DemoSettings(train_episodes=384, val_episodes=48, corrupted_episodes=8, train_seconds=390.0,
-                    max_steps=20_000, kl_anneal_steps=500, dynamics_warmup_steps=1000)
+# ~1.5 min collection, 2-7 min training, ~1 min experiments on 2 cores. The budget is 3000
+# steps, not a time: training is deterministic given its steps, so every machine trains the same
+# model and prints the README's table (a time budget bought 3044 steps on a loaded machine and
+# 5600 on an idle one, whose longer-trained dynamics predicted worse: without/with alpha 0.48
+# against 2.9). A step (32 windows of 16 frames) takes 0.045-0.13 s; the KL weight is 1 from
+# step 500 and the dynamics network trains from step 1000. The time limit only guards a very
+# slow machine.
+FULL = DemoSettings(train_episodes=384, val_episodes=48, corrupted_episodes=8,
+                    train_seconds=1200.0, max_steps=3000, kl_anneal_steps=500,
+                    dynamics_warmup_steps=1000)
 QUICK = DemoSettings(train_episodes=24, val_episodes=8, corrupted_episodes=3, train_seconds=35.0,
                      max_steps=400, kl_anneal_steps=50, dynamics_warmup_steps=100)
 
@@ -232,7 +236,7 @@ def _run(args: argparse.Namespace) -> int:
 def add_cli(subparsers) -> None:
     p = subparsers.add_parser(
         "demo", help="collect, train, calibrate α, predict with/without α, write logs, plots and a report",
-        description="The whole pipeline on the pendulum in ~10 minutes on a CPU (--quick: ~2 minutes), "
+        description="The whole pipeline on the pendulum in 4-10 minutes on a CPU (--quick: ~2 minutes), "
                     "writing MCAP logs, figures and report.md under logs/demo-<time>/.",
     )
     p.add_argument("--out", default=None, metavar="DIR", help="run folder (default logs/demo-<time>)")
