@@ -8,7 +8,6 @@ leaves the old file in place.
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import os
 import tempfile
 from pathlib import Path
@@ -47,7 +46,8 @@ def atomic_write_text(path, text: str) -> Path:
 
 @contextlib.contextmanager
 def file_lock(path) -> Iterator[None]:
-    """Hold an exclusive ``flock`` on ``path`` (created if missing) for the ``with`` block.
+    """Hold an exclusive lock on ``path`` (created if missing) for the ``with`` block:
+    ``flock`` on POSIX, ``msvcrt.locking`` on Windows.
 
     Processes on one machine (e.g. the ranks of a ``torchrun`` job) serialise on it; the lock
     is released when the block exits or the process dies.
@@ -56,8 +56,22 @@ def file_lock(path) -> Iterator[None]:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
     try:
+        try:
+            import fcntl
+        except ImportError:  # Windows: a byte-range lock on the file's first byte
+            import msvcrt
+
+            msvcrt.locking(fd, msvcrt.LK_LOCK, 1)
+            try:
+                yield
+            finally:
+                os.lseek(fd, 0, os.SEEK_SET)
+                msvcrt.locking(fd, msvcrt.LK_UNLCK, 1)
+            return
         fcntl.flock(fd, fcntl.LOCK_EX)
-        yield
+        try:
+            yield
+        finally:
+            fcntl.flock(fd, fcntl.LOCK_UN)
     finally:
-        fcntl.flock(fd, fcntl.LOCK_UN)
         os.close(fd)

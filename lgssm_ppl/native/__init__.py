@@ -124,7 +124,8 @@ def _load() -> ctypes.CDLL:
     name = f"kf-{digest.hexdigest()[:16]}.so"
     errors = []
     # the user cache, else (a read-only home) a folder of this user's in the temp directory
-    for folder in (cache_dir(), Path(tempfile.gettempdir()) / f"lgssm-ppl-{os.getuid()}"):
+    user = getattr(os, "getuid", lambda: 0)()  # no getuid on Windows
+    for folder in (cache_dir(), Path(tempfile.gettempdir()) / f"lgssm-ppl-{user}"):
         target = folder / name
         try:
             if not target.exists():
