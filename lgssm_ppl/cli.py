@@ -32,12 +32,31 @@ COMMAND_MODULES = (
 )
 
 
+class _Version(argparse.Action):
+    """``--version``: the package, torch and whether the fused C kernels are built (computed
+    only when asked, since it may compile them)."""
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS,
+                 help="show the versions and the fused kernels' status, then exit"):
+        super().__init__(option_strings, dest=dest, default=default, nargs=0, help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        import torch
+
+        from lgssm_ppl import native
+
+        kernels = ("built" if native.library() is not None
+                   else f"unavailable ({native.unavailable_reason()}): torch paths only")
+        print(f"lgssm-ppl {__version__}\ntorch {torch.__version__}\nfused C kernels: {kernels}")
+        parser.exit()
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="lgssm",
         description="Robust generative latent dynamics from images: collect, train, control, replay.",
     )
-    parser.add_argument("--version", action="version", version=f"lgssm-ppl {__version__}")
+    parser.add_argument("--version", action=_Version)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for module in COMMAND_MODULES:
         importlib.import_module(module).add_cli(sub)

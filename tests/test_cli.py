@@ -5,12 +5,21 @@ import lgssm_ppl
 from lgssm_ppl.cli import main
 
 
-def test_version(capsys):
+def test_version(capsys, monkeypatch):
     try:
         main(["--version"])
     except SystemExit as e:
         assert e.code == 0
-    assert lgssm_ppl.__version__ in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert lgssm_ppl.__version__ in out and "fused C kernels: built" in out
+    from lgssm_ppl import native
+
+    monkeypatch.setattr(native, "_disabled", 1)
+    try:
+        main(["--version"])
+    except SystemExit as e:
+        assert e.code == 0
+    assert "fused C kernels: unavailable (turned off by" in capsys.readouterr().out
 
 
 def test_help_lists_commands():
