@@ -710,3 +710,16 @@ def test_kernel_builds_into_the_cache_and_reports_a_broken_compiler(tmp_path):
     assert off[0] == "False turned off by LGSSM_NATIVE=0"
     broken = run(CC="false", LGSSM_CACHE_DIR=str(tmp_path / "other"))
     assert broken[0].startswith("False could not build or load") and "failed" in broken[0]
+
+
+def test_kernel_cache_refuses_a_shared_temp_folder(tmp_path):
+    from lgssm_ppl import native
+
+    private = tmp_path / "mine"
+    native._check_private(private)
+    assert (private.stat().st_mode & 0o777) == 0o700
+    open_folder = tmp_path / "open"
+    open_folder.mkdir()
+    open_folder.chmod(0o777)
+    with pytest.raises(OSError, match="not private to this user"):
+        native._check_private(open_folder)

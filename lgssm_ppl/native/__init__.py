@@ -111,6 +111,16 @@ def _bind(lib: ctypes.CDLL) -> ctypes.CDLL:
     return lib
 
 
+def _check_private(folder: Path) -> None:
+    """Create ``folder`` for this user only, and refuse one that another user could write:
+    a library loaded from a shared temp directory must not be someone else's."""
+    folder.mkdir(mode=0o700, parents=True, exist_ok=True)
+    st = folder.stat()
+    if hasattr(os, "getuid") and (st.st_uid != os.getuid() or st.st_mode & 0o022):
+        raise OSError(f"{folder} is not private to this user (owner {st.st_uid}, mode "
+                      f"{oct(st.st_mode & 0o777)}); remove it or set LGSSM_CACHE_DIR")
+
+
 def _load() -> ctypes.CDLL:
     """Build the library where its cached copy is missing, then load it; raises why not."""
     cc = _compiler()
@@ -125,9 +135,12 @@ def _load() -> ctypes.CDLL:
     errors = []
     # the user cache, else (a read-only home) a folder of this user's in the temp directory
     user = getattr(os, "getuid", lambda: 0)()  # no getuid on Windows
-    for folder in (cache_dir(), Path(tempfile.gettempdir()) / f"lgssm-ppl-{user}"):
+    shared = Path(tempfile.gettempdir()) / f"lgssm-ppl-{user}"
+    for folder in (cache_dir(), shared):
         target = folder / name
         try:
+            if folder == shared:
+                _check_private(folder)
             if not target.exists():
                 # concurrent first uses (DataLoader workers, torchrun ranks) build it once
                 with file_lock(target.with_suffix(".lock")):
@@ -157,9 +170,10 @@ def library() -> Optional[ctypes.CDLL]:
         _lib = _load()
     except RuntimeError as exc:
         _reason = str(exc)
-        warnings.warn(f"lgssm_ppl: the fused Kalman kernel is unavailable ({_reason}); filters "
-                      "that record no gradient use the slower torch paths. Set LGSSM_NATIVE=0 "
-                      "to go without it quietly.", RuntimeWarning, stacklevel=2)
+        warnings.warn(f"lgssm_ppl: the fused C kernels are unavailable ({_reason}); the Kalman "
+                      "filter and the MPC's rollout use the slower torch paths where no "
+                      "gradient is recorded. Set LGSSM_NATIVE=0 to go without them quietly.",
+                      RuntimeWarning, stacklevel=2)
     return _lib
 
 
