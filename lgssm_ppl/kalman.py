@@ -543,9 +543,6 @@ def _path(method: str, N: int, T: int, Dz: int, Da: int, Du: int, grad: bool,
 # whatever the storage type. It has no backward, so it serves calls that record no gradient
 # (control, evaluation, replay); under autograd ``auto`` takes the torch paths.
 
-_FUSED_MAX_DIM = 32  # kernels.c's KF_MAX: its work arrays live on the stack
-
-
 def _fused_unusable(device: torch.device, Dz: int, Da: int, Du: int, grad: bool) -> Optional[str]:
     """Why the fused kernel cannot run this call, or None where it can."""
     if grad:
@@ -553,12 +550,14 @@ def _fused_unusable(device: torch.device, Dz: int, Da: int, Du: int, grad: bool)
                 "AD or a torch.func transform)")
     if device.type != "cpu":
         return f"it runs on the CPU and the inputs are on {device}"
-    if max(Dz, Da, Du) > _FUSED_MAX_DIM:
-        return f"it handles dimensions up to {_FUSED_MAX_DIM}, got Dz={Dz}, Da={Da}, Du={Du}"
     from lgssm_ppl import native
 
-    if native.library() is None:
+    lib = native.library()
+    if lib is None:
         return f"the C kernel is unavailable: {native.unavailable_reason()}"
+    # kernels.c's KF_MAX: its work arrays live on the stack
+    if max(Dz, Da, Du) > lib.kf_max_dim():
+        return f"it handles dimensions up to {lib.kf_max_dim()}, got Dz={Dz}, Da={Da}, Du={Du}"
     return None
 
 
