@@ -81,7 +81,7 @@ def main() -> None:
             torch.manual_seed(0)
             L_train = 100.0
             if bf16 in (None, "torch"):
-                from lgssm_ppl.train import load_checkpoint
+                from lgssm_ppl.checkpoint import load_checkpoint
 
                 model, meta = load_checkpoint(args.checkpoint)
                 L_train = meta["L_train"]

@@ -27,7 +27,8 @@ import torch  # noqa: E402
 from pyro.infer import SVI, Trace_ELBO  # noqa: E402
 
 from lgssm_ppl.distributions import CollapsedLGSSM  # noqa: E402
-from lgssm_ppl.model import LatentDynamicsModel, ModelConfig  # noqa: E402
+from lgssm_ppl.config import ModelConfig  # noqa: E402
+from lgssm_ppl.model import LatentDynamicsModel  # noqa: E402
 
 SHAPES = {
     # batch 64 windows of 31 frames, Dz=3, Da=2, Du=1, K=15, GRU 128 (released pendulum script)

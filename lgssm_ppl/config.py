@@ -1,6 +1,6 @@
 """Frozen run configurations, recipes and type-checked ``key=value`` overrides.
 
-A run is described by one :class:`RunConfig`: the model (:class:`~lgssm_ppl.model.ModelConfig`),
+A run is described by one :class:`RunConfig`: the model (:class:`ModelConfig`),
 the data (:class:`DataConfig`: which task, how many episodes, how they are cut into windows) and
 the optimisation (:class:`TrainConfig`). A recipe (``recipes/<name>.py``) builds one such config
 and binds it to the module-level name ``CONFIG``; :func:`load_recipe` finds it by name or path.
@@ -15,6 +15,7 @@ import dataclasses
 import difflib
 import importlib
 import importlib.util
+import math
 import pkgutil
 import types
 import typing
@@ -22,9 +23,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
-from lgssm_ppl.model import ModelConfig
-
 __all__ = [
+    "ModelConfig",
     "DataConfig",
     "TrainConfig",
     "RunConfig",
@@ -40,6 +40,50 @@ __all__ = [
 def _check(condition: bool, message: str) -> None:
     if not condition:
         raise ValueError(message)
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Every size and option of :class:`LatentDynamicsModel`; defaults are the paper's pendulum
+    (paper/reference-settings.md)."""
+
+    image_size: int = 64
+    channels: int = 1
+    z_dim: int = 3
+    a_dim: int = 2
+    u_dim: int = 1
+    num_bases: int = 15
+    rnn_hidden: int = 128
+    encoder: str = "conv"  # "conv" (paper) or "mlp" (toy problems)
+    decoder: str = "conv"
+    encoder_channels: tuple = (32, 64, 128, 256)
+    decoder_channels: tuple = (128, 64, 32)
+    dynamics: str = "gru_filtered"  # DYNAMICS plugin: "gru_filtered", "gru_measurement", "constant"
+    guide: str = "diag_normal"  # GUIDES plugin: "diag_normal", "delta"
+    likelihood: str = "gaussian"  # LIKELIHOODS plugin: "gaussian", "laplace", "bernoulli"
+    # s^2 = 1/2 makes -log p(x | a) the summed squared error of the released code
+    likelihood_scale: float = math.sqrt(0.5)
+    learn_likelihood_scale: bool = False
+    Q_init: float = 0.08
+    learn_Q: bool = False
+    R_init: float = 1.0
+    learn_R: bool = False
+    init_cov: float = 20.0
+    novelty: str = "paper"  # NOVELTY plugin: "paper" (eq. 13), "released"
+    recon_weight: float = 1.0
+    kl_weight: float = 1.0
+    # bf16 autocast for the conv nets during training (module.train()); in eval mode they run
+    # fp32 (more accurate, and faster for the few frames of control); the Kalman part is fp32
+    conv_bf16: bool = True
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "ModelConfig":
+        """Build from a dict (e.g. a checkpoint's); an unknown key or a value of the wrong type
+        is a ``ValueError`` naming it."""
+        return _dataclass_from_dict(cls, d, "ModelConfig")
 
 
 @dataclass(frozen=True)
@@ -213,7 +257,7 @@ class RunConfig:
         _check(not unknown, f"unknown run config key(s): {', '.join(sorted(unknown))}")
         return cls(
             name=d.get("name", "run"),
-            model=ModelConfig.from_dict(dict(d.get("model", {}))),
+            model=ModelConfig.from_dict(d.get("model", {})),
             data=_dataclass_from_dict(DataConfig, d.get("data", {}), "data"),
             train=_dataclass_from_dict(TrainConfig, d.get("train", {}), "train"),
         )
@@ -232,15 +276,26 @@ def _plain(value: Any) -> Any:
 
 
 def _dataclass_from_dict(cls, d: Mapping[str, Any], prefix: str):
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = set(d) - names
+    """``cls(**d)`` for a dict read back from a checkpoint or JSON: a list where the field holds a
+    tuple becomes one, an int where it holds a float becomes one; an unknown key or a value of
+    another type is a ``ValueError`` naming it (strings are not parsed: that is for overrides)."""
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(d) - set(fields))
     if unknown:
-        raise ValueError(
-            f"unknown {prefix} config key(s): {', '.join(sorted(unknown))}; "
-            f"known: {', '.join(sorted(names))}"
-        )
-    hints = typing.get_type_hints(cls)
-    return cls(**{k: _coerce(v, hints[k], f"{prefix}.{k}") for k, v in d.items()})
+        raise ValueError(f"{prefix}: unknown key(s) {', '.join(unknown)}; known keys: "
+                         f"{', '.join(fields)}")
+    values = {}
+    for name, value in d.items():
+        default = fields[name].default
+        if isinstance(default, tuple) and isinstance(value, list):
+            value = tuple(value)
+        if isinstance(default, float) and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        if type(value) is not type(default):
+            raise ValueError(f"{prefix}.{name}: got {value!r} ({type(value).__name__}), "
+                             f"expected a {type(default).__name__} like {default!r}")
+        values[name] = value
+    return cls(**values)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -18,6 +18,7 @@ import glob
 import json
 import os
 import uuid
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -26,7 +27,7 @@ from torch.utils.data import Dataset
 from lgssm_ppl._atomic import atomic_write, atomic_write_text, file_lock
 from lgssm_ppl.mcap_log import read_episode
 
-__all__ = ["EpisodeDataset", "split_episodes"]
+__all__ = ["EpisodeDataset", "split_episodes", "episode_files", "stack_windows", "collate"]
 
 _CACHE_DIR = ".lgssm_cache"
 _CACHE_VERSION = 1
@@ -185,3 +186,22 @@ class EpisodeDataset(Dataset):
             "episode": episode,
             "start": start,
         }
+
+
+def episode_files(root) -> list[Path]:
+    """The ``*.mcap`` episode logs of the folder ``root`` in name order (none if it is no folder)."""
+    root = Path(root)
+    return sorted(root.glob("*.mcap")) if root.is_dir() else []
+
+
+def stack_windows(items) -> tuple[torch.Tensor, torch.Tensor]:
+    """Dataset items ``{"x": (T, C, H, W), "u": (T-1, Du)}`` stacked into float32 ``x (B, T, C, H, W)``
+    and ``u (B, T-1, Du)``."""
+    x = torch.stack([torch.as_tensor(it["x"], dtype=torch.float32) for it in items])  # (B, T, C, H, W)
+    u = torch.stack([torch.as_tensor(it["u"], dtype=torch.float32) for it in items])  # (B, T-1, Du)
+    return x, u
+
+
+def collate(dataset, indices) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`stack_windows` of ``dataset[i]`` for ``i`` in ``indices``."""
+    return stack_windows([dataset[int(i)] for i in indices])

@@ -139,7 +139,8 @@ def run_demo(out_dir=None, settings: DemoSettings = FULL, seed: int = 0, progres
     from lgssm_ppl.replay import replay, write_replay_section
     from lgssm_ppl.report import write_report, write_section
     from lgssm_ppl.tasks.corruptions import Corruption
-    from lgssm_ppl.train import calibrate, load_checkpoint, train_model
+    from lgssm_ppl.checkpoint import calibrate, load_checkpoint
+    from lgssm_ppl.train import train_model
 
     t0 = time.perf_counter()
     out = Path(out_dir) if out_dir is not None else Path("logs") / time.strftime("demo-%Y%m%d-%H%M%S")

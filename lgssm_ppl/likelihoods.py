@@ -1,7 +1,7 @@
 """Image likelihoods ``p_theta(x_k | a_k)`` (eq. 6): LIKELIHOODS plugins.
 
 A likelihood plugin is an ``nn.Module`` built as ``cls(config)`` from a
-:class:`~lgssm_ppl.model.ModelConfig`; called on the decoder's mean image
+:class:`~lgssm_ppl.config.ModelConfig`; called on the decoder's mean image
 ``x_mean (*batch, T, C, H, W)`` in [0, 1] it returns a Pyro distribution with batch shape
 ``(*batch, T)`` and event shape ``(C, H, W)`` (``.to_event(3)``), so the model can mask frames
 and then sum over time.

@@ -22,9 +22,6 @@ Shapes: ``x (B, T, C, H, W)`` float in [0, 1], ``u (B, T-1, Du)``, ``alpha, mask
 from __future__ import annotations
 
 import contextlib
-import dataclasses
-import math
-from dataclasses import dataclass
 from typing import NamedTuple, Optional
 
 import pyro
@@ -36,6 +33,7 @@ from torch import Tensor, nn
 from lgssm_ppl.distributions import CollapsedLGSSM
 from lgssm_ppl.dynamics import (DynamicsState, LinearGaussianDynamics, SequentialFiltered,
                                 filter_sequential, rollout)
+from lgssm_ppl.config import ModelConfig  # re-exported: its old home
 from lgssm_ppl.networks import build_decoder, build_encoder, check_images
 from lgssm_ppl.plugins import DYNAMICS, GUIDES, LIKELIHOODS, NOVELTY
 
@@ -44,67 +42,6 @@ __all__ = ["ModelConfig", "LatentDynamicsModel", "Posterior", "Prediction", "Dia
 
 Posterior = SequentialFiltered
 """The filtered posterior :meth:`LatentDynamicsModel.filter` returns."""
-
-
-@dataclass(frozen=True)
-class ModelConfig:
-    """Every size and option of :class:`LatentDynamicsModel`; defaults are the paper's pendulum
-    (paper/reference-settings.md)."""
-
-    image_size: int = 64
-    channels: int = 1
-    z_dim: int = 3
-    a_dim: int = 2
-    u_dim: int = 1
-    num_bases: int = 15
-    rnn_hidden: int = 128
-    encoder: str = "conv"  # "conv" (paper) or "mlp" (toy problems)
-    decoder: str = "conv"
-    encoder_channels: tuple = (32, 64, 128, 256)
-    decoder_channels: tuple = (128, 64, 32)
-    dynamics: str = "gru_filtered"  # DYNAMICS plugin: "gru_filtered", "gru_measurement", "constant"
-    guide: str = "diag_normal"  # GUIDES plugin: "diag_normal", "delta"
-    likelihood: str = "gaussian"  # LIKELIHOODS plugin: "gaussian", "laplace", "bernoulli"
-    # s^2 = 1/2 makes -log p(x | a) the summed squared error of the released code
-    likelihood_scale: float = math.sqrt(0.5)
-    learn_likelihood_scale: bool = False
-    Q_init: float = 0.08
-    learn_Q: bool = False
-    R_init: float = 1.0
-    learn_R: bool = False
-    init_cov: float = 20.0
-    novelty: str = "paper"  # NOVELTY plugin: "paper" (eq. 13), "released"
-    recon_weight: float = 1.0
-    kl_weight: float = 1.0
-    # bf16 autocast for the conv nets during training (module.train()); in eval mode they run
-    # fp32 (more accurate, and faster for the few frames of control); the Kalman part is fp32
-    conv_bf16: bool = True
-
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "ModelConfig":
-        """Build from a dict (e.g. a checkpoint's); an unknown key or a value of the wrong type
-        is a ``ValueError`` naming it."""
-        fields = {f.name: f for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - set(fields))
-        if unknown:
-            raise ValueError(f"ModelConfig: unknown key(s) {', '.join(unknown)}; known keys: "
-                             f"{', '.join(fields)}")
-        values = {}
-        for name, value in d.items():
-            default = fields[name].default
-            if isinstance(default, tuple) and isinstance(value, list):
-                value = tuple(value)
-            if isinstance(default, float) and isinstance(value, int) and not isinstance(
-                    value, bool):
-                value = float(value)
-            if type(value) is not type(default):
-                raise ValueError(f"ModelConfig.{name}: got {value!r} ({type(value).__name__}), "
-                                 f"expected a {type(default).__name__} like {default!r}")
-            values[name] = value
-        return cls(**values)
 
 
 class Prediction(NamedTuple):

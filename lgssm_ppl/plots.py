@@ -5,7 +5,6 @@ so the same figure can be drawn from a live experiment or from a results file.
 """
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Mapping, Sequence
 
@@ -26,6 +25,7 @@ __all__ = [
     "plot_measurements",
     "plot_alpha_histograms",
     "plot_tracking_costs",
+    "plot_training_curves",
 ]
 
 # The paper's colours: with α red, without α blue (fig. 6).
@@ -321,3 +321,37 @@ def plot_tracking_costs(costs: Mapping[tuple, Sequence[float]], path,
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     return _save(fig, path)
+
+
+def plot_training_curves(records: Sequence[Mapping], path, warmup: int = 0) -> Path:
+    """Training curves (a run's ``metrics.jsonl`` records): three panels against the optimiser step: -ELBO, reconstruction term and KL term, each
+    for training (every ``log_every`` steps) and validation (every ``eval_every``)."""
+    panels = (("loss", "negative ELBO per sequence"), ("recon", "reconstruction  -log p(x | a)"),
+              ("kl", "KL  log q(a | x) - log p(a | u)"))
+    fig, axes = plt.subplots(1, len(panels), figsize=(14, 4))
+    last = max((r["step"] for r in records), default=0)
+    for ax, (key, title) in zip(axes, panels):
+        values = []
+        for split, style in (("train", "-"), ("val", "o-")):
+            pts = [(r["step"], r[key]) for r in records if r.get("split") == split and key in r]
+            if pts:
+                ax.plot(*zip(*pts), style, label=split, lw=1, ms=3)
+                values += [v for _, v in pts]
+        if len(values) > 10:
+            # The first steps' values dwarf the rest; keep the axis on where training goes.
+            lo, hi = np.min(values), np.quantile(values, 0.95)
+            pad = 0.05 * (hi - lo) or 1.0
+            ax.set_ylim(lo - pad, hi + pad)
+        if 0 < warmup <= last:
+            ax.axvline(warmup, color="grey", ls=":", lw=1, label="dynamics network joins")
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("optimiser step")
+        ax.set_ylabel("nats per sequence")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    # redrawn every minute while training: no fsync
+    try:
+        return atomic_write(path, lambda f: fig.savefig(f, dpi=100, format="png"), fsync=False)
+    finally:
+        plt.close(fig)

@@ -1,4 +1,4 @@
-"""Pyro SVI training: the loop, checkpoints, resume, α calibration, ``torchrun`` and curves.
+"""Pyro SVI training: the loop, its data order, resume, ``torchrun`` and the curves it records.
 
 Objective (eq. 8): maximise, per sequence, the ELBO
 
@@ -15,6 +15,7 @@ micro-batches repeats the single-process run.
 
 Command line (:mod:`lgssm_ppl.train_cli`): ``lgssm train RECIPE [--data DIR] [--out DIR]
 [--resume] [--device cpu|cuda] [key=value ...]`` and ``lgssm calibrate CKPT [--data DIR]``.
+The checkpoint format and α calibration live in :mod:`lgssm_ppl.checkpoint`.
 """
 from __future__ import annotations
 
@@ -24,21 +25,23 @@ import hashlib
 import json
 import math
 import os
-import platform
-import random
 import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator, Mapping, Sequence
+from typing import Any, Iterator, Mapping
 
-import numpy as np
 import torch
 import torch.distributed as torch_dist
 from torch import nn
 
 from lgssm_ppl._atomic import atomic_write
+# the checkpoint names are re-exported here, their home before lgssm_ppl.checkpoint
+from lgssm_ppl.checkpoint import (CHECKPOINT_NAME, calibrate, calibration_set, data_fingerprint,
+                                  load_checkpoint, load_model_state, measure_L_train,
+                                  read_checkpoint, save_checkpoint, set_rng_state)
 from lgssm_ppl.config import RESUMABLE_KEYS, RunConfig, diff_configs
+from lgssm_ppl.dataset import collate, episode_files, stack_windows
 
 __all__ = [
     "ELBOLoss",
@@ -47,15 +50,14 @@ __all__ = [
     "load_checkpoint",
     "save_checkpoint",
     "measure_L_train",
+    "micro_batch_size",
+    "mixing_network_params",
     "read_curves",
     "CHECKPOINT_NAME",
 ]
 
-CHECKPOINT_NAME = "checkpoint.pt"
 CURVES_NAME = "metrics.jsonl"
 PLOT_NAME = "curves.png"
-_FORMAT = "lgssm-ppl checkpoint"
-_FORMAT_VERSION = 1
 _PLOT_INTERVAL_S = 60.0
 
 
@@ -137,32 +139,13 @@ def _barrier(proc: _Process) -> None:
         torch_dist.barrier()
 
 
-def _versions() -> dict[str, str]:
-    import pyro
-
-    from lgssm_ppl import __version__
-
-    # str(): torch.__version__ is a TorchVersion, which weights_only loading refuses.
-    return {
-        "lgssm_ppl": str(__version__),
-        "torch": str(torch.__version__),
-        "pyro": str(pyro.__version__),
-        "numpy": str(np.__version__),
-        "python": platform.python_version(),
-    }
-
-
 # ---------------------------------------------------------------------------------------------
 # Data
 
 
-def _episode_files(root: Path) -> list[Path]:
-    return sorted(root.glob("*.mcap")) if root.is_dir() else []
-
-
 def _ensure_episodes(config: RunConfig, root: Path, progress: bool) -> None:
     """Collect ``data.episodes`` episodes of ``data.task`` into ``root`` if it holds none."""
-    if _episode_files(root):
+    if episode_files(root):
         return
     from lgssm_ppl import rollout
 
@@ -176,18 +159,6 @@ def _ensure_episodes(config: RunConfig, root: Path, progress: bool) -> None:
         d.task, d.episodes, root, seed=d.collect_seed, n_frames=d.frames,
         task_options={"image_size": d.image_size}, progress=progress,
     )
-
-
-def _data_fingerprint(root: Path) -> dict[str, Any]:
-    """SHA-256 over the episode files' names and bytes, so a checkpoint names its data."""
-    h = hashlib.sha256()
-    files = _episode_files(root)
-    for path in files:
-        h.update(path.name.encode())
-        with open(path, "rb") as f:
-            for block in iter(lambda: f.read(1 << 20), b""):
-                h.update(block)
-    return {"root": str(root.resolve()), "files": len(files), "sha256": h.hexdigest()}
 
 
 def _datasets(config: RunConfig, root: Path):
@@ -219,16 +190,6 @@ def _datasets(config: RunConfig, root: Path):
     return train_set, val_set
 
 
-def _stack(items) -> tuple[torch.Tensor, torch.Tensor]:
-    x = torch.stack([torch.as_tensor(it["x"], dtype=torch.float32) for it in items])  # (B, T, C, H, W)
-    u = torch.stack([torch.as_tensor(it["u"], dtype=torch.float32) for it in items])  # (B, T-1, Du)
-    return x, u
-
-
-def _collate(dataset, indices: Sequence[int]) -> tuple[torch.Tensor, torch.Tensor]:
-    return _stack([dataset[int(i)] for i in indices])
-
-
 class _MicroBatches(torch.utils.data.Sampler):
     """This rank's micro-batches, in order, from step ``start`` to the end of its epoch.
 
@@ -258,23 +219,25 @@ class _MicroBatches(torch.utils.data.Sampler):
 def _micro_batches(config: RunConfig, train_set, proc: _Process, start: int):
     """``(epoch, loader)`` of this rank's micro-batches for the epoch that contains ``start``."""
     t = config.train
-    sampler = _MicroBatches(len(train_set), t.batch_size, _micro_size(config, proc), t.seed, start,
+    sampler = _MicroBatches(len(train_set), t.batch_size, micro_batch_size(config, proc.world_size), t.seed, start,
                             proc.rank, proc.world_size)
     loader = torch.utils.data.DataLoader(
         train_set, batch_sampler=sampler, num_workers=t.num_workers,
-        collate_fn=_stack,
+        collate_fn=stack_windows,
     )
     return sampler.epoch, loader
 
 
-def _micro_size(config: RunConfig, proc: _Process) -> int:
+def micro_batch_size(config: RunConfig, world_size: int) -> int:
+    """Windows per forward pass for ``world_size`` processes; a ``ValueError`` if the global batch
+    does not split evenly into micro-batches over them."""
     t = config.train
-    micro = t.micro_batch_size or t.batch_size // proc.world_size
-    if micro == 0 or t.batch_size % micro or (t.batch_size // micro) % proc.world_size:
+    micro = t.micro_batch_size or t.batch_size // world_size
+    if micro == 0 or t.batch_size % micro or (t.batch_size // micro) % world_size:
         raise ValueError(
             f"train.batch_size={t.batch_size} cannot be split into micro-batches of "
             f"{t.micro_batch_size or 'batch_size/world_size'} windows spread evenly over "
-            f"{proc.world_size} processes; choose train.micro_batch_size so that "
+            f"{world_size} processes; choose train.micro_batch_size so that "
             f"batch_size/micro_batch_size is a multiple of the process count"
         )
     return micro
@@ -296,7 +259,7 @@ def _network_params(model: nn.Module) -> dict[str, list[nn.Parameter]]:
     return {k: v for k, v in groups.items() if v}
 
 
-def _mixing_network_params(model: nn.Module) -> list[nn.Parameter]:
+def mixing_network_params(model: nn.Module) -> list[nn.Parameter]:
     """The dynamics network's own parameters: everything in ``model.dynamics`` except the base
     matrices and noise parameters every dynamics plugin shares (``LinearGaussianDynamics``)."""
     from lgssm_ppl.dynamics import LinearGaussianDynamics
@@ -304,208 +267,6 @@ def _mixing_network_params(model: nn.Module) -> list[nn.Parameter]:
     with torch.device("meta"):  # names only; a meta build draws nothing from the RNG
         shared = {n for n, _ in LinearGaussianDynamics(model.config).named_parameters()}
     return [p for n, p in model.dynamics.named_parameters() if n not in shared]
-
-
-# ---------------------------------------------------------------------------------------------
-# Checkpoints
-
-
-def _rng_state() -> dict[str, Any]:
-    """Every RNG state as tensors and plain numbers (loadable with ``weights_only=True``)."""
-    np_name, np_keys, np_pos, np_has_gauss, np_gauss = np.random.get_state()
-    py_version, py_state, py_gauss = random.getstate()
-    state = {
-        "torch": torch.get_rng_state(),
-        "numpy": {"keys": torch.from_numpy(np_keys.astype(np.int64)), "pos": int(np_pos),
-                  "has_gauss": int(np_has_gauss), "cached_gaussian": float(np_gauss)},
-        "python": {"version": py_version, "state": torch.tensor(py_state, dtype=torch.int64),
-                   "gauss_next": py_gauss},
-    }
-    if torch.cuda.is_available() and torch.cuda.is_initialized():
-        state["cuda"] = torch.cuda.get_rng_state_all()
-    return state
-
-
-def _set_rng_state(state: Mapping[str, Any]) -> None:
-    torch.set_rng_state(state["torch"])
-    n = state["numpy"]
-    np.random.set_state(("MT19937", n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"],
-                         n["cached_gaussian"]))
-    p = state["python"]
-    random.setstate((p["version"], tuple(p["state"].tolist()), p["gauss_next"]))
-    if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
-
-
-def save_checkpoint(path: str | os.PathLike, model: nn.Module, config: RunConfig, *,
-                    optimizer: torch.optim.Optimizer | None = None, **meta: Any) -> Path:
-    """Write a checkpoint atomically (temp file, fsync, ``os.replace``).
-
-    Holds ``model`` (state dict), ``optimizer`` (state dict or None), ``config`` (the full
-    :meth:`RunConfig.to_dict`), ``versions``, ``rng`` and the extra ``meta`` entries (``step``,
-    ``epoch``, ``L_train``, ``data``, ...). Everything is tensors, plain numbers, strings, lists
-    and dicts, so it loads with ``torch.load(path, weights_only=True)``.
-    """
-    state = {
-        "format": _FORMAT,
-        "format_version": _FORMAT_VERSION,
-        "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
-        "optimizer": optimizer.state_dict() if optimizer is not None else None,
-        "config": config.to_dict(),
-        "versions": _versions(),
-        "rng": _rng_state(),
-        "saved_at": time.time(),
-        **meta,
-    }
-    path = Path(path)
-    atomic_write(path, lambda f: torch.save(state, f))
-    return path
-
-
-def _read_checkpoint(path: str | os.PathLike, map_location="cpu") -> dict[str, Any]:
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint {str(path)!r} does not exist")
-    try:
-        state = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as err:  # corrupt, truncated or foreign files
-        raise ValueError(f"{path} is not a readable lgssm-ppl checkpoint ({type(err).__name__}: {err})") from None
-    if not isinstance(state, dict) or state.get("format") != _FORMAT:
-        raise ValueError(f"{path} is not an lgssm-ppl checkpoint (no {_FORMAT!r} format marker)")
-    if state.get("format_version") != _FORMAT_VERSION:
-        raise ValueError(
-            f"{path} has checkpoint format version {state.get('format_version')}, this lgssm-ppl "
-            f"reads version {_FORMAT_VERSION}"
-        )
-    return state
-
-
-def _load_model_state(model: nn.Module, state: Mapping[str, torch.Tensor], path) -> None:
-    own = model.state_dict()
-    missing = sorted(set(own) - set(state))
-    unexpected = sorted(set(state) - set(own))
-    shapes = sorted(k for k in set(own) & set(state) if own[k].shape != state[k].shape)
-    if missing or unexpected or shapes:
-        parts = []
-        if shapes:
-            parts.append("shapes differ for " + ", ".join(
-                f"{k} (checkpoint {tuple(state[k].shape)}, model {tuple(own[k].shape)})" for k in shapes[:6]))
-        if missing:
-            parts.append(f"missing from the checkpoint: {', '.join(missing[:6])}")
-        if unexpected:
-            parts.append(f"not in the model: {', '.join(unexpected[:6])}")
-        raise ValueError(f"checkpoint {path} does not fit this model: {'; '.join(parts)}")
-    model.load_state_dict(state)
-
-
-def _check_compatible(saved: Mapping[str, Any], config: RunConfig, path, allowed=RESUMABLE_KEYS) -> None:
-    diff = {k: v for k, v in diff_configs(saved, config.to_dict()).items() if k not in allowed}
-    if diff:
-        lines = ", ".join(f"{k}: checkpoint {a!r} vs requested {b!r}" for k, a, b in
-                          ((k, *v) for k, v in diff.items()))
-        raise ValueError(
-            f"checkpoint {path} was trained with a different config ({lines}); "
-            f"resume with the checkpoint's values or start a new run with another --out"
-        )
-
-
-def load_checkpoint(path: str | os.PathLike, map_location="cpu",
-                    config: RunConfig | None = None) -> tuple[nn.Module, dict[str, Any]]:
-    """The trained model and its metadata, read with ``weights_only=True``.
-
-    Args:
-        path: a checkpoint written by :func:`train_model` / :func:`save_checkpoint`.
-        map_location: device for the tensors (``"cpu"``, ``"cuda"``).
-        config: if given, the model config the caller expects; a checkpoint whose model config
-            differs is a ``ValueError`` naming the keys that differ.
-
-    Returns:
-        ``(model, meta)``: a :class:`~lgssm_ppl.model.LatentDynamicsModel` in eval mode on
-        ``map_location``, and ``meta`` with ``config`` (a :class:`RunConfig`), ``step``,
-        ``epoch``, ``L_train`` (float or None), ``data``, ``versions``, ``metrics`` and ``path``.
-    """
-    from lgssm_ppl.model import LatentDynamicsModel
-
-    state = _read_checkpoint(path, map_location)
-    run_config = RunConfig.from_dict(state["config"])
-    if config is not None:
-        diff = diff_configs(state["config"]["model"], config.to_dict()["model"], "model.")
-        if diff:
-            raise ValueError(
-                f"checkpoint {path} holds a model with a different config: "
-                + ", ".join(f"{k}: checkpoint {a!r} vs expected {b!r}" for k, (a, b) in diff.items())
-            )
-    model = LatentDynamicsModel(run_config.model)
-    _load_model_state(model, state["model"], path)
-    model.to(map_location).eval()
-    meta = {k: v for k, v in state.items() if k not in ("model", "optimizer", "rng")}
-    meta["config"] = run_config
-    meta["path"] = str(path)
-    return model, meta
-
-
-# ---------------------------------------------------------------------------------------------
-# α calibration (eq. 13)
-
-
-@torch.no_grad()
-def measure_L_train(model: nn.Module, dataset, batch_size: int = 32, device="cpu",
-                    progress: bool = True) -> float:
-    """``L̄_train``: the mean over every frame of ``dataset`` of ``L_k = ||x_k - x̂_k(a_k)||²``
-    with ``a_k`` the encoder mean (``model.reconstruction_error``, eq. 13).
-
-    Args:
-        dataset: items with ``x (T, C, H, W)``; pass non-overlapping windows so that each frame
-            counts once.
-    """
-    from tqdm.auto import tqdm
-
-    was_training = model.training
-    model.eval()
-    total, count = 0.0, 0
-    starts = range(0, len(dataset), batch_size)
-    for start in tqdm(starts, desc="L_train", unit="batch", disable=not progress, leave=False):
-        idx = range(start, min(start + batch_size, len(dataset)))
-        x, _ = _collate(dataset, idx)
-        L = model.reconstruction_error(x.to(device))  # (B, T)
-        total += float(L.double().sum())
-        count += L.numel()
-    model.train(was_training)
-    if count == 0:
-        raise ValueError("cannot calibrate L_train on an empty training split")
-    return total / count
-
-
-def _calibration_set(config: RunConfig, root: Path):
-    from lgssm_ppl.dataset import EpisodeDataset
-
-    d = config.data
-    # Non-overlapping windows of the same training episodes: each frame counted once.
-    return EpisodeDataset(root, window=d.window, stride=d.window, split="train",
-                          val_fraction=d.val_fraction, seed=d.split_seed)
-
-
-def calibrate(checkpoint: str | os.PathLike, data_dir: str | os.PathLike | None = None,
-              device: str = "cpu", progress: bool = True) -> float:
-    """Recompute ``L̄_train`` over the checkpoint's training split and rewrite it atomically.
-
-    Args:
-        checkpoint: path of a checkpoint.
-        data_dir: episodes directory; defaults to the one recorded in the checkpoint.
-
-    Returns:
-        the new ``L̄_train``.
-    """
-    path = Path(checkpoint)
-    state = _read_checkpoint(path)
-    model, meta = load_checkpoint(path, map_location=device)
-    root = Path(data_dir) if data_dir is not None else Path(meta.get("data", {}).get("root", ""))
-    if not _episode_files(root):
-        raise FileNotFoundError(f"no episodes (*.mcap) in {str(root)!r}; pass --data DIR")
-    L_train = measure_L_train(model, _calibration_set(meta["config"], root), device=device, progress=progress)
-    state["L_train"] = L_train
-    atomic_write(path, lambda f: torch.save(state, f))
-    return L_train
 
 
 # ---------------------------------------------------------------------------------------------
@@ -541,44 +302,6 @@ def _truncate_curves(path: Path, step: int) -> None:
     atomic_write(path, lambda f: f.write(text.encode()))
 
 
-def _plot_curves(records: Sequence[Mapping[str, Any]], path: Path, warmup: int) -> None:
-    """Three panels against the optimiser step: -ELBO, reconstruction term and KL term, each
-    for training (every ``log_every`` steps) and validation (every ``eval_every``)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    panels = (("loss", "negative ELBO per sequence"), ("recon", "reconstruction  -log p(x | a)"),
-              ("kl", "KL  log q(a | x) - log p(a | u)"))
-    fig, axes = plt.subplots(1, len(panels), figsize=(14, 4))
-    last = max((r["step"] for r in records), default=0)
-    for ax, (key, title) in zip(axes, panels):
-        values = []
-        for split, style in (("train", "-"), ("val", "o-")):
-            pts = [(r["step"], r[key]) for r in records if r.get("split") == split and key in r]
-            if pts:
-                ax.plot(*zip(*pts), style, label=split, lw=1, ms=3)
-                values += [v for _, v in pts]
-        if len(values) > 10:
-            # The first steps' values dwarf the rest; keep the axis on where training goes.
-            lo, hi = np.min(values), np.quantile(values, 0.95)
-            pad = 0.05 * (hi - lo) or 1.0
-            ax.set_ylim(lo - pad, hi + pad)
-        if 0 < warmup <= last:
-            ax.axvline(warmup, color="grey", ls=":", lw=1, label="dynamics network joins")
-        ax.set_title(title, fontsize=10)
-        ax.set_xlabel("optimiser step")
-        ax.set_ylabel("nats per sequence")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-    fig.tight_layout()
-    try:
-        atomic_write(path, lambda f: fig.savefig(f, dpi=100, format="png"), fsync=False)
-    finally:
-        plt.close(fig)
-
-
 def _terms(model: nn.Module, x: torch.Tensor, u: torch.Tensor, kl_scale: float) -> dict[str, float]:
     """Per-sequence ELBO parts for the progress bar and the curves: ``recon = -log p(x|a)`` and
     ``kl = log q(a|x) - log p(a|u)`` (one-sample estimates, ``model.loss_terms``)."""
@@ -600,7 +323,7 @@ def _validate(model: nn.Module, loss: ELBOLoss, val_set, config: RunConfig, devi
     sums = {"loss": 0.0, "recon": 0.0, "kl": 0.0}
     for m, start in enumerate(range(0, len(subset), micro)):
         idx = subset[start:start + micro]
-        x, u = _collate(val_set, idx)
+        x, u = collate(val_set, idx)
         x, u = x.to(device), u.to(device)
         torch.manual_seed(_derived_seed(t.seed, "val", m))
         sums["loss"] += float(loss(x, u))
@@ -613,6 +336,17 @@ def _validate(model: nn.Module, loss: ELBOLoss, val_set, config: RunConfig, devi
 
 # ---------------------------------------------------------------------------------------------
 # The training loop
+
+
+def _check_compatible(saved: Mapping[str, Any], config: RunConfig, path, allowed=RESUMABLE_KEYS) -> None:
+    diff = {k: v for k, v in diff_configs(saved, config.to_dict()).items() if k not in allowed}
+    if diff:
+        lines = ", ".join(f"{k}: checkpoint {a!r} vs requested {b!r}" for k, a, b in
+                          ((k, *v) for k, v in diff.items()))
+        raise ValueError(
+            f"checkpoint {path} was trained with a different config ({lines}); "
+            f"resume with the checkpoint's values or start a new run with another --out"
+        )
 
 
 def _param_spread(model: nn.Module, proc: _Process) -> float:
@@ -674,7 +408,7 @@ def train_model(config: RunConfig, data_dir: str | os.PathLike | None = None,
         _ensure_episodes(config, root, progress)
     _barrier(proc)
     train_set, val_set = _datasets(config, root)
-    micro = _micro_size(config, proc)
+    micro = micro_batch_size(config, proc.world_size)
     steps_per_epoch = len(train_set) // t.batch_size
 
     torch.manual_seed(t.seed)
@@ -684,13 +418,13 @@ def train_model(config: RunConfig, data_dir: str | os.PathLike | None = None,
     if resume:
         if not ckpt_path.is_file():
             raise FileNotFoundError(f"--resume: no checkpoint at {ckpt_path}")
-        saved = _read_checkpoint(ckpt_path, map_location=proc.device)
+        saved = read_checkpoint(ckpt_path, map_location=proc.device)
         _check_compatible(saved["config"], config, ckpt_path)
-        _load_model_state(model, saved["model"], ckpt_path)
+        load_model_state(model, saved["model"], ckpt_path)
         optimizer.load_state_dict(saved["optimizer"])
-        _set_rng_state({**saved["rng"], "torch": saved["rng"]["torch"].cpu()})
+        set_rng_state({**saved["rng"], "torch": saved["rng"]["torch"].cpu()})
         step = int(saved["step"])
-    data_info = _data_fingerprint(root) if proc.main else None
+    data_info = data_fingerprint(root) if proc.main else None
     if saved is not None and proc.main and saved["data"]["sha256"] != data_info["sha256"]:
         raise ValueError(
             f"--resume: the episodes in {root} differ from those {ckpt_path} was trained on "
@@ -712,7 +446,7 @@ def train_model(config: RunConfig, data_dir: str | os.PathLike | None = None,
     else:
         ddp = loss_module
     groups = _network_params(model)
-    mixing = _mixing_network_params(model)
+    mixing = mixing_network_params(model)
     parts_per_rank = t.batch_size // micro // proc.world_size
     # Each micro-batch's summed -ELBO times world/batch: DDP's gradient average over ranks
     # then equals the gradient of the mean -ELBO per sequence over the global batch.
@@ -738,7 +472,9 @@ def train_model(config: RunConfig, data_dir: str | os.PathLike | None = None,
                 save_checkpoint(out / f"checkpoint_step{step:06d}.pt", model, config, optimizer=optimizer, **meta)
             # Drawing takes about a second: at the end, and at most once a minute before.
             if final or time.perf_counter() - last_plot[0] > _PLOT_INTERVAL_S:
-                _plot_curves(read_curves(curves_path), out / PLOT_NAME, t.dynamics_warmup_steps)
+                from lgssm_ppl.plots import plot_training_curves
+
+                plot_training_curves(read_curves(curves_path), out / PLOT_NAME, t.dynamics_warmup_steps)
                 last_plot[0] = time.perf_counter()
         _barrier(proc)
 
@@ -811,7 +547,7 @@ def train_model(config: RunConfig, data_dir: str | os.PathLike | None = None,
 
     L_train = None
     if t.calibrate and proc.main and not stopped_early:
-        L_train = measure_L_train(model, _calibration_set(config, root), batch_size=micro,
+        L_train = measure_L_train(model, calibration_set(config, root), batch_size=micro,
                                   device=proc.device, progress=progress)
     checkpoint(L_train, final=True)
     seconds = time.perf_counter() - t0

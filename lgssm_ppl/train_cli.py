@@ -1,4 +1,4 @@
-"""``lgssm train`` and ``lgssm calibrate``: the command line of :mod:`lgssm_ppl.train`.
+"""``lgssm train`` and ``lgssm calibrate``: the command line of :mod:`lgssm_ppl.train` and :mod:`lgssm_ppl.checkpoint`.
 
 Kept apart from the training module so that ``lgssm --help`` does not import torch and Pyro.
 """
@@ -45,7 +45,7 @@ def _run_train(args: argparse.Namespace) -> int:
 
 
 def _run_calibrate(args: argparse.Namespace) -> int:
-    from lgssm_ppl.train import calibrate
+    from lgssm_ppl.checkpoint import calibrate
 
     L_train = calibrate(args.checkpoint, args.data, device=args.device, progress=not args.no_progress)
     print(f"L_train = {L_train:.6g} written to {args.checkpoint}")

@@ -8,7 +8,7 @@ script for the windows, 31 frames (measured better; see ``window`` below).
     lgssm train pendulum train.max_time_s=2880 train.dynamics_warmup_steps=300    # under an hour
 """
 from lgssm_ppl.config import DataConfig, RunConfig, TrainConfig
-from lgssm_ppl.model import ModelConfig
+from lgssm_ppl.config import ModelConfig
 
 CONFIG = RunConfig(
     name="pendulum",

@@ -3,7 +3,7 @@ under a minute on one CPU core. Every schedule feature is on (two phases, KL ann
 validation, checkpoints) so the tests exercise them; the model learns little.
 """
 from lgssm_ppl.config import DataConfig, RunConfig, TrainConfig
-from lgssm_ppl.model import ModelConfig
+from lgssm_ppl.config import ModelConfig
 
 CONFIG = RunConfig(
     name="smoke",

@@ -12,7 +12,7 @@ why).
     lgssm control logs/ur10/run/checkpoint.pt --task ur10 --experiment   # section IV-B
 """
 from lgssm_ppl.config import DataConfig, RunConfig, TrainConfig
-from lgssm_ppl.model import ModelConfig
+from lgssm_ppl.config import ModelConfig
 
 CONFIG = RunConfig(
     name="ur10",

@@ -6,7 +6,7 @@ import pytest
 from lgssm_ppl.config import (RESUMABLE_KEYS, DataConfig, RunConfig, TrainConfig, apply_overrides,
                               config_keys, diff_configs, load_recipe, parse_overrides,
                               recipe_names)
-from lgssm_ppl.model import ModelConfig
+from lgssm_ppl.config import ModelConfig
 
 
 def test_overrides_nested_and_typed():

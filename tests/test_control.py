@@ -22,7 +22,7 @@ from lgssm_ppl.recipes.smoke import CONFIG as SMOKE
 from lgssm_ppl.rollout import run_episode
 from lgssm_ppl.tasks.base import ActionClipWarning
 from lgssm_ppl.tasks.corruptions import Corruption
-from lgssm_ppl.train import save_checkpoint
+from lgssm_ppl.checkpoint import save_checkpoint
 
 L_TRAIN = 40.0
 

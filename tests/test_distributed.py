@@ -10,7 +10,8 @@ import torch
 
 from lgssm_ppl.config import load_recipe
 from lgssm_ppl.rollout import collect
-from lgssm_ppl.train import load_checkpoint, read_curves, train_model
+from lgssm_ppl.checkpoint import load_checkpoint
+from lgssm_ppl.train import read_curves, train_model
 
 # Two micro-batches of 4 per global batch of 8: one per rank under torchrun, both in turn
 # (gradient accumulation) in one process. Same windows and ELBO samples either way.
@@ -66,9 +67,9 @@ def test_two_process_torchrun_matches_one_process(tmp_path):
 
 
 def test_uneven_split_over_processes_is_a_clear_error():
-    from lgssm_ppl.train import _micro_size, _Process
+    from lgssm_ppl.train import micro_batch_size
 
     config = load_recipe("smoke", ["train.micro_batch_size=8"])
     with pytest.raises(ValueError, match="multiple of the process count"):
-        _micro_size(config, _Process(0, 2, torch.device("cpu")))
-    assert _micro_size(load_recipe("smoke"), _Process(0, 2, torch.device("cpu"))) == 4
+        micro_batch_size(config, 2)
+    assert micro_batch_size(load_recipe("smoke"), 2) == 4

@@ -6,7 +6,7 @@ import torch
 
 from lgssm_ppl.distributions import CollapsedLGSSM
 from lgssm_ppl.dynamics import filter_sequential
-from lgssm_ppl.model import ModelConfig
+from lgssm_ppl.config import ModelConfig
 from lgssm_ppl.plugins import DYNAMICS
 
 BATCH_SHAPES = [(), (4,), (3, 2)]

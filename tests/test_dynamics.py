@@ -5,7 +5,7 @@ import torch
 from lgssm_ppl import kalman
 from lgssm_ppl.dynamics import (ConstantDynamics, GRUFilteredDynamics, GRUMeasurementDynamics,
                                 filter_sequential, rollout)
-from lgssm_ppl.model import ModelConfig
+from lgssm_ppl.config import ModelConfig
 from lgssm_ppl.plugins import DYNAMICS, UnknownPluginError
 
 BATCH_SHAPES = [(), (4,), (3, 2)]

@@ -36,7 +36,7 @@ def _variant(ckpt, folder, edit):
 
 def test_evaluate_writes_every_promised_file_on_the_validation_split(run, capsys):
     from lgssm_ppl.dataset import EpisodeDataset
-    from lgssm_ppl.train import load_checkpoint
+    from lgssm_ppl.checkpoint import load_checkpoint
 
     out = run["root"] / "eval"
     assert main(["evaluate", str(run["ckpt"]), "--out", str(out)]) == 0
@@ -69,7 +69,7 @@ def test_evaluate_writes_every_promised_file_on_the_validation_split(run, capsys
 
 
 def test_evaluate_calibrates_a_copy_of_an_uncalibrated_checkpoint_into_its_folder(run, capsys):
-    from lgssm_ppl.train import load_checkpoint
+    from lgssm_ppl.checkpoint import load_checkpoint
 
     ckpt = _variant(run["ckpt"], run["root"] / "uncalibrated", lambda s: s.update(L_train=None))
     stale = ckpt.parent / "results" / "latent.json"  # an earlier run's, not this one's

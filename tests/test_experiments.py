@@ -91,7 +91,8 @@ SIZE = 16
 def setup(tmp_path_factory):
     import torch
 
-    from lgssm_ppl.model import LatentDynamicsModel, ModelConfig
+    from lgssm_ppl.config import ModelConfig
+    from lgssm_ppl.model import LatentDynamicsModel
     from lgssm_ppl.rollout import collect
 
     torch.manual_seed(0)

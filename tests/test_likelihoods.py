@@ -6,7 +6,8 @@ import textwrap
 import pytest
 import torch
 
-from lgssm_ppl.model import LatentDynamicsModel, ModelConfig
+from lgssm_ppl.config import ModelConfig
+from lgssm_ppl.model import LatentDynamicsModel
 from lgssm_ppl.plugins import LIKELIHOODS, UnknownPluginError
 
 BATCH_SHAPES = [(), (4,), (3, 2)]

@@ -10,7 +10,8 @@ from pyro.infer import SVI, Trace_ELBO
 from torch import nn
 
 from lgssm_ppl.distributions import CollapsedLGSSM
-from lgssm_ppl.model import DeltaGuide, DiagNormalGuide, LatentDynamicsModel, ModelConfig
+from lgssm_ppl.config import ModelConfig
+from lgssm_ppl.model import DeltaGuide, DiagNormalGuide, LatentDynamicsModel
 from lgssm_ppl.plugins import GUIDES, UnknownPluginError
 from test_distributions import dense_gaussian
 

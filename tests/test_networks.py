@@ -2,7 +2,7 @@
 import pytest
 import torch
 
-from lgssm_ppl.model import ModelConfig
+from lgssm_ppl.config import ModelConfig
 from lgssm_ppl.networks import (ConvDecoder, ConvEncoder, MLPDecoder, MLPEncoder, build_decoder,
                                 build_encoder, check_images)
 

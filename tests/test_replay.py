@@ -19,7 +19,7 @@ BIG_OBSTRUCTION = dict(min_side=6, max_side=10, max_offset=6)
 def tiny_run(root):
     """Train a tiny MLP model on 16-px pendulum frames for 30 steps (a few seconds)."""
     from lgssm_ppl.config import DataConfig, RunConfig, TrainConfig
-    from lgssm_ppl.model import ModelConfig
+    from lgssm_ppl.config import ModelConfig
     from lgssm_ppl.train import train_model
 
     torch.set_num_threads(1)

@@ -13,8 +13,8 @@ from lgssm_ppl.cli import main as cli_main
 from lgssm_ppl.config import load_recipe
 from lgssm_ppl.dataset import EpisodeDataset
 from lgssm_ppl.model import LatentDynamicsModel
-from lgssm_ppl.train import (_mixing_network_params, _read_checkpoint, load_checkpoint,
-                             read_curves, save_checkpoint, train_model)
+from lgssm_ppl.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint
+from lgssm_ppl.train import mixing_network_params, read_curves, train_model
 
 # Keep every step's own checkpoint so the two phases can be inspected.
 CONFIG = load_recipe("smoke", ["train.keep_checkpoints=true"])
@@ -72,7 +72,7 @@ def test_two_phase_schedule_freezes_the_mixing_network(straight):
     init = LatentDynamicsModel(CONFIG.model)
     at10, _ = load_checkpoint(straight["out"] / "checkpoint_step000010.pt")
     at30, _ = load_checkpoint(straight["out"] / "checkpoint.pt")
-    mixing_init, mixing_10, mixing_30 = (_mixing_network_params(m) for m in (init, at10, at30))
+    mixing_init, mixing_10, mixing_30 = (mixing_network_params(m) for m in (init, at10, at30))
     assert mixing_init and all(torch.equal(a, b) for a, b in zip(mixing_init, mixing_10))
     assert not all(torch.equal(a, b) for a, b in zip(mixing_init, mixing_30))
     # the rest, base matrices included, trains from the start
@@ -98,7 +98,7 @@ def test_checkpoint_loads_weights_only_and_holds_everything(straight):
 
 def test_calibrate_recomputes_L_train(straight, capsys):
     path = straight["out"] / "checkpoint.pt"
-    stored = _read_checkpoint(path)["L_train"]
+    stored = read_checkpoint(path)["L_train"]
     # independent reference: whole training episodes at once, not the windows calibrate uses
     model, _ = load_checkpoint(path)
     episodes = EpisodeDataset(straight["data"], window=CONFIG.data.frames, stride=CONFIG.data.frames,
@@ -111,12 +111,12 @@ def test_calibrate_recomputes_L_train(straight, capsys):
 
     broken = straight["out"].parent / "calibrate.pt"
     shutil.copy(path, broken)
-    state = _read_checkpoint(broken)
+    state = read_checkpoint(broken)
     state["L_train"] = None
     torch.save(state, broken)
     assert cli_main(["calibrate", str(broken), "--no-progress"]) == 0
     assert "L_train = " in capsys.readouterr().out
-    assert _read_checkpoint(broken)["L_train"] == pytest.approx(stored, rel=1e-6)
+    assert read_checkpoint(broken)["L_train"] == pytest.approx(stored, rel=1e-6)
 
 
 def test_resume_after_kill_matches_uninterrupted(straight, tmp_path):
@@ -137,7 +137,7 @@ def test_resume_after_kill_matches_uninterrupted(straight, tmp_path):
     finally:
         proc.send_signal(signal.SIGKILL)
         proc.wait()
-    killed_at = _read_checkpoint(out / "checkpoint.pt")["step"]
+    killed_at = read_checkpoint(out / "checkpoint.pt")["step"]
     assert 10 <= killed_at < 30
     with pytest.raises(ValueError, match="--resume"):
         train_model(CONFIG, straight["data"], out, progress=False)
@@ -152,7 +152,7 @@ def test_resume_after_kill_matches_uninterrupted(straight, tmp_path):
         assert torch.equal(a[k], b[k]), k
     strip = lambda rs: [(r["split"], r["step"], r["loss"]) for r in rs if r["split"] != "meta"]
     assert strip(read_curves(out)) == strip(read_curves(straight["out"]))
-    assert _read_checkpoint(out / "checkpoint.pt")["L_train"] == _read_checkpoint(
+    assert read_checkpoint(out / "checkpoint.pt")["L_train"] == read_checkpoint(
         straight["out"] / "checkpoint.pt")["L_train"]
 
 
@@ -197,7 +197,7 @@ def test_time_budget_stops_with_a_checkpoint(straight, tmp_path):
     out = tmp_path / "budget"
     summary = train_model(CONFIG.override("train.max_time_s=1e-9"), straight["data"], out, progress=False)
     assert summary["stopped_early"] and summary["step"] == 1 and summary["L_train"] is None
-    state = _read_checkpoint(out / "checkpoint.pt")
+    state = read_checkpoint(out / "checkpoint.pt")
     assert state["step"] == 1 and state["L_train"] is None
 
 

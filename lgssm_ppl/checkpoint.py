@@ -1,0 +1,290 @@
+"""Checkpoint files: save and load, RNG states, versions, file hashes and the α calibration.
+
+A checkpoint holds the model and optimiser states, the full :class:`~lgssm_ppl.config.RunConfig`,
+the step, every RNG state, the library versions, ``L̄_train`` (eq. 13) and the data's hash; it is
+written atomically and read with ``weights_only=True``. Readers (control, evaluation, replay)
+open checkpoints here, never through the training loop.
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+import platform
+import random
+import time
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+import torch
+from torch import nn
+
+from lgssm_ppl._atomic import atomic_write
+from lgssm_ppl.config import RunConfig, diff_configs
+from lgssm_ppl.dataset import EpisodeDataset, collate, episode_files
+
+__all__ = [
+    "CHECKPOINT_NAME",
+    "save_checkpoint",
+    "read_checkpoint",
+    "load_checkpoint",
+    "model_from_state",
+    "load_model_state",
+    "rng_state",
+    "set_rng_state",
+    "versions",
+    "file_sha256",
+    "data_fingerprint",
+    "measure_L_train",
+    "calibration_set",
+    "measure_calibration",
+    "calibrate",
+]
+
+CHECKPOINT_NAME = "checkpoint.pt"
+_FORMAT = "lgssm-ppl checkpoint"
+_FORMAT_VERSION = 1
+
+
+def versions() -> dict[str, str]:
+    """The versions a checkpoint records: lgssm-ppl, torch, Pyro, numpy, Python."""
+    import pyro
+
+    from lgssm_ppl import __version__
+
+    # str(): torch.__version__ is a TorchVersion, which weights_only loading refuses.
+    return {
+        "lgssm_ppl": str(__version__),
+        "torch": str(torch.__version__),
+        "pyro": str(pyro.__version__),
+        "numpy": str(np.__version__),
+        "python": platform.python_version(),
+    }
+
+
+def _hash_file(h, path) -> None:
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """Hex SHA-256 of a file (logged so that a control run names its exact checkpoint)."""
+    h = hashlib.sha256()
+    _hash_file(h, path)
+    return h.hexdigest()
+
+
+def data_fingerprint(root: Path) -> dict[str, Any]:
+    """SHA-256 over the episode files' names and bytes, so a checkpoint names its data."""
+    h = hashlib.sha256()
+    files = episode_files(root)
+    for path in files:
+        h.update(path.name.encode())
+        _hash_file(h, path)
+    return {"root": str(root.resolve()), "files": len(files), "sha256": h.hexdigest()}
+
+
+def rng_state() -> dict[str, Any]:
+    """Every RNG state as tensors and plain numbers (loadable with ``weights_only=True``)."""
+    np_name, np_keys, np_pos, np_has_gauss, np_gauss = np.random.get_state()
+    py_version, py_state, py_gauss = random.getstate()
+    state = {
+        "torch": torch.get_rng_state(),
+        "numpy": {"keys": torch.from_numpy(np_keys.astype(np.int64)), "pos": int(np_pos),
+                  "has_gauss": int(np_has_gauss), "cached_gaussian": float(np_gauss)},
+        "python": {"version": py_version, "state": torch.tensor(py_state, dtype=torch.int64),
+                   "gauss_next": py_gauss},
+    }
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: Mapping[str, Any]) -> None:
+    """Restore the RNG states :func:`rng_state` saved."""
+    torch.set_rng_state(state["torch"])
+    n = state["numpy"]
+    np.random.set_state(("MT19937", n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"],
+                         n["cached_gaussian"]))
+    p = state["python"]
+    random.setstate((p["version"], tuple(p["state"].tolist()), p["gauss_next"]))
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def save_checkpoint(path: str | os.PathLike, model: nn.Module, config: RunConfig, *,
+                    optimizer: torch.optim.Optimizer | None = None, **meta: Any) -> Path:
+    """Write a checkpoint atomically (temp file, fsync, ``os.replace``).
+
+    Holds ``model`` (state dict), ``optimizer`` (state dict or None), ``config`` (the full
+    :meth:`RunConfig.to_dict`), ``versions``, ``rng`` and the extra ``meta`` entries (``step``,
+    ``epoch``, ``L_train``, ``data``, ...). Everything is tensors, plain numbers, strings, lists
+    and dicts, so it loads with ``torch.load(path, weights_only=True)``.
+    """
+    state = {
+        "format": _FORMAT,
+        "format_version": _FORMAT_VERSION,
+        "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+        "optimizer": optimizer.state_dict() if optimizer is not None else None,
+        "config": config.to_dict(),
+        "versions": versions(),
+        "rng": rng_state(),
+        "saved_at": time.time(),
+        **meta,
+    }
+    path = Path(path)
+    atomic_write(path, lambda f: torch.save(state, f))
+    return path
+
+
+def read_checkpoint(path: str | os.PathLike, map_location="cpu") -> dict[str, Any]:
+    """The raw checkpoint dict (``weights_only=True``), its format marker and version checked."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint {str(path)!r} does not exist")
+    try:
+        state = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as err:  # corrupt, truncated or foreign files
+        raise ValueError(f"{path} is not a readable lgssm-ppl checkpoint ({type(err).__name__}: {err})") from None
+    if not isinstance(state, dict) or state.get("format") != _FORMAT:
+        raise ValueError(f"{path} is not an lgssm-ppl checkpoint (no {_FORMAT!r} format marker)")
+    if state.get("format_version") != _FORMAT_VERSION:
+        raise ValueError(
+            f"{path} has checkpoint format version {state.get('format_version')}, this lgssm-ppl "
+            f"reads version {_FORMAT_VERSION}"
+        )
+    return state
+
+
+def load_model_state(model: nn.Module, state: Mapping[str, torch.Tensor], path) -> None:
+    """``model.load_state_dict(state)``, or a ``ValueError`` listing the keys and shapes that differ."""
+    own = model.state_dict()
+    missing = sorted(set(own) - set(state))
+    unexpected = sorted(set(state) - set(own))
+    shapes = sorted(k for k in set(own) & set(state) if own[k].shape != state[k].shape)
+    if missing or unexpected or shapes:
+        parts = []
+        if shapes:
+            parts.append("shapes differ for " + ", ".join(
+                f"{k} (checkpoint {tuple(state[k].shape)}, model {tuple(own[k].shape)})" for k in shapes[:6]))
+        if missing:
+            parts.append(f"missing from the checkpoint: {', '.join(missing[:6])}")
+        if unexpected:
+            parts.append(f"not in the model: {', '.join(unexpected[:6])}")
+        raise ValueError(f"checkpoint {path} does not fit this model: {'; '.join(parts)}")
+    model.load_state_dict(state)
+
+
+def load_checkpoint(path: str | os.PathLike, map_location="cpu",
+                    config: RunConfig | None = None) -> tuple[nn.Module, dict[str, Any]]:
+    """The trained model and its metadata, read with ``weights_only=True``.
+
+    Args:
+        path: a checkpoint written by :func:`train_model` / :func:`save_checkpoint`.
+        map_location: device for the tensors (``"cpu"``, ``"cuda"``).
+        config: if given, the model config the caller expects; a checkpoint whose model config
+            differs is a ``ValueError`` naming the keys that differ.
+
+    Returns:
+        ``(model, meta)``: a :class:`~lgssm_ppl.model.LatentDynamicsModel` in eval mode on
+        ``map_location``, and ``meta`` with ``config`` (a :class:`RunConfig`), ``step``,
+        ``epoch``, ``L_train`` (float or None), ``data``, ``versions``, ``metrics`` and ``path``.
+    """
+    return model_from_state(read_checkpoint(path, map_location), path, map_location, config)
+
+
+def model_from_state(state: Mapping[str, Any], path, map_location="cpu",
+                     config: RunConfig | None = None) -> tuple[nn.Module, dict[str, Any]]:
+    """:func:`load_checkpoint` of a dict :func:`read_checkpoint` returned."""
+    from lgssm_ppl.model import LatentDynamicsModel
+
+    run_config = RunConfig.from_dict(state["config"])
+    if config is not None:
+        diff = diff_configs(state["config"]["model"], config.to_dict()["model"], "model.")
+        if diff:
+            raise ValueError(
+                f"checkpoint {path} holds a model with a different config: "
+                + ", ".join(f"{k}: checkpoint {a!r} vs expected {b!r}" for k, (a, b) in diff.items())
+            )
+    model = LatentDynamicsModel(run_config.model)
+    load_model_state(model, state["model"], path)
+    model.to(map_location).eval()
+    meta = {k: v for k, v in state.items() if k not in ("model", "optimizer", "rng")}
+    meta["config"] = run_config
+    meta["path"] = str(path)
+    return model, meta
+
+
+# ---------------------------------------------------------------------------------------------
+# α calibration (eq. 13)
+
+
+@torch.no_grad()
+def measure_L_train(model: nn.Module, dataset, batch_size: int = 32, device="cpu",
+                    progress: bool = True) -> float:
+    """``L̄_train``: the mean over every frame of ``dataset`` of ``L_k = ||x_k - x̂_k(a_k)||²``
+    with ``a_k`` the encoder mean (``model.reconstruction_error``, eq. 13).
+
+    Args:
+        dataset: items with ``x (T, C, H, W)``; pass non-overlapping windows so that each frame
+            counts once.
+    """
+    from tqdm.auto import tqdm
+
+    was_training = model.training
+    model.eval()
+    total, count = 0.0, 0
+    starts = range(0, len(dataset), batch_size)
+    for start in tqdm(starts, desc="L_train", unit="batch", disable=not progress, leave=False):
+        idx = range(start, min(start + batch_size, len(dataset)))
+        x, _ = collate(dataset, idx)
+        L = model.reconstruction_error(x.to(device))  # (B, T)
+        total += float(L.double().sum())
+        count += L.numel()
+    model.train(was_training)
+    if count == 0:
+        raise ValueError("cannot calibrate L_train on an empty training split")
+    return total / count
+
+
+def calibration_set(config: RunConfig, root: Path):
+    """The training split of ``root`` in non-overlapping windows, as :func:`measure_L_train` wants it."""
+    d = config.data
+    # Non-overlapping windows of the same training episodes: each frame counted once.
+    return EpisodeDataset(root, window=d.window, stride=d.window, split="train",
+                          val_fraction=d.val_fraction, seed=d.split_seed)
+
+
+def measure_calibration(model: nn.Module, meta: Mapping[str, Any],
+                        data_dir: str | os.PathLike | None = None, device: str = "cpu",
+                        progress: bool = True) -> float:
+    """``L̄_train`` of a loaded checkpoint (``load_checkpoint``'s ``(model, meta)``) over its
+    training split, of ``data_dir`` or by default of the folder the checkpoint records; no file
+    is written."""
+    root = Path(data_dir) if data_dir is not None else Path(meta.get("data", {}).get("root", ""))
+    if not episode_files(root):
+        raise FileNotFoundError(f"no episodes (*.mcap) in {str(root)!r}; pass --data DIR")
+    return measure_L_train(model, calibration_set(meta["config"], root), device=device, progress=progress)
+
+
+def calibrate(checkpoint: str | os.PathLike, data_dir: str | os.PathLike | None = None,
+              device: str = "cpu", progress: bool = True) -> float:
+    """Recompute ``L̄_train`` over the checkpoint's training split and rewrite it atomically.
+
+    The file is read once: the weights measured and the state written back are one snapshot.
+
+    Args:
+        checkpoint: path of a checkpoint.
+        data_dir: episodes directory; defaults to the one recorded in the checkpoint.
+
+    Returns:
+        the new ``L̄_train``.
+    """
+    path = Path(checkpoint)
+    state = read_checkpoint(path)
+    model, meta = model_from_state(state, path, map_location=device)
+    L_train = measure_calibration(model, meta, data_dir, device=device, progress=progress)
+    state["L_train"] = L_train
+    atomic_write(path, lambda f: torch.save(state, f))
+    return L_train
