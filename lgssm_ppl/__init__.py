@@ -11,7 +11,7 @@ import importlib.util
 __version__ = "0.1.0"
 
 # public name -> "module" that defines it under that name, or "module:name" for an alias.
-# No public name equals a submodule's name (``lgssm_ppl.replay`` is the module; importing it
+# No public name equals a submodule's name (``lgssm_ppl.replay`` is a module; importing it
 # would otherwise replace a function exported as ``replay``).
 _EXPORTS = {
     "Registry": "lgssm_ppl.plugins",
@@ -34,18 +34,19 @@ _EXPORTS = {
     "EpisodeWriter": "lgssm_ppl.mcap_log",
     "run_episode": "lgssm_ppl.rollout",
     "MPCPolicy": "lgssm_ppl.control",
-    "tracking_cost": "lgssm_ppl.control",
-    "run_control_experiment": "lgssm_ppl.control",
+    "tracking_cost": "lgssm_ppl.metrics",
+    "run_control_experiment": "lgssm_ppl.closed_loop",
     "RunConfig": "lgssm_ppl.config", "DataConfig": "lgssm_ppl.config", "TrainConfig": "lgssm_ppl.config",
     "load_recipe": "lgssm_ppl.config",
     "train_model": "lgssm_ppl.train", "calibrate": "lgssm_ppl.checkpoint", "load_checkpoint": "lgssm_ppl.checkpoint",
-    "replay_logs": "lgssm_ppl.replay:replay", "replay_episode": "lgssm_ppl.replay",
-    "run_prediction_experiment": "lgssm_ppl.experiments", "PredictionConfig": "lgssm_ppl.experiments",
-    "latent_structure": "lgssm_ppl.experiments", "ood_detection": "lgssm_ppl.experiments",
-    "control_costs": "lgssm_ppl.experiments", "roc_auc": "lgssm_ppl.experiments", "mean_ci": "lgssm_ppl.experiments",
+    "replay_logs": "lgssm_ppl.evaluation.replay:replay", "replay_episode": "lgssm_ppl.evaluation.replay",
+    "run_prediction_experiment": "lgssm_ppl.evaluation.prediction",
+    "PredictionConfig": "lgssm_ppl.evaluation.prediction",
+    "latent_structure": "lgssm_ppl.evaluation.latent", "ood_detection": "lgssm_ppl.evaluation.ood",
+    "control_costs": "lgssm_ppl.evaluation.control", "roc_auc": "lgssm_ppl.metrics", "mean_ci": "lgssm_ppl.metrics",
     "write_report": "lgssm_ppl.report", "write_section": "lgssm_ppl.report",
     "run_demo": "lgssm_ppl.demo",
-    "evaluate_checkpoint": "lgssm_ppl.evaluate:evaluate",
+    "evaluate_checkpoint": "lgssm_ppl.evaluation.evaluate:evaluate",
 }
 
 __all__ = ["__version__", *_EXPORTS]

@@ -12,9 +12,8 @@ import os
 import sys
 
 # Before torch is imported by any subcommand: idle OpenMP threads that spin starve the other
-# core on small shared machines; EGL is the headless GL that works for MuJoCo here.
+# core on small shared machines. (MUJOCO_GL is set where MuJoCo is imported: lgssm_ppl.tasks.)
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 from lgssm_ppl import __version__
 from lgssm_ppl.plugins import UnknownPluginError
@@ -25,9 +24,9 @@ COMMAND_MODULES = (
     "lgssm_ppl.rollout",
     "lgssm_ppl.inspect_cmd",
     "lgssm_ppl.train_cli",
-    "lgssm_ppl.control",
-    "lgssm_ppl.replay",
-    "lgssm_ppl.evaluate",
+    "lgssm_ppl.control_cli",
+    "lgssm_ppl.evaluation.replay",
+    "lgssm_ppl.evaluation.evaluate",
     "lgssm_ppl.report",
 )
 

@@ -134,12 +134,13 @@ def run_demo(out_dir=None, settings: DemoSettings = FULL, seed: int = 0, progres
     Returns:
         ``{"out_dir", "seconds", "prediction": summary, "auc": {...}, "replay": {...}}``.
     """
-    from lgssm_ppl import experiments as ex
-    from lgssm_ppl.evaluate import run_experiments
-    from lgssm_ppl.replay import replay, write_replay_section
+    from lgssm_ppl.checkpoint import calibrate, load_checkpoint
+    from lgssm_ppl.evaluation.episodes import load_episodes
+    from lgssm_ppl.evaluation.evaluate import run_experiments
+    from lgssm_ppl.evaluation.prediction import PredictionConfig
+    from lgssm_ppl.evaluation.replay import replay, write_replay_section
     from lgssm_ppl.report import write_report, write_section
     from lgssm_ppl.tasks.corruptions import Corruption
-    from lgssm_ppl.checkpoint import calibrate, load_checkpoint
     from lgssm_ppl.train import train_model
 
     t0 = time.perf_counter()
@@ -172,8 +173,8 @@ def run_demo(out_dir=None, settings: DemoSettings = FULL, seed: int = 0, progres
     L_train = meta["L_train"]
 
     # 3. experiments on the held-out episodes (obstructions scaled to the 32-px frames)
-    val = ex.load_episodes([out / "validation"], progress=progress)
-    pconf = ex.PredictionConfig(seed=seed, options=tuple(_SMALL_OBSTRUCTION.items()))
+    val = load_episodes([out / "validation"], progress=progress)
+    pconf = PredictionConfig(seed=seed, options=tuple(_SMALL_OBSTRUCTION.items()))
     prediction, ood = run_experiments(model, L_train, val, out, pconf, progress=progress)
 
     # 4. offline replay of the obstructed logs, with and without α
@@ -201,7 +202,7 @@ def run_demo(out_dir=None, settings: DemoSettings = FULL, seed: int = 0, progres
 
 
 def _headline_table(result: dict) -> dict:
-    from lgssm_ppl.evaluate import headline_rows
+    from lgssm_ppl.evaluation.evaluate import headline_rows
 
     rp = result["replay"]
     rows = headline_rows(result["prediction"], result["auc"])
@@ -221,12 +222,10 @@ def _demo_text(result: dict) -> str:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from lgssm_ppl.report import markdown_table
+    from lgssm_ppl.report import print_table
 
     result = run_demo(args.out, QUICK if args.quick else FULL, seed=args.seed)
-    table = _headline_table(result)
-    print()
-    print(markdown_table(table["columns"], table["rows"]))
+    print_table(_headline_table(result))
     out = Path(result["out_dir"])
     print(f"\ndemo finished in {result['seconds']:.0f} s; report: {out / 'report.md'}")
     print(f"figures: {out / 'figures'} (e.g. {out / 'figures' / 'prediction_strip.png'})")

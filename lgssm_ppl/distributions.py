@@ -25,7 +25,7 @@ from torch.distributions import constraints
 
 from lgssm_ppl import kalman
 from lgssm_ppl.dynamics import (LinearGaussianDynamics, SequentialFiltered, check_sequence,
-                                filter_sequential)
+                                filter_sequential, smooth_sequential)
 
 __all__ = ["CollapsedLGSSM"]
 
@@ -100,9 +100,8 @@ class CollapsedLGSSM(dist.TorchDistribution):
     def smooth(self, a: Tensor) -> kalman.Smoothed:
         """RTS smoother ``p(z_k | a_{1:T}, u)``: means ``(*b, T, Dz)``, covs ``(*b, T, Dz, Dz)``,
         with the matrices the filter used."""
-        f = filter_sequential(self.dynamics, a, self.u, self.alpha)
-        params = self.dynamics.params(f.A, f.B, f.C)
-        return kalman.smooth(params, kalman.Filtered(*f[:5]), self.u)
+        return smooth_sequential(self.dynamics, filter_sequential(self.dynamics, a, self.u, self.alpha),
+                                 self.u)
 
     def rsample(self, sample_shape=torch.Size()) -> Tensor:
         """Ancestral sample ``a (*sample_shape, *batch, T, Da)`` from the alpha = 1 prior,

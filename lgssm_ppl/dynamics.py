@@ -48,7 +48,10 @@ __all__ = [
     "DynamicsState",
     "SequentialFiltered",
     "Rollout",
+    "FilterState",
+    "filter_step",
     "filter_sequential",
+    "smooth_sequential",
     "rollout",
     "check_sequence",
 ]
@@ -283,9 +286,83 @@ def check_sequence(dynamics: LinearGaussianDynamics, a: Tensor, u: Tensor,
                          + " do not broadcast") from None
 
 
+class FilterState(NamedTuple):
+    """Where the incremental filter stands after frame k.
+
+    - ``mean (*b, Dz)``, ``cov (*b, Dz, Dz)``: ``p(z_k | a_{0:k}) = N(mean, cov)``
+    - ``h (*b, H)``: the dynamics' recurrent state after producing ``C_k`` (``None`` for
+      constant dynamics); with ``a`` it is the :class:`lgssm_ppl.dynamics.DynamicsState` that
+      continues filtering and that :meth:`LatentDynamicsModel.linearize` starts from
+    - ``a (*b, Da)``: the last measurement ``a_k``
+    - ``pred_mean (*b, Dz)``, ``pred_cov (*b, Dz, Dz)``: the one-step prediction
+      ``p(z_k | a_{0:k-1})`` that frame k updated (``None`` at frame 0); ``mean - pred_mean``
+      is the filter's correction
+    - ``A (*b, Dz, Dz)``, ``B (*b, Dz, Du)``: the transition that predicted frame k (``None``
+      at frame 0); ``C (*b, Da, Dz)`` the measurement matrix of frame k
+    - ``log_lik (*b,)``: ``log N(a_k; C_k m^-, C_k P^- C_k^T + R / alpha_k)``, frame k's term of
+      the log-marginal (eq. 9)
+    """
+
+    mean: Tensor
+    cov: Tensor
+    h: Optional[Tensor]
+    a: Tensor
+    pred_mean: Optional[Tensor] = None
+    pred_cov: Optional[Tensor] = None
+    A: Optional[Tensor] = None
+    B: Optional[Tensor] = None
+    C: Optional[Tensor] = None
+    log_lik: Optional[Tensor] = None
+
+
+def filter_step(dynamics, state: Optional[FilterState], a: Tensor, u_prev: Optional[Tensor],
+                alpha: Optional[Tensor], noise: Optional[tuple[Tensor, Tensor]] = None
+                ) -> FilterState:
+    """One frame of the sequential filter: :func:`filter_sequential` loops over it, and the
+    controller runs it once per image.
+
+    Frame 0 (``state is None``): ``z_0 ~ N(init_mean, init_cov)``, ``C_0`` from the dynamics'
+    learned initial input. Later frames first predict with the matrices the dynamics network
+    gives for the last filtered mean, measurement and applied control (eq. 7)::
+
+        A, B, C_k, h = g_psi(z_{k-1|k-1}, a_{k-1}, u_{k-1}, h)
+        z_{k|k-1} ~ N(A m + B u_{k-1}, A P A^T + Q)               (eq. 3)
+
+    then update with ``a_k ~ N(C_k z_k, R / alpha_k)`` (eqs. 4, 12); ``alpha_k = 0`` leaves the
+    prediction unchanged.
+
+    Args:
+        dynamics: the model's :class:`lgssm_ppl.dynamics.LinearGaussianDynamics`.
+        state: the previous :class:`FilterState`, or ``None`` at frame 0.
+        a: ``(*b, Da)`` measurement ``a_k``; u_prev: ``(*b, Du)`` control applied after the
+            previous frame (ignored at frame 0); alpha: ``(*b,)`` weight, ``None`` for 1.
+    Returns:
+        the :class:`FilterState` after frame k.
+    """
+    Q, R = noise if noise is not None else (dynamics.Q.to(a.dtype), dynamics.R.to(a.dtype))
+    pred = pred_cov = A = B = None
+    if state is None:
+        batch = a.shape[:-1]
+        C, h = dynamics.initial(batch)
+        mean = dynamics.init_mean.to(a.dtype).expand(*batch, -1)
+        cov = dynamics.init_cov.to(a.dtype).expand(*batch, -1, -1)
+    else:
+        if u_prev is None:
+            raise ValueError("filter_step: frames after the first need the control u_prev "
+                             "applied since the previous frame")
+        A, B, C, h = dynamics.step(state.mean, state.a, u_prev, state.h)
+        # z_{k|k-1} = N(A m + B u, A P A^T + Q)
+        mean, cov = kalman.predict_step(state.mean, state.cov, A, B, u_prev, Q)
+        pred, pred_cov = mean, cov
+    # p(z_k | a_{0:k}) with R_k = R / alpha_k
+    post_mean, post_cov, ll = kalman.update_step(mean, cov, a, C, R, alpha)
+    return FilterState(post_mean, post_cov, h, a, pred, pred_cov, A, B, C, ll)
+
+
 def filter_sequential(dynamics: LinearGaussianDynamics, a: Tensor, u: Tensor,
                       alpha: Optional[Tensor] = None) -> SequentialFiltered:
-    """Kalman filter with the dynamics network in the loop (eqs. 3, 4, 7, 9, 12).
+    """Kalman filter with the dynamics network in the loop (eqs. 3, 4, 7, 9, 12): :func:`filter_step`
+    over the frames.
 
     ``a (*b, T, Da)``, ``u (*b, T-1, Du)``, ``alpha (*b, T)`` or ``None`` (all ones; 0 drops a
     measurement exactly). Works for every plugin; for ``gru_filtered`` it is the only way.
@@ -294,26 +371,25 @@ def filter_sequential(dynamics: LinearGaussianDynamics, a: Tensor, u: Tensor,
     Dz = dynamics.z_dim
     a = a.expand(*batch, *a.shape[-2:])
     u = u.expand(*batch, *u.shape[-2:])
-    Q, R = dynamics.Q.to(a.dtype), dynamics.R.to(a.dtype)
-    mean = dynamics.init_mean.to(a.dtype).expand(*batch, Dz)
-    cov = dynamics.init_cov.to(a.dtype).expand(*batch, Dz, Dz)
-    C, h = dynamics.initial(batch)
+    noise = dynamics.Q.to(a.dtype), dynamics.R.to(a.dtype)
     a_steps, u_steps = a.unbind(-2), u.unbind(-2)
     alphas = (None,) * len(a_steps) if alpha is None else alpha.expand(*batch, -1).unbind(-1)
     out = {k: [] for k in ("means", "covs", "pred_means", "pred_covs", "ll", "A", "B", "C")}
+    state = None
     for k, a_k in enumerate(a_steps):
+        state = filter_step(dynamics, state, a_k, u_steps[k - 1] if k else None, alphas[k], noise)
         if k:
-            A, B, C, h = dynamics.step(mean, a_steps[k - 1], u_steps[k - 1], h)
-            mean, cov = kalman.predict_step(mean, cov, A, B, u_steps[k - 1], Q)
-            out["A"].append(A.expand(*batch, Dz, Dz))
-            out["B"].append(B.expand(*batch, *B.shape[-2:]))
-        out["pred_means"].append(mean)
-        out["pred_covs"].append(cov)
-        out["C"].append(C.expand(*batch, *C.shape[-2:]))
-        mean, cov, ll = kalman.update_step(mean, cov, a_k, C, R, alphas[k])
-        out["means"].append(mean)
-        out["covs"].append(cov)
-        out["ll"].append(ll)
+            out["A"].append(state.A.expand(*batch, Dz, Dz))
+            out["B"].append(state.B.expand(*batch, *state.B.shape[-2:]))
+            out["pred_means"].append(state.pred_mean)
+            out["pred_covs"].append(state.pred_cov)
+        else:  # frame 0 is predicted by the prior N(init_mean, init_cov)
+            out["pred_means"].append(dynamics.init_mean.to(a.dtype).expand(*batch, Dz))
+            out["pred_covs"].append(dynamics.init_cov.to(a.dtype).expand(*batch, Dz, Dz))
+        out["C"].append(state.C.expand(*batch, *state.C.shape[-2:]))
+        out["means"].append(state.mean)
+        out["covs"].append(state.cov)
+        out["ll"].append(state.log_lik)
 
     def stack(key: str, dim: int, empty: tuple) -> Tensor:
         # T = 1 has no transitions: an empty (*b, 0, ...) stack
@@ -324,7 +400,15 @@ def filter_sequential(dynamics: LinearGaussianDynamics, a: Tensor, u: Tensor,
                               stack("covs", -3, ()), stack("pred_means", -2, ()),
                               stack("pred_covs", -3, ()), stack("A", -3, (*batch, 0, Dz, Dz)),
                               stack("B", -3, (*batch, 0, Dz, Du)), stack("C", -3, ()),
-                              DynamicsState(h, a_steps[-1]))
+                              DynamicsState(state.h, a_steps[-1]))
+
+
+def smooth_sequential(dynamics: LinearGaussianDynamics, filtered: SequentialFiltered,
+                      u: Tensor) -> kalman.Smoothed:
+    """RTS smoother ``p(z_k | a_{1:T}, u)`` (Särkkä Thm. 8.2) of a :func:`filter_sequential`
+    result, with the matrices that filter chose."""
+    params = dynamics.params(filtered.A, filtered.B, filtered.C)
+    return kalman.smooth(params, kalman.Filtered(*filtered[:5]), u)
 
 
 def _predict_mean(mean: Tensor, A: Tensor, B: Tensor, u: Tensor, batch: torch.Size) -> Tensor:

@@ -28,6 +28,7 @@ import base64
 import dataclasses
 import io
 import json
+import math
 import os
 import struct
 import warnings
@@ -49,6 +50,10 @@ __all__ = [
     "CORRUPTION_TOPIC",
     "STATE_TOPIC",
     "ACTION_TOPIC",
+    "LATENT_TOPIC",
+    "ALPHA_TOPIC",
+    "PLAN_TOPIC",
+    "jsonable",
 ]
 
 IMAGE_TOPIC = "/camera/image"
@@ -56,6 +61,10 @@ CLEAN_IMAGE_TOPIC = "/camera/image_clean"
 CORRUPTION_TOPIC = "/camera/corruption"
 STATE_TOPIC = "/state"
 ACTION_TOPIC = "/action"
+# written by the controller (lgssm_ppl.control.MPCPolicy), read back by lgssm replay
+LATENT_TOPIC = "/latent"
+ALPHA_TOPIC = "/alpha"
+PLAN_TOPIC = "/mpc/plan"
 _MAGIC = b"\x89MCAP0\r\n"
 _PART = ".part"
 
@@ -118,15 +127,17 @@ def _infer_schema(value: Any) -> dict:
     raise ValueError(f"cannot log a {type(value).__name__} as JSON: {value!r}")
 
 
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, np.generic):
-        return value.item()
+def jsonable(value: Any, nonfinite_as_str: bool = False) -> Any:
+    """Numpy (or torch) arrays and scalars, tuples and dicts with any keys as plain JSON values;
+    with ``nonfinite_as_str`` NaN and infinities become strings (strict JSON has none)."""
+    if hasattr(value, "tolist"):
+        value = value.tolist()
     if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
+        return {str(k): jsonable(v, nonfinite_as_str) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
+        return [jsonable(v, nonfinite_as_str) for v in value]
+    if nonfinite_as_str and isinstance(value, float) and not math.isfinite(value):
+        return str(value)
     return value
 
 
@@ -154,7 +165,7 @@ class EpisodeWriter:
         self._writer = Writer(self._file, chunk_size=4 << 20, enable_data_crcs=True)
         self._writer.start(profile="", library="lgssm-ppl")
         self._channels: dict[str, int] = {}
-        self._writer.add_metadata("episode", {str(k): json.dumps(_jsonable(v)) for k, v in metadata.items()})
+        self._writer.add_metadata("episode", {str(k): json.dumps(jsonable(v)) for k, v in metadata.items()})
         self._writer.flush()
         self._closed = False
 
@@ -186,7 +197,7 @@ class EpisodeWriter:
         """
         if not isinstance(payload, dict):
             raise ValueError(f"payload for {topic!r} must be a dict, got {type(payload).__name__}")
-        payload = _jsonable(payload)
+        payload = jsonable(payload)
         if topic not in self._channels:
             schema = schema or _infer_schema(payload)
             self._channel(topic, "lgssm_ppl" + topic.replace("/", "."), schema)

@@ -14,25 +14,14 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from lgssm_ppl._atomic import atomic_write_text
+from lgssm_ppl.mcap_log import jsonable
 
-__all__ = ["make_section", "write_section", "read_sections", "write_report", "markdown_table", "atomic_write_text"]
+__all__ = ["make_section", "write_section", "read_sections", "write_report", "markdown_table", "print_table",
+           "cell", "atomic_write_text"]
 
 RESULTS_DIR = "results"
 REPORT_NAME = "report.md"
 _SECTION_KEYS = {"name", "title", "order", "text", "tables", "figures", "data"}
-
-
-def _jsonable(value: Any) -> Any:
-    """Numpy scalars/arrays and tuples as plain JSON values; NaN/inf as strings (JSON has none)."""
-    if hasattr(value, "tolist"):
-        value = value.tolist()
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, float) and not math.isfinite(value):
-        return str(value)
-    return value
 
 
 def make_section(
@@ -54,8 +43,8 @@ def make_section(
             raise ValueError(f"section {name!r}: a figure is {{'path', 'caption'}}, got {fig}")
         if Path(fig["path"]).is_absolute():
             raise ValueError(f"section {name!r}: figure paths are relative to the run, got {fig['path']}")
-    return _jsonable(dict(name=name, title=title, order=int(order), text=text, tables=list(tables),
-                          figures=list(figures), data=data))
+    return jsonable(dict(name=name, title=title, order=int(order), text=text, tables=list(tables),
+                         figures=list(figures), data=data), nonfinite_as_str=True)
 
 
 def write_section(run_dir, name: str, title: str, order: int = 50, text: str = "",
@@ -108,7 +97,8 @@ def read_sections(run_dir) -> list[dict]:
     return sorted(sections, key=lambda s: (s.get("order", 50), s["name"]))
 
 
-def _cell(v: Any) -> str:
+def cell(v: Any) -> str:
+    """A table cell as text: floats to 4 significant digits, ``None`` as a dash, booleans yes/no."""
     if isinstance(v, bool) or v is None:
         return "–" if v is None else ("yes" if v else "no")
     if isinstance(v, int):
@@ -122,10 +112,17 @@ def _cell(v: Any) -> str:
 
 def markdown_table(columns: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
     """A GitHub-flavoured Markdown table; floats to 4 significant digits."""
-    head = "| " + " | ".join(_cell(c) for c in columns) + " |"
+    head = "| " + " | ".join(cell(c) for c in columns) + " |"
     rule = "|" + "|".join("---" for _ in columns) + "|"
-    body = ["| " + " | ".join(_cell(v) for v in row) + " |" for row in rows]
+    body = ["| " + " | ".join(cell(v) for v in row) + " |" for row in rows]
     return "\n".join([head, rule, *body])
+
+
+def print_table(table: dict) -> None:
+    """Print a section table (``{"columns", "rows"}``) as Markdown after a blank line, as the
+    ``demo`` and ``evaluate`` commands show their headline numbers."""
+    print()
+    print(markdown_table(table["columns"], table["rows"]))
 
 
 def _inventory(run_dir: Path) -> list[str]:

@@ -1,4 +1,4 @@
-"""Closed-loop latent MPC (lgssm_ppl/control.py) on the real pendulum task, real MCAP logs,
+"""Closed-loop latent MPC (lgssm_ppl/control.py, closed_loop.py, control_cli.py) on the real pendulum task, real MCAP logs,
 real OSQP solves, with small randomly initialised models (the smoke recipe's sizes)."""
 import dataclasses
 import hashlib
@@ -11,10 +11,13 @@ import torch
 from filterpy.kalman import KalmanFilter
 
 from lgssm_ppl import kalman
+from lgssm_ppl.checkpoint import save_checkpoint
 from lgssm_ppl.cli import main
-from lgssm_ppl.control import (MPCPolicy, cost_spec, filter_step, goal_images, mpc_config_for,
-                               run_control_experiment, tracking_cost)
+from lgssm_ppl.closed_loop import run_control_experiment
+from lgssm_ppl.control import MPCPolicy, goal_images, mpc_config_for
+from lgssm_ppl.dynamics import filter_step
 from lgssm_ppl.mcap_log import read_episode
+from lgssm_ppl.metrics import cost_spec, tracking_cost
 from lgssm_ppl.model import LatentDynamicsModel
 from lgssm_ppl.mpc import LatentMPC
 from lgssm_ppl.plugins import TASKS
@@ -22,7 +25,6 @@ from lgssm_ppl.recipes.smoke import CONFIG as SMOKE
 from lgssm_ppl.rollout import run_episode
 from lgssm_ppl.tasks.base import ActionClipWarning
 from lgssm_ppl.tasks.corruptions import Corruption
-from lgssm_ppl.checkpoint import save_checkpoint
 
 L_TRAIN = 40.0
 
@@ -456,7 +458,7 @@ def test_cli_experiment_table(checkpoint, tmp_path, capsys):
     finally:
         torch.set_num_threads(threads)
     assert "N_oxD pairs" in capsys.readouterr().err
-    from lgssm_ppl.control import format_experiment
+    from lgssm_ppl.control_cli import format_experiment
 
     rows = [{"N_o": 1, "D": 2, "use_alpha": flag, "cost": cost, "hold_cost": hold}
             for flag, cost, hold in ((True, 1.0, 5.0), (False, 3.0, 5.0), (True, 4.0, 7.0),

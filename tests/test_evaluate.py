@@ -1,4 +1,4 @@
-"""Tests for lgssm_ppl.evaluate on a tiny trained pendulum model (the replay tests' fixture)."""
+"""Tests for lgssm_ppl.evaluation.evaluate on a tiny trained pendulum model (the replay tests' fixture)."""
 from __future__ import annotations
 
 import importlib
@@ -7,20 +7,19 @@ import shutil
 
 import pytest
 import torch
-from test_replay import tiny_run
 
 from lgssm_ppl.cli import main
-from lgssm_ppl.experiments import CONDITIONS
+from lgssm_ppl.evaluation.prediction import CONDITIONS
 
 # the module, not the function of the same name that lgssm_ppl re-exports
-ev = importlib.import_module("lgssm_ppl.evaluate")
+ev = importlib.import_module("lgssm_ppl.evaluation.evaluate")
 
 KEYS = {"checkpoint", "step", "L_train", "calibrated", "data_dir", "split", "episodes", "horizon", "skipped_short",
         "prediction", "auc", "out_dir", "seconds"}
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory):
+def run(tmp_path_factory, tiny_run):
     root = tmp_path_factory.mktemp("tiny-eval")
     return {"root": root, "ckpt": tiny_run(root)}  # 8 episodes of 26 frames, 2 held out
 
@@ -68,7 +67,7 @@ def test_evaluate_writes_every_promised_file_on_the_validation_split(run, capsys
     assert names(used) == names(val.files[i] for i in val.episodes) and data["episodes"] == 2
 
 
-def test_evaluate_calibrates_a_copy_of_an_uncalibrated_checkpoint_into_its_folder(run, capsys):
+def test_evaluate_measures_L_train_of_an_uncalibrated_checkpoint_without_rewriting_it(run, capsys):
     from lgssm_ppl.checkpoint import load_checkpoint
 
     ckpt = _variant(run["ckpt"], run["root"] / "uncalibrated", lambda s: s.update(L_train=None))
@@ -76,7 +75,7 @@ def test_evaluate_calibrates_a_copy_of_an_uncalibrated_checkpoint_into_its_folde
     stale.parent.mkdir(parents=True, exist_ok=True)
     stale.write_text("{}")
     assert main(["evaluate", str(ckpt), "--no-latent", "--episodes", "2", "--seed", "3"]) == 0
-    assert "has no calibrated L̄_train; calibrating a copy" in capsys.readouterr().err
+    assert "has no calibrated L̄_train; measuring it on the training split" in capsys.readouterr().err
     data = json.loads((ckpt.parent / "results" / "evaluate.json").read_text())["data"]
     # same weights, same training split: the trained run's own L̄_train
     L_ref = load_checkpoint(run["ckpt"])[1]["L_train"]

@@ -1,42 +1,23 @@
-"""Tests for lgssm_ppl.replay on a tiny trained pendulum model and real collection/control logs."""
+"""Tests for lgssm_ppl.evaluation.replay on a tiny trained pendulum model and real collection/control logs."""
 from __future__ import annotations
 
 import json
 
 import numpy as np
 import pytest
-import torch
 
-from lgssm_ppl import replay as rp
+from lgssm_ppl.evaluation import replay as rp
 from lgssm_ppl.cli import main
 from lgssm_ppl.mcap_log import read_episode
 
-SIZE = 16
+SIZE = 16  # the tiny_run fixture's frames (tests/conftest.py)
 # an obstruction covering a large part of the 16-px frame, so α must notice it
 BIG_OBSTRUCTION = dict(min_side=6, max_side=10, max_offset=6)
 
 
-def tiny_run(root):
-    """Train a tiny MLP model on 16-px pendulum frames for 30 steps (a few seconds)."""
-    from lgssm_ppl.config import DataConfig, RunConfig, TrainConfig
-    from lgssm_ppl.config import ModelConfig
-    from lgssm_ppl.train import train_model
-
-    torch.set_num_threads(1)
-    cfg = RunConfig(
-        name="tiny",
-        model=ModelConfig(image_size=SIZE, encoder="mlp", decoder="mlp", rnn_hidden=16, num_bases=3,
-                          conv_bf16=False),
-        data=DataConfig(episodes=8, frames=26, window=8, stride=4, image_size=SIZE, val_fraction=0.25),
-        train=TrainConfig(max_steps=30, batch_size=8, lr=3e-3, log_every=10, eval_every=30,
-                          checkpoint_every=30, val_size=8),
-    )
-    return train_model(cfg, out_dir=root, progress=False)["checkpoint"]
-
-
 @pytest.fixture(scope="module")
-def run(tmp_path_factory):
-    from lgssm_ppl.control import run_control
+def run(tmp_path_factory, tiny_run):
+    from lgssm_ppl.closed_loop import run_control
     from lgssm_ppl.rollout import collect
     from lgssm_ppl.tasks.corruptions import Corruption
 
@@ -69,7 +50,7 @@ def test_replay_collection_logs_with_and_without_alpha(run):
 
 
 def test_replay_control_log_agrees_with_the_controller(run):
-    from lgssm_ppl.control import cost_spec
+    from lgssm_ppl.metrics import cost_spec
 
     (row,) = run["control_rows"]
     ep = read_episode(row["path"])

@@ -1,0 +1,253 @@
+"""Closed-loop control episodes and the experiment of section IV-B, run in the simulator and
+logged to MCAP.
+
+Episodes run through :func:`lgssm_ppl.rollout.run_episode` with an :class:`~lgssm_ppl.control.MPCPolicy`,
+so a control log has the same schema as a collected one plus ``/latent``, ``/alpha`` and
+``/mpc/plan``; each episode's metadata names the checkpoint by its SHA-256. The tracking cost
+``sum_k ||q_goal - q_k||^2`` (section IV-B) is computed from the logged ground truth
+(:mod:`lgssm_ppl.evaluation.control`).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from typing import Optional, Sequence
+
+import numpy as np
+
+from lgssm_ppl._atomic import atomic_write_text
+from lgssm_ppl.checkpoint import file_sha256, load_checkpoint
+from lgssm_ppl.control import MPCPolicy, goal_images, mpc_config_for
+from lgssm_ppl.control_settings import (DEFAULT_CLASSES, DEFAULT_COST, DEFAULT_GOAL_FRAMES,
+                                        DEFAULT_STEPS)
+from lgssm_ppl.evaluation.control import control_costs, episode_summary, record_control
+from lgssm_ppl.evaluation.episodes import load_episodes
+from lgssm_ppl.mcap_log import PLAN_TOPIC
+from lgssm_ppl.metrics import cost_spec
+
+__all__ = ["goal_state_for", "run_control", "run_control_experiment"]
+
+
+def _load(ckpt: str | os.PathLike, task_name: str):
+    """``(model, L_train or None, meta)`` from a checkpoint trained on ``task_name``."""
+    if not os.path.isfile(ckpt):
+        raise FileNotFoundError(f"no checkpoint {os.fspath(ckpt)}")
+    model, meta = load_checkpoint(ckpt)
+    trained_on = _checkpoint_task(meta)
+    if trained_on is not None and trained_on != task_name:
+        raise ValueError(f"checkpoint {os.fspath(ckpt)} was trained on task {trained_on!r}, not "
+                         f"{task_name!r}; pass --task {trained_on} or another checkpoint")
+    L_train = meta.get("L_train")
+    return model, (None if L_train is None else float(L_train)), meta
+
+
+def _checkpoint_task(meta: dict) -> Optional[str]:
+    """The task a checkpoint's run config collected its data from (``meta["config"]`` is a
+    :class:`lgssm_ppl.config.RunConfig`)."""
+    return getattr(getattr(meta.get("config"), "data", None), "task", None)
+
+
+def goal_state_for(task, goal) -> np.ndarray:
+    """A full ground-truth goal state from ``None`` (the task's default), a full state, or the
+    positions only (velocities zero)."""
+    if goal is None:
+        return np.asarray(task.goal_state(), dtype=np.float64)
+    goal = np.asarray(goal, dtype=np.float64).reshape(-1)
+    dims, _ = cost_spec(task.name, task.state_names)
+    n = len(task.state_names)
+    if goal.shape == (n,):
+        return goal
+    if goal.shape == (len(dims),):
+        full = np.zeros(n)
+        full[dims] = goal
+        return full
+    raise ValueError(f"goal for task {task.name!r}: expected {n} values "
+                     f"({', '.join(task.state_names)}) or {len(dims)} positions, got {goal.size}")
+
+
+def _episode_metadata(policy: MPCPolicy, ckpt_hash: str, ckpt_path: str, goal: np.ndarray,
+                      goal_frames: int, extra: dict) -> dict:
+    return {
+        "checkpoint_sha256": ckpt_hash,
+        "checkpoint": os.fspath(ckpt_path),
+        "use_alpha": policy.use_alpha,
+        "L_train": policy.L_train,
+        "history": policy.history,
+        "cost": policy.cost,
+        "goal_state": goal.tolist(),
+        "goal_frames": int(goal_frames),
+        "z_goal": policy.z_goal.tolist(),
+        "mpc_config": dataclasses.asdict(policy.config),
+        "novelty": policy.model.config.novelty,
+        **extra,
+    }
+
+
+class _Recorder:
+    """Wraps a policy to keep the ``/mpc/plan`` payloads of an episode for the summary."""
+
+    def __init__(self, policy: MPCPolicy):
+        self.policy, self.name, self.plans = policy, policy.name, []
+
+    def reset(self, task) -> None:
+        self.plans = []
+        self.policy.reset(task)
+
+    def act(self, k, image_seen, clean_image):
+        u, extra = self.policy.act(k, image_seen, clean_image)
+        if PLAN_TOPIC in extra:
+            self.plans.append(extra[PLAN_TOPIC])
+        return u, extra
+
+
+def _run_one(task, recorder: _Recorder, goal: np.ndarray, goal_frames: int, steps: int,
+             path: str, seed: int, corruption, start_state, checkpoint: tuple[str, str],
+             extra: dict) -> dict:
+    """One logged episode from ``start_state`` to ``goal``; its summary row.
+    ``checkpoint`` is ``(path, sha256)``, ``extra`` more metadata keys."""
+    from lgssm_ppl.rollout import run_episode
+
+    recorder.policy.set_goal(goal_images(task, goal, goal_frames))
+    metadata = _episode_metadata(recorder.policy, checkpoint[1], checkpoint[0], goal,
+                                 goal_frames, extra)
+    # steps controls: steps + 1 frames (the last frame shows where the last control led)
+    rollout = run_episode(task, recorder, steps + 1, path, seed, corruption,
+                          start_state=start_state, metadata=metadata)
+    return episode_summary(rollout, task, goal, recorder.plans)
+
+
+def run_control(ckpt: str | os.PathLike, task_name: str, out_dir: str | os.PathLike,
+                episodes: Optional[int] = None, steps: int = DEFAULT_STEPS, seed: int = 0,
+                goal=None, corruption=None, use_alpha: bool = True, history: int = 1,
+                cost: str = DEFAULT_COST,
+                goal_frames: int = DEFAULT_GOAL_FRAMES, mpc_overrides: Optional[dict] = None,
+                task_options: Optional[dict] = None, progress: bool = True,
+                offset_free: float = 0.0) -> list[dict]:
+    """Closed-loop episodes logged to ``out_dir/control/episode_NNNNN.mcap``.
+
+    Episode ``i`` has seed ``seed + i`` (corruption schedule; random start for tasks without
+    ``start_configurations()``) and, where the task has them, starts from start configuration
+    ``i mod 6`` (section IV-B).
+
+    Returns:
+        one row per episode: ``path, start, cost`` (tracking cost), ``final_error``
+        (``||q_goal - q_K||``), ``plans``, ``converged`` (fraction), ``step_ms`` (median).
+    """
+    from tqdm import tqdm
+
+    from lgssm_ppl.plugins import TASKS
+    from lgssm_ppl.rollout import episode_path
+
+    model, L_train, _ = _load(ckpt, task_name)
+    ckpt_hash = file_sha256(ckpt)
+    task = TASKS.create(task_name, image_size=model.config.image_size, **(task_options or {}))
+    try:
+        starts = task.start_configurations() if hasattr(task, "start_configurations") else None
+        if episodes is None:
+            episodes = len(starts) if starts is not None else 1
+        if episodes < 1 or steps < 1:
+            raise ValueError(f"need episodes >= 1 and steps >= 1, got {episodes} and {steps}")
+        goal = goal_state_for(task, goal)
+        policy = MPCPolicy(model, L_train, mpc_config_for(task, **(mpc_overrides or {})),
+                           use_alpha=use_alpha, history=history, cost=cost,
+                           offset_free=offset_free)
+        recorder = _Recorder(policy)
+        out = os.path.join(os.fspath(out_dir), "control")
+        rows = []
+        for i in tqdm(range(episodes), desc=f"control {task_name}", unit="ep",
+                      disable=not progress):
+            start = None if starts is None else starts[i % len(starts)]
+            meta = {"episode": i, "trial": None if starts is None else i % len(starts)}
+            row = _run_one(task, recorder, goal, goal_frames, steps, episode_path(out, i),
+                           seed + i, corruption, start, (os.fspath(ckpt), ckpt_hash), meta)
+            rows.append({"episode": i, "start": None if start is None else start.tolist(), **row})
+    finally:
+        task.close()
+    return rows
+
+
+def run_control_experiment(ckpt: str | os.PathLike, task: str = "ur10",
+                           trials: Optional[np.ndarray] = None,
+                           occlusion_classes: Sequence[tuple[int, int]] = DEFAULT_CLASSES,
+                           repeats: int = 5, out_dir: str | os.PathLike = "logs/control_experiment",
+                           seed: int = 0, steps: int = DEFAULT_STEPS, goal=None,
+                           kind: str = "obstruction", history: int = 1, cost: str = DEFAULT_COST,
+                           goal_frames: int = DEFAULT_GOAL_FRAMES,
+                           mpc_overrides: Optional[dict] = None, progress: bool = True,
+                           offset_free: float = 0.0) -> list[dict]:
+    """The ablation of section IV-B: every trial x occlusion class x repeat, with and without
+    alpha, under the same seed (so the same corruption schedule and rectangles).
+
+    Args:
+        ckpt: checkpoint path (with its alpha calibration ``L_train``).
+        task: task name.
+        trials: start states ``(N, Ds)``; default the task's ``start_configurations()``.
+        occlusion_classes: ``(N_o, D)`` pairs: ``N_o`` occurrences of ``D`` consecutive frames.
+        repeats: runs per trial and class (each a different seed).
+        out_dir: MCAPs go to ``out_dir/control/trial{t}_No{N_o}_D{D}_rep{r}_{with|without}.mcap``,
+            the table to ``out_dir/control/experiment.json``, the box plots (fig. 6) to
+            ``out_dir/figures/tracking_costs.png`` and the report section to
+            ``out_dir/results/control.json`` (``lgssm report out_dir`` renders it).
+        seed: base seed; run ``(t, class, r)`` uses a seed derived from ``(seed, t, class, r)``.
+        kind: corruption kind (:data:`lgssm_ppl.tasks.corruptions.KINDS`).
+
+    Returns:
+        one row per run: ``trial, N_o, D, repeat, seed, use_alpha, cost, final_error, path, ...``.
+    """
+    from tqdm import tqdm
+
+    from lgssm_ppl.plugins import TASKS
+    from lgssm_ppl.tasks.corruptions import Corruption
+
+    if repeats < 1:
+        raise ValueError(f"repeats: expected >= 1, got {repeats}")
+    model, L_train, _ = _load(ckpt, task)
+    if L_train is None:
+        raise ValueError(f"checkpoint {os.fspath(ckpt)} has no alpha calibration (L_train); the "
+                         "experiment compares with and without alpha and needs it")
+    ckpt_hash = file_sha256(ckpt)
+    env = TASKS.create(task, image_size=model.config.image_size)
+    out = os.path.join(os.fspath(out_dir), "control")
+    rows = []
+    try:
+        trials = np.asarray(env.start_configurations() if trials is None else trials, float)
+        if trials.ndim != 2 or trials.shape[1] != len(env.state_names):
+            raise ValueError(f"trials: expected start states (N, {len(env.state_names)}), got "
+                             f"{trials.shape}")
+        goal = goal_state_for(env, goal)
+        config = mpc_config_for(env, **(mpc_overrides or {}))
+        recorders = {flag: _Recorder(MPCPolicy(model, L_train, config, use_alpha=flag,
+                                               history=history, cost=cost,
+                                               offset_free=offset_free))
+                     for flag in (True, False)}
+        jobs = [(t, c, r) for t in range(len(trials)) for c in range(len(occlusion_classes))
+                for r in range(repeats)]
+        bar = tqdm(total=2 * len(jobs), desc=f"control experiment {task}", unit="ep",
+                   disable=not progress)
+        for t, c, r in jobs:
+            N_o, D = occlusion_classes[c]
+            corruption = Corruption(kind=kind, N_o=int(N_o), D=int(D))
+            run_seed = int(np.random.SeedSequence([seed, t, c, r]).generate_state(1)[0])
+            for flag, recorder in recorders.items():
+                label = "with" if flag else "without"
+                path = os.path.join(out, f"trial{t}_No{N_o}_D{D}_rep{r}_{label}.mcap")
+                meta = {"trial": t, "repeat": r, "experiment": "control"}
+                row = _run_one(env, recorder, goal, goal_frames, steps, path, run_seed,
+                               corruption, trials[t], (os.fspath(ckpt), ckpt_hash), meta)
+                rows.append({"trial": t, "N_o": int(N_o), "D": int(D), "repeat": r,
+                             "seed": run_seed, "use_alpha": flag, **row})
+                bar.update(1)
+        bar.close()
+    finally:
+        env.close()
+    _write_json(os.path.join(out, "experiment.json"), {"checkpoint_sha256": ckpt_hash,
+                                                       "rows": rows})
+    # the box plots and report section, from the logs as written (what `lgssm replay` reads)
+    record_control(control_costs(load_episodes([r["path"] for r in rows], progress=False)),
+                   out_dir)
+    return rows
+
+
+def _write_json(path: str, obj) -> None:
+    atomic_write_text(path, json.dumps(obj, indent=1))

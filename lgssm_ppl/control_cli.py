@@ -1,0 +1,173 @@
+"""``lgssm control``: closed-loop latent MPC from images, and its printed tables.
+
+Kept apart from the controller so that ``lgssm --help`` does not import torch.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+from typing import Sequence
+
+import numpy as np
+
+from lgssm_ppl.control_settings import (COSTS, DEFAULT_CLASSES, DEFAULT_COST, DEFAULT_GOAL_FRAMES,
+                                        DEFAULT_HORIZON, DEFAULT_STEPS)
+
+__all__ = ["format_table", "format_experiment", "add_cli"]
+
+
+def _floats(text: str, what: str) -> list[float]:
+    try:
+        return [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise ValueError(f"{what}: expected comma-separated numbers, got {text!r}") from None
+
+
+def format_table(rows: Sequence[dict]) -> str:
+    """The per-episode table ``lgssm control`` prints."""
+    head = (f"{'episode':>7}  {'tracking cost':>13}  {'holding start':>13}  "
+            f"{'final |q_g-q|':>13}  {'closest (frame)':>15}  {'converged':>9}  "
+            f"{'step ms':>7}  file")
+    lines = [head]
+    for r in rows:
+        closest = f"{r['closest_error']:.4f} ({r['closest_step']})"
+        lines.append(f"{r['episode']:>7}  {r['cost']:>13.4f}  {r['hold_cost']:>13.4f}  "
+                     f"{r['final_error']:>13.4f}  {closest:>15}  {r['converged']:>9.2f}  "
+                     f"{r['step_ms']:>7.2f}  {os.path.basename(r['path'])}")
+    median = lambda key: np.median([r[key] for r in rows])  # noqa: E731
+    lines.append(f"{'median':>7}  {median('cost'):>13.4f}  {median('hold_cost'):>13.4f}  "
+                 f"{median('final_error'):>13.4f}  {median('closest_error'):>15.4f}")
+    return "\n".join(lines)
+
+
+def format_experiment(rows: Sequence[dict]) -> str:
+    """Median and mean tracking cost with and without alpha per occlusion class, how often the
+    run with alpha beat its paired run without (same trial, class, repeat and seed), and the
+    median cost of holding the start (the reference a controller must beat)."""
+    lines = [f"{'N_o':>3} {'D':>3} {'runs':>5}  {'median with':>11}  {'median without':>14}  "
+             f"{'mean with':>9}  {'mean without':>12}  {'with < without':>14}  "
+             f"{'holding start':>13}"]
+    for N_o, D in dict.fromkeys((r["N_o"], r["D"]) for r in rows):
+        with_, without = ([r["cost"] for r in rows if (r["N_o"], r["D"]) == (N_o, D)
+                           and r["use_alpha"] is flag] for flag in (True, False))
+        wins = np.mean(np.array(with_) < np.array(without))
+        hold = np.median([r["hold_cost"] for r in rows if (r["N_o"], r["D"]) == (N_o, D)])
+        lines.append(f"{N_o:>3} {D:>3} {len(with_):>5}  {np.median(with_):>11.4f}  "
+                     f"{np.median(without):>14.4f}  {np.mean(with_):>9.4f}  "
+                     f"{np.mean(without):>12.4f}  {wins:>14.2f}  {hold:>13.4f}")
+    return "\n".join(lines)
+
+
+def _classes(text: str) -> list[tuple[int, int]]:
+    try:
+        pairs = [tuple(int(v) for v in item.split("x")) for item in text.split(",") if item]
+    except ValueError:
+        pairs = []
+    if not pairs or any(len(p) != 2 for p in pairs):
+        raise ValueError(f"--classes: expected N_oxD pairs like '1x1,2x2', got {text!r}")
+    return pairs
+
+
+def _cli_control(args: argparse.Namespace) -> int:
+    import torch
+
+    from lgssm_ppl.closed_loop import run_control, run_control_experiment
+    from lgssm_ppl.tasks.corruptions import Corruption
+
+    if args.threads < 1:
+        raise ValueError(f"--threads: expected >= 1, got {args.threads}")
+    # Batch-one inference gains nothing from intra-op threads; extra threads only spin against
+    # the simulator and renderer (several times slower steps on a busy machine).
+    torch.set_num_threads(args.threads)
+    corruption = Corruption.parse(args.corrupt) if args.corrupt else None
+    overrides = {"backend": args.backend, "action_repeat": args.action_repeat,
+                 "max_iters": args.max_iters, "horizon": args.horizon}
+    if args.u_max is not None:
+        if not (np.isfinite(args.u_max) and args.u_max > 0):
+            raise ValueError(f"--u-max: expected a positive bound on |u|, got {args.u_max}")
+        overrides.update(u_min=-args.u_max, u_max=args.u_max)
+    out = args.out or os.path.dirname(os.path.abspath(args.checkpoint))
+    goal = None if args.goal in (None, "default") else _floats(args.goal, "--goal")
+    if args.experiment:
+        rows = run_control_experiment(
+            args.checkpoint, args.task, occlusion_classes=_classes(args.classes),
+            repeats=args.repeats, out_dir=out, seed=args.seed, steps=args.steps, goal=goal,
+            kind=corruption.kind if corruption else "obstruction", history=args.history,
+            cost=args.cost, goal_frames=args.goal_frames, mpc_overrides=overrides,
+            offset_free=args.offset_free)
+        print(format_experiment(rows))
+        return 0
+    rows = run_control(
+        args.checkpoint, args.task, out, episodes=args.episodes, steps=args.steps,
+        seed=args.seed, goal=goal, corruption=corruption, use_alpha=not args.no_alpha,
+        history=args.history, cost=args.cost, goal_frames=args.goal_frames,
+        mpc_overrides=overrides, offset_free=args.offset_free)
+    print(format_table(rows))
+    return 0
+
+
+def add_cli(subparsers) -> None:
+    p = subparsers.add_parser(
+        "control",
+        help="closed-loop latent MPC from images, logged to MCAP",
+        description="Run closed-loop episodes with the latent MPC of eq. 14 (section III-C): the "
+                    "controller sees only (optionally corrupted) images; each episode is logged "
+                    "to OUT/control/episode_NNNNN.mcap with /latent, /alpha and /mpc/plan, and "
+                    "the tracking cost sum_k ||q_goal - q_k||^2 is printed per episode.",
+    )
+    p.add_argument("checkpoint", help="checkpoint file (from lgssm train, with L_train)")
+    p.add_argument("--task", required=True, help="task the checkpoint was trained on (ur10, "
+                   "pendulum)")
+    p.add_argument("--goal", default=None, metavar="STATE",
+                   help="goal ground-truth state or positions, comma-separated (default: the "
+                        "task's goal_state())")
+    p.add_argument("--corrupt", default=None, metavar="SPEC",
+                   help="corrupt the images the controller sees, e.g. 'N_o=2,D=2' (obstruction) "
+                        "or 'kind=drop,N_o=1,D=3'")
+    p.add_argument("--no-alpha", action="store_true",
+                   help="weigh every measurement by 1 (the paper's 'without')")
+    p.add_argument("--episodes", type=int, default=None,
+                   help="episodes (default: one per start configuration, or 1)")
+    p.add_argument("--steps", type=int, default=DEFAULT_STEPS,
+                   help=f"control steps per episode (default {DEFAULT_STEPS}, section IV-B)")
+    p.add_argument("--out", default=None,
+                   help="output directory (default: the checkpoint's directory)")
+    p.add_argument("--seed", type=int, default=0, help="seed of episode 0 (default 0)")
+    p.add_argument("--backend", choices=("osqp", "cvxpy"), default="osqp",
+                   help="QP backend (default osqp, direct)")
+    p.add_argument("--horizon", type=int, default=DEFAULT_HORIZON,
+                   help=f"plan steps T (default {DEFAULT_HORIZON})")
+    p.add_argument("--action-repeat", type=int, default=1,
+                   help="environment steps each plan step holds its control (released "
+                        "controller: --horizon 3 --action-repeat 3; default 1)")
+    p.add_argument("--max-iters", type=int, default=10,
+                   help="re-linearisation rounds per plan (default 10)")
+    p.add_argument("--cost", choices=COSTS, default=DEFAULT_COST,
+                   help="eq. 14 on the measurement a = C_g z at the goal (default: it ignores "
+                        "latent directions the images do not determine) or on the latent z "
+                        "with Q_mpc = I (the paper's literal form)")
+    p.add_argument("--u-max", type=float, default=None, metavar="BOUND",
+                   help="plan within |u_j| <= BOUND, inside the task's bounds (default: the "
+                        "task's bounds); e.g. the speeds the training data explored")
+    p.add_argument("--offset-free", type=float, default=0.0, metavar="GAIN",
+                   help="offset-free MPC: add the filter's averaged corrections (weight GAIN "
+                        "in (0, 1], each frame's also by its alpha) to the plan's model, so a "
+                        "drift the model predicts at rest is not steered against (default 0: "
+                        "off, the paper's controller)")
+    p.add_argument("--history", type=int, default=1,
+                   help="frames filtered before the first plan, T_i (default 1)")
+    p.add_argument("--goal-frames", type=int, default=DEFAULT_GOAL_FRAMES,
+                   help=f"goal images filtered for the goal latent, T_g (default "
+                        f"{DEFAULT_GOAL_FRAMES})")
+    p.add_argument("--experiment", action="store_true",
+                   help="run the section IV-B ablation instead: every start configuration x "
+                        "occlusion class x repeat, with and without alpha under one seed (the "
+                        "corruption kind comes from --corrupt, default obstruction)")
+    classes = ",".join(f"{n}x{d}" for n, d in DEFAULT_CLASSES)
+    p.add_argument("--classes", default=classes, metavar="N_OxD,...",
+                   help=f"occlusion classes for --experiment (default {classes})")
+    p.add_argument("--repeats", type=int, default=5,
+                   help="runs per trial and class for --experiment (default 5)")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch threads (default 1: fastest for one image per step)")
+    p.set_defaults(func=_cli_control)

@@ -1,0 +1,108 @@
+"""Scoring closed-loop control (section IV-B): tracking costs from logged ground truth, per run and
+per occlusion class; the box plots and report section.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+from lgssm_ppl.metrics import cost_spec, tracking_cost
+
+__all__ = ["goal_state_of", "tracking_cost_from_log", "episode_summary", "control_costs",
+           "record_control"]
+
+
+def goal_state_of(metadata: dict):
+    """The ground-truth goal state a control log's metadata records (``None`` for other logs)."""
+    goal = metadata.get("goal_state")
+    return None if goal is None else np.asarray(goal, dtype=np.float64)
+
+
+def tracking_cost_from_log(episode) -> float | None:
+    """``Σ_k ||q_goal - q_k||²`` over the logged frames (section IV-B), ``None`` without a goal.
+
+    ``q`` are the position entries of ``/state`` (:func:`lgssm_ppl.metrics.cost_spec`), wrapped
+    angles compared the short way round, exactly as the control run scored itself.
+    """
+    goal = goal_state_of(episode.metadata)
+    if goal is None:
+        return None
+    names = episode.metadata.get("state_names", [f"s{i}" for i in range(episode.states.shape[-1])])
+    dims, periodic = cost_spec(str(episode.metadata.get("task")), names)
+    return float(tracking_cost(episode.states, goal, dims, periodic))
+
+
+def episode_summary(rollout, task, goal: np.ndarray, plans: Sequence[dict]) -> dict:
+    """The row ``lgssm control`` prints for one closed-loop episode: its tracking cost, the cost of
+    holding the start (the reference a controller must beat), the final and closest distances to
+    the goal, and the plans' convergence and median step time (``plans``: its ``/mpc/plan``
+    payloads)."""
+    dims, periodic = cost_spec(task.name, task.state_names)
+    converged = [p["converged"] for p in plans]
+    states = np.asarray(rollout.states)
+    # per-frame distances ||q_g - q_k||, as tracking_cost measures them
+    errors = np.sqrt(tracking_cost(states[:, None], goal, dims, periodic))
+    # the reference a controller must beat: the cost of holding the start for every frame
+    hold = np.repeat(states[:1], len(states), axis=0)
+    return {
+        "path": rollout.path,
+        "cost": float(tracking_cost(states, goal, dims, periodic)),
+        "hold_cost": float(tracking_cost(hold, goal, dims, periodic)),
+        "final_error": float(errors[-1]),
+        "closest_error": float(errors.min()),
+        "closest_step": int(errors.argmin()),
+        "plans": len(plans),
+        "converged": float(np.mean(converged)) if converged else float("nan"),
+        "step_ms": float(np.median([p["timing_ms"]["step"] for p in plans])) if plans else
+        float("nan"),
+    }
+
+
+def control_costs(episodes: Sequence) -> dict:
+    """Tracking costs of closed-loop control logs (section IV-B), from the logged ground truth.
+
+    Args:
+        episodes: control-log :class:`~lgssm_ppl.mcap_log.Episode` s (metadata with
+            ``goal_state``, ``use_alpha``, ``trial`` and the ``corruption`` schedule).
+
+    Returns:
+        ``(trial, "N_o=…, D=…", use_alpha) -> [cost, ...]`` over the repeats.
+    """
+    costs: dict = {}
+    for ep in episodes:
+        m = ep.metadata
+        cost = tracking_cost_from_log(ep)
+        if cost is None or "use_alpha" not in m:
+            raise ValueError(f"{ep.path} is not a control log (no goal_state / use_alpha in its metadata)")
+        c = m.get("corruption") or {}
+        label = "clean" if not c else f"N_o={c.get('N_o')}, D={c.get('D')}"
+        costs.setdefault((int(m.get("trial", 0)), label, bool(m["use_alpha"])), []).append(cost)
+    return costs
+
+
+def record_control(costs: dict, run_dir, order: int = 40):
+    """Draw the tracking-cost box plots and write the ``control`` report section."""
+    from pathlib import Path
+
+    from lgssm_ppl import plots
+    from lgssm_ppl.report import write_section
+
+    run_dir = Path(run_dir)
+    plots.plot_tracking_costs(costs, run_dir / "figures" / "tracking_costs.png")
+    rows = []
+    for cls in sorted({k[1] for k in costs}):
+        w = [v for k, vs in costs.items() if k[1] == cls and k[2] for v in vs]
+        wo = [v for k, vs in costs.items() if k[1] == cls and not k[2] for v in vs]
+        rows.append([cls, len(w), float(np.mean(w)) if w else None, float(np.std(w)) if w else None,
+                     float(np.mean(wo)) if wo else None, float(np.std(wo)) if wo else None,
+                     (bool(np.mean(w) < np.mean(wo)) if w and wo else None)])
+    return write_section(
+        run_dir, "control", "Closed-loop control under occlusions (IV-B)", order=order,
+        text="Cumulative squared joint tracking error from the logged ground truth, per occlusion class, "
+             "with and without α under the same seeds.",
+        tables=[{"caption": "Tracking cost per occlusion class", "columns":
+                 ["occlusion class", "runs", "with α mean", "with α sd", "without α mean", "without α sd",
+                  "with α lower"], "rows": rows}],
+        figures=[{"path": "figures/tracking_costs.png", "caption": "Tracking costs (cf. fig. 6)"}],
+        data={"costs": [[t, c, a, v] for (t, c, a), v in costs.items()]})

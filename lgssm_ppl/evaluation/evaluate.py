@@ -1,0 +1,305 @@
+"""``lgssm evaluate CKPT``: section IV's experiments on an existing checkpoint and its episodes.
+
+For a trained run (``lgssm train``, e.g. ``logs/pendulum/run3/checkpoint.pt``) it
+
+1. loads the checkpoint and its ``L̄_train`` (eq. 13); if the run left it unset (a run still
+   training, or stopped by its time budget) it measures it on the loaded weights and leaves the
+   file alone;
+2. picks the validation episodes of the checkpoint's own split (:func:`split_episodes` with the
+   config's ``data.val_fraction`` and ``data.split_seed``, as training did), or every episode
+   of a separate held-out folder (``--split all``), keeping those long enough to predict;
+3. runs the prediction experiment with and without α from corrupted initial frames, the
+   latent-structure figures and the OOD ROC AUC of α per corruption (:func:`run_experiments`,
+   shared with ``lgssm demo``);
+4. writes ``RUN_DIR/figures/*.png``, ``RUN_DIR/results/*.json`` and ``RUN_DIR/report.md``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Sequence
+
+__all__ = ["evaluate", "run_experiments", "headline_rows", "headline_table", "obstruction_options",
+           "select_episodes", "EVALUATE_FILES", "LATENT_FILES"]
+
+# Files every evaluation writes, relative to its run folder (the test checks them all);
+# ``--no-latent`` leaves out the latent ones.
+LATENT_FILES = ("figures/latent_space.png", "figures/predicted_latents.png", "figures/measurements.png",
+                "results/latent.json")
+EVALUATE_FILES = (
+    "figures/prediction_strip.png",
+    "figures/prediction_mse.png",
+    "figures/alpha_hist.png",
+    "results/prediction.json",
+    "results/ood.json",
+    "results/evaluate.json",
+    "report.md",
+    *LATENT_FILES,
+)
+_REFERENCE_SIZE = 64  # the released code's obstruction geometry is for 64-px frames
+
+
+def obstruction_options(image_size: int) -> dict:
+    """The default obstruction geometry (sides 12-47 px, offsets 0-23 px on 64-px frames, from
+    the released code) scaled to ``image_size``-px frames, so a rectangle covers the same
+    fraction of the view; ``{}`` (the defaults) at 64 px."""
+    from lgssm_ppl.tasks.corruptions import Corruption
+
+    if image_size == _REFERENCE_SIZE:
+        return {}
+    ref = Corruption()
+    scale = image_size / _REFERENCE_SIZE
+    return {"min_side": max(1, int(ref.min_side * scale)), "max_side": max(1, int(ref.max_side * scale)),
+            "max_offset": int(ref.max_offset * scale)}
+
+
+def run_experiments(model, L_train: float, episodes: Sequence, run_dir, config, latent: bool = True,
+                    progress: bool = True):
+    """The prediction experiment, the latent structure (optional) and the OOD AUC of α on
+    ``episodes``, each drawn into ``run_dir/figures`` and written as a report section.
+
+    Args:
+        model: a trained :class:`~lgssm_ppl.model.LatentDynamicsModel`.
+        L_train: its calibrated ``L̄_train`` (eq. 13).
+        episodes: held-out :class:`~lgssm_ppl.mcap_log.Episode` s with at least
+            ``config.n_init + config.horizon`` frames.
+        config: :class:`~lgssm_ppl.evaluation.prediction.PredictionConfig`; its ``seed`` and ``options``
+            (corruption geometry) serve the latent and OOD experiments too.
+
+    Returns:
+        ``(PredictionResult, OODResult)``.
+    """
+    import torch
+
+    from lgssm_ppl.evaluation import latent as lat
+    from lgssm_ppl.evaluation import ood as od
+    from lgssm_ppl.evaluation import prediction as pr
+
+    torch.manual_seed(config.seed)
+    options = config.corruption_options()
+    prediction = pr.run_prediction_experiment(model, L_train, episodes, config, progress=progress)
+    pr.record_prediction(prediction, run_dir)
+    if latent:
+        lat.record_latent_structure(lat.latent_structure(model, L_train, episodes, n_init=config.n_init,
+                                                       horizon=config.horizon, seed=config.seed,
+                                                       options=options, progress=progress), run_dir)
+    else:
+        # an earlier run's latent results would otherwise appear in this run's report
+        for rel in LATENT_FILES:
+            Path(run_dir, rel).unlink(missing_ok=True)
+    ood = od.ood_detection(model, L_train, episodes, seed=config.seed, options=options, progress=progress)
+    od.record_ood(ood, run_dir)
+    return prediction, ood
+
+
+def headline_rows(summary: dict, auc: dict, horizon: int = 20) -> list:
+    """Rows ``[measure, value, CI]`` of the headline table: the ``horizon``-step prediction MSE per
+    initialisation (:meth:`PredictionResult.summary`), the two ratios of the paper's claim, and
+    α's AUC per kind."""
+    rows = [[f"{horizon}-step prediction MSE, {k}", s["mse"], f"[{s['low']:.4g}, {s['high']:.4g}]"]
+            for k, s in ((k, summary[k]) for k in ("corrupted, with α", "corrupted, without α", "clean, without α"))]
+    rows += [["ratio without α / with α (corrupted)", summary["ratio without/with α"], ""],
+             ["ratio with α / clean", summary["ratio with α/clean"], ""]]
+    rows += [[f"ROC AUC of α, clean vs {k}", v, ""] for k, v in auc.items()]
+    return rows
+
+
+def select_episodes(files: Sequence[Path], data_config, split: str, trained_files: int | None) -> list:
+    """The episode files to evaluate on, in name order.
+
+    Args:
+        files: every ``*.mcap`` of the data folder, sorted (the order training indexed them in).
+        data_config: the checkpoint's :class:`~lgssm_ppl.config.DataConfig`.
+        split: ``"val"``: the checkpoint's validation split; ``"all"``: every file (a held-out folder).
+        trained_files: how many files the checkpoint's training folder held (``None``: unknown).
+    """
+    from lgssm_ppl.dataset import split_episodes
+
+    if split == "all":
+        return list(files)
+    if split != "val":
+        raise ValueError(f"split must be 'val' or 'all', got {split!r}")
+    if trained_files is not None and trained_files != len(files):
+        # the split is a permutation of range(n): another n would hand training episodes to validation
+        raise ValueError(
+            f"the data folder holds {len(files)} episodes but the checkpoint was trained on a folder of "
+            f"{trained_files}, so its validation split cannot be rebuilt; pass the training folder as "
+            f"--data, or a held-out folder with --split all")
+    _, val = split_episodes(len(files), data_config.val_fraction, data_config.split_seed)
+    if val.size == 0:
+        raise ValueError(f"the checkpoint's validation split is empty (data.val_fraction="
+                         f"{data_config.val_fraction}); pass a held-out folder with --split all")
+    return [files[i] for i in val]
+
+
+def _check_episodes(episodes: Sequence, run_config, ckpt) -> None:
+    m = run_config.model
+    for ep in episodes:
+        task = ep.metadata.get("task")
+        if task != run_config.data.task:
+            raise ValueError(f"{ep.path} is a {task!r} episode but {ckpt} was trained on "
+                             f"{run_config.data.task!r}; pass --data with {run_config.data.task!r} episodes")
+        if tuple(ep.images.shape[1:]) != (m.image_size, m.image_size) or ep.actions.shape[-1] != m.u_dim:
+            raise ValueError(f"{ep.path} has {tuple(ep.images.shape[1:])} frames and {ep.actions.shape[-1]}-D "
+                             f"controls but {ckpt} expects {m.image_size}x{m.image_size} frames and "
+                             f"{m.u_dim}-D controls; pass --data with episodes collected for this model")
+
+
+def evaluate(checkpoint, data_dir=None, out_dir=None, *, episodes: int | None = None, seed: int = 0,
+             latent: bool = True, split: str = "val", n_init: int = 4, horizon: int = 20,
+             corruptions: tuple = ((2, "noise"), (4, "obstruction")), ci: str = "t",
+             L_train: float | None = None, progress: bool = True) -> dict:
+    """Run section IV's prediction, latent and OOD experiments on a trained checkpoint.
+
+    Args:
+        checkpoint: ``checkpoint.pt`` of ``lgssm train``.
+        data_dir: episodes folder; default the one the checkpoint was trained on.
+        out_dir: run folder receiving ``figures/``, ``results/`` and ``report.md``; default the
+            checkpoint's folder.
+        episodes: evaluate on the first ``episodes`` eligible episodes (default all of them).
+        seed: seed of the corruptions.
+        latent: draw the latent-structure figures.
+        split: ``"val"`` (the checkpoint's validation split of ``data_dir``) or ``"all"``.
+        n_init, horizon, corruptions, ci: :class:`~lgssm_ppl.evaluation.prediction.PredictionConfig`.
+        L_train: use this ``L̄_train`` instead of the checkpoint's (no calibration). Without it an
+            uncalibrated checkpoint has it measured on the loaded weights (``calibrated`` is then
+            true); the checkpoint file is never rewritten.
+
+    Returns:
+        ``{"checkpoint", "step", "L_train", "calibrated", "data_dir", "split", "episodes",
+        "horizon", "skipped_short", "prediction": summary, "auc", "out_dir", "seconds"}``; the same dict is
+        ``results/evaluate.json``'s ``data``.
+    """
+    from lgssm_ppl.checkpoint import load_checkpoint, measure_calibration
+    from lgssm_ppl.evaluation.episodes import load_episodes
+    from lgssm_ppl.evaluation.prediction import PredictionConfig
+    from lgssm_ppl.report import write_report, write_section
+
+    t0 = time.perf_counter()
+    ckpt = Path(checkpoint)
+    model, meta = load_checkpoint(ckpt)
+    run_config = meta["config"]
+    trained = meta.get("data") or {}
+    if data_dir is None and not trained.get("root"):
+        raise ValueError(f"{ckpt} records no episode folder; pass --data DIR")
+    root = Path(data_dir if data_dir is not None else trained["root"])
+    if not root.is_dir():
+        raise FileNotFoundError(f"no episode folder {str(root)!r}; pass --data DIR")
+    files = sorted(root.glob("*.mcap"))
+    if not files:
+        raise FileNotFoundError(f"no *.mcap episode logs in {root}; pass --data with the episodes")
+    chosen = select_episodes(files, run_config.data, split, trained.get("files"))
+    pconf = PredictionConfig(n_init=n_init, horizon=horizon, corruptions=corruptions, ci=ci, seed=seed,
+                                options=tuple(obstruction_options(run_config.model.image_size).items()))
+    loaded = load_episodes(chosen, progress=progress)
+    _check_episodes(loaded, run_config, ckpt)
+    eligible = [ep for ep in loaded if ep.n_frames >= n_init + horizon]
+    skipped = len(loaded) - len(eligible)
+    if episodes is not None:
+        if episodes < 2:
+            raise ValueError(f"--episodes must be at least 2 (confidence intervals), got {episodes}")
+        eligible = eligible[:episodes]
+    if len(eligible) < 2:
+        raise ValueError(f"{len(eligible)} of the {len(loaded)} {split} episodes in {root} have the "
+                         f"{n_init + horizon} frames the prediction needs (n_init {n_init} + horizon {horizon}); "
+                         "at least 2 are needed: lower --horizon or use a folder of longer episodes")
+
+    calibrated = False
+    if L_train is None and meta.get("L_train") is None:
+        # α is calibrated on the training split: of DIR itself unless DIR is a held-out folder
+        calib_root = root if split == "val" else trained.get("root")
+        if calib_root is None:
+            raise ValueError(f"{ckpt} has no calibrated L̄_train and records no training folder to "
+                             "calibrate it on; pass --L-train or --data TRAINING_DIR --split val")
+        print(f"lgssm evaluate: {ckpt} has no calibrated L̄_train; measuring it on the training "
+              f"split of {calib_root} (the file is not rewritten)", file=sys.stderr)
+        # measured on the weights loaded above: one snapshot, whatever a running training writes
+        meta = {**meta, "L_train": measure_calibration(model, meta, calib_root, progress=progress)}
+        print(f"lgssm evaluate: L̄_train = {meta['L_train']:.6g} (step {meta.get('step')}; {ckpt} is left as it "
+              f"was: pass --L-train {meta['L_train']:.6g} next time, or `lgssm calibrate` once training has "
+              "finished)", file=sys.stderr)
+        calibrated = True
+    L_train = float(L_train if L_train is not None else meta["L_train"])
+
+    out = Path(out_dir) if out_dir is not None else ckpt.parent
+    prediction, ood = run_experiments(model, L_train, eligible, out, pconf, latent=latent, progress=progress)
+    result = {
+        "checkpoint": str(ckpt),
+        "step": meta.get("step"),
+        "L_train": L_train,
+        "calibrated": calibrated,
+        "data_dir": str(root),
+        "split": split,
+        "episodes": len(eligible),
+        "horizon": horizon,
+        "skipped_short": skipped,
+        "prediction": prediction.summary(),
+        "auc": ood.auc,
+        "out_dir": str(out),
+        "seconds": time.perf_counter() - t0,
+    }
+    what = ", ".join(f"frame {f} {k}" for f, k in pconf.corruptions) or "no corruption"
+    write_section(
+        out, "evaluate", f"Evaluation of {ckpt.name} (step {result['step']})", order=0,
+        text=(f"Checkpoint `{ckpt}` at step {result['step']}, L̄_train = {L_train:.4g}"
+              f"{' (calibrated by this evaluation)' if calibrated else ''}; {len(eligible)} {split} episodes of "
+              f"`{root}`; {n_init} initial frames ({what}), {horizon} predicted. "
+              f"Wall time {result['seconds']:.0f} s."),
+        tables=[headline_table(result)], data=result)
+    write_report(out)
+    return result
+
+
+def headline_table(result: dict) -> dict:
+    """The headline table (report-section form) of an :func:`evaluate` result."""
+    return {"caption": f"Headline numbers (95% CI over {result['episodes']} episodes)",
+            "columns": ["measure", "value", "95% CI"],
+            "rows": headline_rows(result["prediction"], result["auc"], result["horizon"])}
+
+
+def _run(args: argparse.Namespace) -> int:
+    import torch
+
+    from lgssm_ppl.evaluation.prediction import PredictionConfig
+    from lgssm_ppl.report import print_table
+
+    torch.set_num_threads(max(1, min(torch.get_num_threads(), 4)))
+    result = evaluate(args.ckpt, args.data, args.out, episodes=args.episodes, seed=args.seed,
+                      latent=not args.no_latent, split=args.split, n_init=args.n_init, horizon=args.horizon,
+                      corruptions=PredictionConfig.parse_corruptions(args.corruptions), ci=args.ci,
+                      L_train=args.L_train)
+    print_table(headline_table(result))
+    out = Path(result["out_dir"])
+    print(f"\nevaluated {result['episodes']} episodes in {result['seconds']:.0f} s; report: {out / 'report.md'}")
+    print(json.dumps({"out_dir": str(out)}))
+    return 0
+
+
+def add_cli(subparsers) -> None:
+    p = subparsers.add_parser(
+        "evaluate", help="section IV's prediction, latent and OOD experiments on a trained checkpoint",
+        description="Prediction from corrupted initial frames with and without α, the latent-structure "
+                    "figures and α's OOD ROC AUC, on the validation episodes of the checkpoint's data "
+                    "split; writes figures/, results/*.json and report.md into the run folder.",
+    )
+    p.add_argument("ckpt", metavar="CKPT", help="checkpoint.pt written by lgssm train")
+    p.add_argument("--data", default=None, metavar="DIR",
+                   help="episodes folder (default: the one the checkpoint was trained on)")
+    p.add_argument("--out", default=None, metavar="RUN_DIR", help="run folder (default: the checkpoint's folder)")
+    p.add_argument("--split", choices=("val", "all"), default="val",
+                   help="val: the checkpoint's validation split of DIR; all: every episode (a held-out folder)")
+    p.add_argument("--episodes", type=int, default=None, metavar="N",
+                   help="evaluate on the first N eligible episodes (default: all)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the corruptions")
+    p.add_argument("--no-latent", action="store_true", help="skip the latent-structure figures")
+    p.add_argument("--n-init", type=int, default=4, help="initial frames filtered")
+    p.add_argument("--horizon", type=int, default=20, help="predicted frames")
+    p.add_argument("--corruptions", default="2=noise,4=obstruction", metavar="SPEC",
+                   help="corrupted initial frames, FRAME=KIND,... numbered from 1 ('' for none)")
+    p.add_argument("--ci", choices=("t", "bootstrap"), default="t", help="confidence-interval method")
+    p.add_argument("--L-train", dest="L_train", type=float, default=None,
+                   help="use this L̄_train instead of the checkpoint's (no calibration)")
+    p.set_defaults(func=_run)
