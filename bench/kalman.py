@@ -20,7 +20,7 @@ each figure is a median. The log-marginals of all paths are checked to agree fir
 
 ``--sweep`` prints instead the ratios parallel / sequential and fused / sequential over batch
 sizes, state sizes and lengths: the measurements behind the rules ``method="auto"`` uses
-(``kalman._pick`` between the torch paths, ``kalman._fused_pays`` for the kernel).
+(``kalman.torch_path`` between the torch paths, ``native.kalman.fused_pays`` for the kernel).
 
     python bench/kalman.py --clock cpu          # all rows, about 3 minutes
     python bench/kalman.py --T 16 64            # chosen lengths
@@ -122,7 +122,7 @@ def hmm_fwd_bwd(params, a, u):
 def picked(params, a, u, grad):
     """The path ``method="auto"`` takes for these inputs, with or without autograd."""
     N = a.shape[:-2].numel()
-    return kalman._path("auto", N, a.shape[-2], params.init_mean.shape[-1], a.shape[-1],
+    return kalman.filter_path("auto", N, a.shape[-2], params.init_mean.shape[-1], a.shape[-1],
                         u.shape[-1], grad, a.device)[:3]
 
 

@@ -21,7 +21,8 @@ import time
 
 import numpy as np
 
-from lgssm_ppl.mpc import LatentMPC, MPCConfig, naive_cvxpy_solve
+from lgssm_ppl.mpc import LatentMPC, MPCConfig
+from mpc_reference import naive_cvxpy_solve  # beside this script
 
 N, M, T = 10, 2, 9
 

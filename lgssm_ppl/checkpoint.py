@@ -181,7 +181,7 @@ def load_checkpoint(path: str | os.PathLike, map_location="cpu",
     """The trained model and its metadata, read with ``weights_only=True``.
 
     Args:
-        path: a checkpoint written by :func:`train_model` / :func:`save_checkpoint`.
+        path: a checkpoint written by :func:`lgssm_ppl.train.train_model` or :func:`save_checkpoint`.
         map_location: device for the tensors (``"cpu"``, ``"cuda"``).
         config: if given, the model config the caller expects; a checkpoint whose model config
             differs is a ``ValueError`` naming the keys that differ.

@@ -54,7 +54,7 @@ class MPCPolicy:
     """Receding-horizon latent MPC from images, driving :func:`lgssm_ppl.rollout.run_episode`.
 
     Each :meth:`act` encodes the image it is shown, weighs it with ``alpha`` (the model's
-    novelty plugin, or 1 with ``use_alpha=False``), runs one :func:`filter_step`, and, every
+    novelty plugin, or 1 with ``use_alpha=False``), runs one :func:`~lgssm_ppl.dynamics.filter_step`, and, every
     ``mpc_config.action_repeat`` frames, plans eq. 14 with :meth:`LatentMPC.plan` around the
     previous plan shifted by one plan step, linearising with :meth:`model.linearize` from the
     filter's state. The first planned control is returned (held for ``action_repeat`` frames).

@@ -38,6 +38,7 @@ import torch
 from torch import Tensor, nn
 
 from lgssm_ppl import kalman
+from lgssm_ppl.kalman_ops import records_gradient
 from lgssm_ppl.plugins import DYNAMICS
 
 __all__ = [
@@ -53,6 +54,7 @@ __all__ = [
     "filter_sequential",
     "smooth_sequential",
     "rollout",
+    "fused_rollout",
     "check_sequence",
 ]
 
@@ -435,12 +437,12 @@ def rollout(dynamics: LinearGaussianDynamics, mean: Tensor, cov: Optional[Tensor
     ``cov=None`` propagates the mean alone (``covs`` is then ``None``): the matrices depend on
     the mean only, so ``means, a_means, A, B`` are the same, for about half the cost. Where
     no gradient is recorded, the GRU plugins run that loop in one call of a C kernel
-    (:func:`_fused_rollout`): the MPC's re-linearisation, up to ten times per control step."""
+    (:func:`fused_rollout`): the MPC's re-linearisation, up to ten times per control step."""
     if not isinstance(u, Tensor) or u.dim() < 2 or u.shape[-1] != dynamics.u_dim:
         got = tuple(u.shape) if isinstance(u, Tensor) else type(u).__name__
         raise ValueError(f"u: got {got}, expected (*batch, H, {dynamics.u_dim})")
     if cov is None:
-        fused = _fused_rollout(dynamics, mean, state, u)
+        fused = fused_rollout(dynamics, mean, state, u)
         if fused is not None:
             return fused
     Q = None if cov is None else dynamics.Q.to(mean.dtype)
@@ -468,7 +470,7 @@ def rollout(dynamics: LinearGaussianDynamics, mean: Tensor, cov: Optional[Tensor
                    DynamicsState(h, a))
 
 
-def _fused_rollout(dynamics: LinearGaussianDynamics, mean: Tensor, state: DynamicsState,
+def fused_rollout(dynamics: LinearGaussianDynamics, mean: Tensor, state: DynamicsState,
                    u: Tensor) -> Optional[Rollout]:
     """The mean-only :func:`rollout` of a GRU plugin in one call of the C kernel
     (``lgssm_ppl/native/rollout_body.h``, arithmetic in double), or None where that cannot
@@ -485,7 +487,7 @@ def _fused_rollout(dynamics: LinearGaussianDynamics, mean: Tensor, state: Dynami
     dtype = mean.dtype
     if (any(x is None or x.dtype != dtype or x.device.type != "cpu" for x in tensors)
             or dtype not in (torch.float32, torch.float64)
-            or kalman._records_gradient(tensors)):
+            or records_gradient(tensors)):
         return None
     from lgssm_ppl import native
 

@@ -17,11 +17,13 @@ update is written with ``S' = alpha C P C^T + R`` so no ``R / alpha`` is ever fo
 
 The single-step functions :func:`predict_step` and :func:`update_step` are public so that a
 model whose matrices depend on the filtered state (eq. 7) can run its own loop;
-:func:`filter`'s sequential path is built from them. Its parallel path computes the same
-filter by an associative scan over time, 2 log2(T) rounds of large batched operations instead
-of T rounds of small ones. Its fused path runs the sequential maths in one call of a C kernel
-(:mod:`lgssm_ppl.native`, compiled on first use), with no per-operation dispatch; it has no
-backward, so ``method="auto"`` takes it only where no gradient is recorded. The step functions
+:func:`filter`'s sequential path is built from them. Its parallel path
+(:mod:`lgssm_ppl.kalman_parallel`) computes the same filter by an associative scan over time,
+2 log2(T) rounds of large batched operations instead of T rounds of small ones. Its fused path
+(:mod:`lgssm_ppl.native.kalman`) runs the sequential maths in one call of a C kernel, compiled
+on first use, with no per-operation dispatch; it has no backward, so ``method="auto"`` takes it
+only where no gradient is recorded. The three share the flattened-batch cores of
+:mod:`lgssm_ppl.kalman_ops`. The step functions
 do not validate their inputs (they sit in hot loops); the sequence functions do, through
 :func:`validate_params`.
 
@@ -32,11 +34,16 @@ forward-filtering backward-sampling.
 """
 from __future__ import annotations
 
-import math
 from typing import NamedTuple, Optional, Sequence
 
 import torch
 from torch import Tensor
+
+from lgssm_ppl.kalman_ops import (Run, batch_eye, check_info, flat, log_lik, per_step,
+                                  predict_moments, records_gradient, symmetrize,
+                                  update_covariance)
+from lgssm_ppl.kalman_parallel import forward_parallel
+from lgssm_ppl.native.kalman import forward_fused, fused_pays, fused_unusable
 
 __all__ = [
     "LGSSMParams",
@@ -51,9 +58,9 @@ __all__ = [
     "sample_posterior",
     "predict",
     "to_gaussian_hmm",
+    "filter_path",
+    "torch_path",
 ]
-
-_LOG_2PI = math.log(2.0 * math.pi)
 
 #: the paths :func:`filter` can take
 METHODS = ("auto", "sequential", "parallel", "fused")
@@ -281,102 +288,6 @@ def _batch_shape(p: LGSSMParams, *extra: torch.Size) -> torch.Size:
     return _broadcast_shapes(*shapes)
 
 
-# The numerical cores work on flattened batches and column vectors, (N, r, c), so that every
-# product is one ``bmm``/``baddbmm``: eager torch is bound by per-op overhead at these sizes,
-# and ``bmm`` costs half of a broadcasting ``matmul``. The public functions reshape around them.
-
-
-def _flat(x: Tensor, batch: torch.Size, event: int) -> Tensor:
-    """``x (*b, *event)`` broadcast to ``batch`` and flattened to ``(N, *event)``."""
-    tail = x.shape[x.dim() - event:]
-    if len(batch) == 1 and x.shape[:x.dim() - event] == batch:
-        return x  # already (N, *event): skip two view ops, this sits in every step function
-    return x.expand((*batch, *tail)).reshape(batch.numel(), *tail)
-
-
-def _steps(M: Tensor, n: int) -> Sequence[Tensor]:
-    """The n per-step matrices of ``M (N, 1 or n, r, c)``, unbound once (slicing inside a
-    loop makes the backward pass O(n^2))."""
-    return [M[:, 0]] * n if M.shape[1] == 1 else M.unbind(1)
-
-
-def _eye(n: int, N: int, like: Tensor) -> Tensor:
-    return torch.eye(n, dtype=like.dtype, device=like.device).expand(N, n, n)
-
-
-def _sym(P: Tensor) -> Tensor:
-    return 0.5 * (P + P.mT)
-
-
-def _predict(m: Tensor, P: Tensor, A: Tensor, At: Tensor, Bu: Optional[Tensor], Q: Tensor):
-    """``m (N, Dz, 1)``, ``P, A, Q (N, Dz, Dz)``, ``At = A^T`` (contiguous: ``bmm`` of a
-    transposed view is slower), ``Bu (N, Dz, 1)`` or None."""
-    # m' = A m + B u
-    m = torch.bmm(A, m) if Bu is None else torch.baddbmm(Bu, A, m)
-    # P' = A P A^T + Q
-    return m, torch.baddbmm(Q, torch.bmm(A, P), At)
-
-
-def _update(P: Tensor, C: Tensor, R: Tensor, aC: Tensor, aCt: Tensor, aR: Tensor,
-            eye_z: Tensor, eye_a: Tensor):
-    """The covariance half of the measurement update with ``a ~ N(C z, R / alpha)``.
-
-    ``P (N, Dz, Dz)``, ``C (N, Da, Dz)``, ``R (N, Da, Da)`` and their alpha-scaled versions
-    ``aC = alpha C``, ``aCt = (alpha C)^T`` (contiguous), ``aR = alpha R`` (the plain ones
-    where alpha is None), which a sequence computes for all steps before its loop. Returns
-    the filtered ``P`` (symmetric up to rounding: callers symmetrise what they hand out),
-    ``L^{-1}`` for the Cholesky factor ``L`` of ``S' = alpha C P C^T + R``, ``Kt = K / alpha
-    = P C^T S'^{-1} (N, Dz, Da)`` and the Cholesky ``info`` (nonzero where ``S'`` failed).
-    The caller updates the mean as ``m + Kt rho`` with ``rho = alpha (a - C m)``.
-
-    Nothing is divided by alpha, so alpha = 0 is exact: ``aC, aR, rho`` are 0 there, hence
-    ``m`` and ``P`` come back unchanged.
-    """
-    CP = torch.bmm(C, P)
-    # S' = alpha C P C^T + R = alpha S, S the innovation covariance for R / alpha (eq. 12)
-    S = torch.baddbmm(R, CP, aCt)
-    # cholesky_ex skips a per-step synchronising check; callers check ``info`` once
-    L, info = torch.linalg.cholesky_ex(S)
-    L_inv = torch.linalg.solve_triangular(L, eye_a, upper=False)
-    # Kt = K / alpha = P C^T S'^{-1} = (L^{-1} C P)^T L^{-1}, K = P C^T S^{-1} the gain
-    Kt = torch.bmm(torch.bmm(L_inv, CP).mT, L_inv)
-    # Joseph form P+ = (I - K C) P (I - K C)^T + K (R / alpha) K^T, with K C = Kt (alpha C)
-    # and K (R / alpha) K^T = Kt (alpha R) Kt^T: PSD by construction, no division by alpha
-    M = torch.baddbmm(eye_z, Kt, aC, alpha=-1.0)
-    P = torch.baddbmm(torch.bmm(torch.bmm(Kt, aR), Kt.mT), torch.bmm(M, P), M.mT)
-    return P, L_inv, Kt, info
-
-
-def _check_info(info: Tensor, where: str) -> None:
-    """Raise where any of ``info`` (factorisation codes or flags, one synchronisation) is set."""
-    if info.any():
-        raise _not_pd(where)
-
-
-def _not_pd(where: str) -> ValueError:
-    return ValueError(f"{where}: the innovation covariance alpha C P C^T + R lost positive-"
-                      "definiteness numerically; expected a well-conditioned R (scale the "
-                      "measurements, or use float64, or method='sequential')")
-
-
-def _log_lik(r: Tensor, L_inv: Tensor, alpha: Optional[Tensor]) -> Tensor:
-    """``log N(r; 0, S' / alpha)`` from ``r (..., Da, 1)``, ``L_inv (..., Da, Da)`` and
-    ``alpha (...)``; 0 where ``alpha == 0``."""
-    Da = r.shape[-2]
-    quad = (L_inv @ r).square().sum((-2, -1))
-    # log N = -1/2 (Da log 2pi + log|S'| - Da log alpha + alpha r^T S'^{-1} r),
-    # log|S'| = -2 sum log diag L^{-1}
-    # (log of a strided view is ten times slower than of a contiguous copy)
-    ll = L_inv.diagonal(dim1=-2, dim2=-1).contiguous().log().sum(-1) - 0.5 * Da * _LOG_2PI
-    if alpha is None:
-        return ll - 0.5 * quad
-    keep = alpha > 0
-    # log(1) where alpha == 0 keeps the discarded branch, and so its gradient, finite
-    safe = torch.where(keep, alpha, torch.ones_like(alpha))
-    return torch.where(keep, ll + 0.5 * Da * safe.log() - 0.5 * alpha * quad,
-                       torch.zeros_like(ll))
-
-
 # ----------------------------------------------------------------------------- single steps
 
 
@@ -394,11 +305,11 @@ def predict_step(mean: Tensor, cov: Tensor, A: Tensor, B: Optional[Tensor], u: O
         shapes.append(u.shape[:-1])
         Bu = u if B is None else (B @ u.unsqueeze(-1)).squeeze(-1)
     batch = _broadcast_shapes(*shapes, *(() if B is None else (B.shape[:-2],)))
-    A = _flat(A, batch, 2)
-    m, P = _predict(_flat(mean, batch, 1).unsqueeze(-1), _flat(cov, batch, 2), A, A.mT,
-                    None if u is None else _flat(Bu, batch, 1).unsqueeze(-1), _flat(Q, batch, 2))
+    A = flat(A, batch, 2)
+    m, P = predict_moments(flat(mean, batch, 1).unsqueeze(-1), flat(cov, batch, 2), A, A.mT,
+                    None if u is None else flat(Bu, batch, 1).unsqueeze(-1), flat(Q, batch, 2))
     Dz = m.shape[1]
-    return m.reshape(*batch, Dz), _sym(P).reshape(*batch, Dz, Dz)
+    return m.reshape(*batch, Dz), symmetrize(P).reshape(*batch, Dz, Dz)
 
 
 def update_step(mean: Tensor, cov: Tensor, a: Tensor, C: Tensor, R: Tensor,
@@ -414,21 +325,21 @@ def update_step(mean: Tensor, cov: Tensor, a: Tensor, C: Tensor, R: Tensor,
     shapes = [mean.shape[:-1], cov.shape[:-2], a.shape[:-1], C.shape[:-2], R.shape[:-2]]
     batch = _broadcast_shapes(*shapes, *(() if alpha is None else (alpha.shape,)))
     Dz, Da = mean.shape[-1], a.shape[-1]
-    m, C, R = _flat(mean, batch, 1).unsqueeze(-1), _flat(C, batch, 2), _flat(R, batch, 2)
+    m, C, R = flat(mean, batch, 1).unsqueeze(-1), flat(C, batch, 2), flat(R, batch, 2)
     N = m.shape[0]
     # r = a - C m
-    r = torch.baddbmm(_flat(a, batch, 1).unsqueeze(-1), C, m, alpha=-1.0)
+    r = torch.baddbmm(flat(a, batch, 1).unsqueeze(-1), C, m, alpha=-1.0)
     aC, aR, rho, al = C, R, r, None
     if alpha is not None:
-        al = _flat(alpha, batch, 0).reshape(-1, 1, 1)
+        al = flat(alpha, batch, 0).reshape(-1, 1, 1)
         aC, aR, rho = al * C, al * R, al * r
-    P, L_inv, Kt, info = _update(_flat(cov, batch, 2), C, R, aC, aC.mT, aR, _eye(Dz, N, m),
-                                 _eye(Da, N, m))
-    _check_info(info, "update_step")
+    P, L_inv, Kt, info = update_covariance(flat(cov, batch, 2), C, R, aC, aC.mT, aR, batch_eye(Dz, N, m),
+                                 batch_eye(Da, N, m))
+    check_info(info, "update_step")
     # m+ = m + K r = m + Kt alpha r
     m = torch.baddbmm(m, Kt, rho)
-    ll = _log_lik(r, L_inv, None if al is None else al[:, 0, 0])
-    return m.reshape(*batch, Dz), _sym(P).reshape(*batch, Dz, Dz), ll.reshape(batch)
+    ll = log_lik(r, L_inv, None if al is None else al[:, 0, 0])
+    return m.reshape(*batch, Dz), symmetrize(P).reshape(*batch, Dz, Dz), ll.reshape(batch)
 
 
 # ----------------------------------------------------------------------------- sequences
@@ -451,29 +362,17 @@ class _Flat(NamedTuple):
 
 
 def _flatten(p: LGSSMParams, batch: torch.Size, T: int, u: Optional[Tensor]) -> _Flat:
-    A, C, R = _flat(p.A, batch, 3), _flat(p.C, batch, 3), _flat(p.R, batch, 3)
+    A, C, R = flat(p.A, batch, 3), flat(p.C, batch, 3), flat(p.R, batch, 3)
     Bus = (None,) * (T - 1)
     if u is not None:
         # all B_k u_k at once, added in the loop as latent offsets
-        Bus = _flat(p.B @ u.unsqueeze(-1), batch, 3).unbind(1)
-    return _Flat(batch, _steps(A, T - 1), _steps(A.mT.contiguous(), T - 1), Bus, _steps(C, T),
-                 _steps(R, T), _flat(p.Q, batch, 2), _flat(p.init_mean, batch, 1).unsqueeze(-1),
-                 _flat(p.init_cov, batch, 2), C, R)
+        Bus = flat(p.B @ u.unsqueeze(-1), batch, 3).unbind(1)
+    return _Flat(batch, per_step(A, T - 1), per_step(A.mT.contiguous(), T - 1), Bus, per_step(C, T),
+                 per_step(R, T), flat(p.Q, batch, 2), flat(p.init_mean, batch, 1).unsqueeze(-1),
+                 flat(p.init_cov, batch, 2), C, R)
 
 
-class _Run(NamedTuple):
-    """A filter's result on flattened batches: ``log_marginal (N,)``, ``means, pred_means
-    (N, T, Dz, 1)``, ``covs, pred_covs (N, T, Dz, Dz)``; ``batch`` is the batch shape."""
-
-    batch: torch.Size
-    log_marginal: Tensor
-    means: Tensor
-    covs: Tensor
-    pred_means: Tensor
-    pred_covs: Tensor
-
-
-def _pick(method: str, N: int, T: int, Dz: int, grad: bool) -> str:
+def torch_path(method: str, N: int, T: int, Dz: int, grad: bool) -> str:
     """The path ``method="auto"`` takes for N sequences of length T with Dz-dimensional
     states, by a cost model measured on one CPU thread (``python bench/kalman.py --sweep``).
 
@@ -492,164 +391,66 @@ def _pick(method: str, N: int, T: int, Dz: int, grad: bool) -> str:
 
 
 def _forward(p: LGSSMParams, a: Tensor, u: Optional[Tensor], alpha: Optional[Tensor],
-             method: str) -> _Run:
+             method: str) -> Run:
     """The filter of validated inputs on flattened batches, by the path ``method`` names."""
     extra = [a.shape[:-2]] + ([] if u is None else [u.shape[:-2]]) + (
         [] if alpha is None else [alpha.shape[:-1]])
     batch = _batch_shape(p, *extra)
-    grad = _records_gradient((*p, a, u, alpha))
+    grad = records_gradient((*p, a, u, alpha))
     Dz, Du = p.init_mean.shape[-1], 0 if u is None else u.shape[-1]
-    path = _path(method, batch.numel(), a.shape[-2], Dz, a.shape[-1], Du, grad, a.device)
+    path = filter_path(method, batch.numel(), a.shape[-2], Dz, a.shape[-1], Du, grad, a.device)
     if path == "fused":
-        return _forward_fused(p, batch, a, u, alpha)
+        return forward_fused(p, batch, a, u, alpha)
     if path == "parallel":
-        return _forward_parallel(p, batch, a, u, alpha)
+        return forward_parallel(p, batch, a, u, alpha)
     return _forward_sequential(p, batch, a, u, alpha)
 
 
-def _records_gradient(xs) -> bool:
-    """Whether autograd (backward or forward mode) or a torch.func transform sees this call:
-    the fused kernel reads raw memory, so it must not take such a call."""
-    if torch.is_grad_enabled() and any(x is not None and x.requires_grad for x in xs):
-        return True
-    if torch._C._are_functorch_transforms_active():
-        return True
-    from torch.autograd import forward_ad
-
-    return forward_ad._current_level >= 0 and any(
-        x is not None and forward_ad.unpack_dual(x).tangent is not None for x in xs)
-
-
-def _path(method: str, N: int, T: int, Dz: int, Da: int, Du: int, grad: bool,
-          device: torch.device) -> str:
+def filter_path(method: str, N: int, T: int, Dz: int, Da: int, Du: int, grad: bool,
+                device: torch.device) -> str:
     """The path :func:`filter` takes: ``method`` unless it is ``"auto"``. ``auto`` takes the
     fused C kernel where it can run (no gradient recorded, CPU, the kernel built) and pays
-    (:func:`_fused_pays`), else the torch path of :func:`_pick`. ``"fused"`` where it cannot
+    (:func:`lgssm_ppl.native.kalman.fused_pays`), else the torch path of :func:`torch_path`.
+    ``"fused"`` where it cannot
     run raises a ``ValueError`` that says why."""
     if method in ("fused", "auto"):
-        why = _fused_unusable(device, Dz, Da, Du, grad)
+        why = fused_unusable(device, Dz, Da, Du, grad)
         if method == "fused":
             if why:
                 raise ValueError(f"method='fused': {why}; use method='auto' (which falls back "
                                  "to the torch paths) or 'sequential'")
             return "fused"
-        if why is None and _fused_pays(N, Dz):
+        if why is None and fused_pays(N, Dz):
             return "fused"
-    return _pick(method, N, T, Dz, grad)
-
-
-# The fused path: the whole forward pass in one call of a C kernel (lgssm_ppl/native/kernels.c),
-# the sequential path's maths with every small product written out, in double precision
-# whatever the storage type. It has no backward, so it serves calls that record no gradient
-# (control, evaluation, replay); under autograd ``auto`` takes the torch paths.
-
-def _fused_unusable(device: torch.device, Dz: int, Da: int, Du: int, grad: bool) -> Optional[str]:
-    """Why the fused kernel cannot run this call, or None where it can."""
-    if grad:
-        return ("it has no derivatives and this call records gradients (autograd, forward-mode "
-                "AD or a torch.func transform)")
-    if device.type != "cpu":
-        return f"it runs on the CPU and the inputs are on {device}"
-    from lgssm_ppl import native
-
-    lib = native.library()
-    if lib is None:
-        return f"the C kernel is unavailable: {native.unavailable_reason()}"
-    # kernels.c's KF_MAX: its work arrays live on the stack
-    if max(Dz, Da, Du) > lib.kf_max_dim():
-        return f"it handles dimensions up to {lib.kf_max_dim()}, got Dz={Dz}, Da={Da}, Du={Du}"
-    return None
-
-
-def _fused_pays(N: int, Dz: int) -> bool:
-    """Whether the fused kernel beats the torch paths (one CPU thread, ``bench/kalman.py
-    --sweep``). Its loops cost about 3 ns x N Dz^3 per step; a torch step costs ~45 µs of
-    dispatch plus arithmetic that batched BLAS does faster for large matrices. So it wins at
-    every size measured with Dz <= 12 (N from 1 to 4096), and for larger states while
-    N Dz^3 stays small (Dz = 14 at N = 4, not at N = 32; Dz = 20 loses at N = 8)."""
-    return Dz <= 12 or N * Dz ** 3 <= 40_000
-
-
-def _strided(x: Tensor, batch: torch.Size, event: int, timed: bool) -> tuple[Tensor, int, int]:
-    """``x (*b, *event)`` broadcast to ``batch`` and flattened to ``(N, *event)``, with the
-    dims after its batch (and time, where ``timed``) axis contiguous, and the element strides
-    of its batch and time axes (0 where broadcast or of length 1)."""
-    x = _flat(x, batch, event)
-    if x.numel():
-        if not x[(0,) * (2 if timed else 1)].is_contiguous():
-            x = x.contiguous()
-    sn = x.stride(0) if x.shape[0] > 1 else 0
-    sk = x.stride(1) if timed and x.shape[1] > 1 else 0
-    return x, sn, sk
-
-
-def _forward_fused(p: LGSSMParams, batch: torch.Size, a: Tensor, u: Optional[Tensor],
-                   alpha: Optional[Tensor]) -> _Run:
-    from lgssm_ppl import native
-
-    T, Dz, Da = a.shape[-2], p.init_mean.shape[-1], a.shape[-1]
-    N = batch.numel()
-    dtype = a.dtype
-    A, sAn, sAk = _strided(p.A, batch, 3, True)
-    C, sCn, sCk = _strided(p.C, batch, 3, True)
-    R, sRn, sRk = _strided(p.R, batch, 3, True)
-    Q, sQn, _ = _strided(p.Q, batch, 2, False)
-    m0, smn, _ = _strided(p.init_mean, batch, 1, False)
-    P0, sPn, _ = _strided(p.init_cov, batch, 2, False)
-    aa, san, sak = _strided(a, batch, 2, True)
-    Du, B, sBn, sBk, uu, sun, suk = 0, None, 0, 0, None, 0, 0
-    if u is not None:
-        Du = u.shape[-1]
-        B, sBn, sBk = _strided(p.B, batch, 3, True)
-        uu, sun, suk = _strided(u, batch, 2, True)
-    al, sln, slk = None, 0, 0
-    if alpha is not None:
-        al, sln, slk = _strided(alpha, batch, 1, True)
-    ll = torch.empty(N, dtype=dtype)
-    ms, pm = torch.empty(N, T, Dz, 1, dtype=dtype), torch.empty(N, T, Dz, 1, dtype=dtype)
-    Ps, pP = torch.empty(N, T, Dz, Dz, dtype=dtype), torch.empty(N, T, Dz, Dz, dtype=dtype)
-
-    def ptr(x):
-        return None if x is None or x.numel() == 0 else x.data_ptr()
-
-    kernel = native.library().kf_forward_f64 if dtype == torch.float64 else \
-        native.library().kf_forward_f32
-    failed = kernel(N, T, Dz, Da, Du, ptr(A), sAn, sAk, ptr(B), sBn, sBk, ptr(uu), sun, suk,
-                    ptr(C), sCn, sCk, ptr(R), sRn, sRk, ptr(Q), sQn, ptr(m0), smn, ptr(P0), sPn,
-                    ptr(aa), san, sak, ptr(al), sln, slk, ptr(ll), ptr(ms), ptr(Ps), ptr(pm),
-                    ptr(pP))
-    if failed:
-        n, k = divmod(failed - 1, T)
-        raise _not_pd(f"filter (fused: sequence {n} of the flattened batch, step {k})")
-    return _Run(batch, ll, ms, Ps, pm, pP)
+    return torch_path(method, N, T, Dz, grad)
 
 
 def _forward_sequential(p: LGSSMParams, batch: torch.Size, a: Tensor, u: Optional[Tensor],
-                        alpha: Optional[Tensor]) -> _Run:
+                        alpha: Optional[Tensor]) -> Run:
     """:func:`predict_step` then :func:`update_step` (Särkkä Thm. 4.2), one step at a time."""
     T, Dz, Da = a.shape[-2], p.init_mean.shape[-1], a.shape[-1]
     f = _flatten(p, batch, T, u)
     N = f.Q.shape[0]
-    eye_z, eye_a = _eye(Dz, N, f.Q), _eye(Da, N, f.Q)
-    a = _flat(a, batch, 2).unsqueeze(-1)
-    # everything alpha touches, for all steps before the loop (see _update)
+    eye_z, eye_a = batch_eye(Dz, N, f.Q), batch_eye(Da, N, f.Q)
+    a = flat(a, batch, 2).unsqueeze(-1)
+    # everything alpha touches, for all steps before the loop (see update_covariance)
     aCs, aRs, aas = f.Cs, f.Rs, a.unbind(1)
     aC = f.C
     if alpha is not None:
-        al = _flat(alpha, batch, 1)[:, :, None, None]
+        al = flat(alpha, batch, 1)[:, :, None, None]
         aC = al * f.C
-        aCs, aRs, aas = _steps(aC, T), _steps(al * f.R, T), (al * a).unbind(1)
-    aCts = _steps(aC.mT.contiguous(), T)
+        aCs, aRs, aas = per_step(aC, T), per_step(al * f.R, T), (al * a).unbind(1)
+    aCts = per_step(aC.mT.contiguous(), T)
     m, P = f.m0, f.P0
     pm, pP, ms, Ps, Ls, infos = [], [], [], [], [], []
     for k in range(T):
         if k:
-            m, P = _predict(m, P, f.As[k - 1], f.Ats[k - 1], f.Bus[k - 1], f.Q)
+            m, P = predict_moments(m, P, f.As[k - 1], f.Ats[k - 1], f.Bus[k - 1], f.Q)
         pm.append(m)
         pP.append(P)
         # rho = alpha (a - C m)
         rho = torch.baddbmm(aas[k], aCs[k], m, alpha=-1.0)
-        P, L_inv, Kt, info = _update(P, f.Cs[k], f.Rs[k], aCs[k], aCts[k], aRs[k], eye_z, eye_a)
+        P, L_inv, Kt, info = update_covariance(P, f.Cs[k], f.Rs[k], aCs[k], aCts[k], aRs[k], eye_z, eye_a)
         # m+ = m + K r = m + Kt alpha r
         m = torch.baddbmm(m, Kt, rho)
         infos.append(info)
@@ -659,174 +460,13 @@ def _forward_sequential(p: LGSSMParams, batch: torch.Size, a: Tensor, u: Optiona
     pm = torch.stack(pm, 1)
     # the residuals r = a - C m^- and log-likelihood terms of all steps at once, outside the
     # sequential loop
-    ll = _log_lik(a - f.C @ pm, torch.stack(Ls, 1),
-                  None if alpha is None else _flat(alpha, batch, 1)).sum(-1)
-    _check_info(torch.stack(infos), "filter")
+    ll = log_lik(a - f.C @ pm, torch.stack(Ls, 1),
+                  None if alpha is None else flat(alpha, batch, 1)).sum(-1)
+    check_info(torch.stack(infos), "filter")
     # covariances are symmetrised once, outside the loop: inside it the asymmetry stays at
     # rounding level and the Cholesky factorisations read one triangle only
-    return _Run(batch, ll, torch.stack(ms, 1), _sym(torch.stack(Ps, 1)), pm,
-                _sym(torch.stack(pP, 1)))
-
-
-# The parallel filter (Särkkä & García-Fernández 2021, Sec. IV): step k is the element
-# a_k = (A, b, C, eta, J) of the prior-free step
-#     p(z_k | z_{k-1}, a_k) = N(A z_{k-1} + b, C),
-#     p(a_k | z_{k-1}) ∝ exp(eta^T z_{k-1} - z_{k-1}^T J z_{k-1} / 2),
-# and the filtered p(z_k | a_{1:k}) = N(b, C) of a_1 ⊗ ... ⊗ a_k, for the associative
-#     a_i ⊗ a_j = (A_j M A_i, A_j M (b_i + C_i eta_j) + b_j, A_j M C_i A_j^T + C_j,
-#                  A_i^T M^T (eta_j - J_j b_i) + eta_i, A_i^T M^T J_j A_i + J_i),
-#     M = (I + C_i J_j)^{-1}.
-# An element is stored as one (n, Dz, 3 Dz + 2) tensor [A | b | C | J | zeta], zeta = -eta,
-# a prefix (which starts with the prior, so its A, J, zeta are 0) as [b | C] (n, Dz, Dz + 1).
-# Tempering is folded into the measurement: N(a; C z, R / alpha) is, as a function of z,
-# N(sqrt(alpha) a; sqrt(alpha) C z, R) times alpha^{Da/2}, so alpha = 0 makes C = 0 and the
-# element an exact prediction (J = zeta = 0, so M = I).
-
-
-def _combine(Ei: Tensor, Ej: Tensor) -> Tensor:
-    """``Ei ⊗ Ej`` of two batches of elements ``(n, Dz, 3 Dz + 2)``, ``Ei`` the earlier.
-
-    Parts are taken by ``split``, not by slicing: the backward of a slice fills a zero tensor
-    of the whole, once per slice, which here cost as much as the arithmetic.
-    """
-    d = Ei.shape[-2]
-    AbCi, Jzi = Ei.split([2 * d + 1, d + 1], -1)
-    Abi, Ci = AbCi.split([d + 1, d], -1)
-    Aj, bj, Cj, Jj, zj = Ej.split([d, 1, d, d, 1], -1)
-    # X = M [A_i | b_i | C_i]
-    X = torch.linalg.solve_ex(torch.baddbmm(_eye(d, Ei.shape[0], Ei), Ci, Jj), AbCi)[0]
-    AXA, AXb, AXC = torch.bmm(Aj, X).split([d, 1, d], -1)
-    # b = A_j M b_i + A_j M C_i eta_j + b_j
-    b = torch.baddbmm(AXb + bj, AXC, zj, alpha=-1.0)
-    C = torch.baddbmm(Cj, AXC, Aj.mT)
-    # [J | zeta] = [J_i | zeta_i] + (M A_i)^T [J_j A_i | J_j b_i + zeta_j]
-    JA, Jb = torch.bmm(Jj, Abi).split([d, 1], -1)
-    Jz = torch.baddbmm(Jzi, X.split([d, d + 1], -1)[0].mT, torch.cat([JA, Jb + zj], -1))
-    return torch.cat([AXA, b, C, Jz], -1)
-
-
-def _combine_prefix(Pi: Tensor, Ej: Tensor) -> Tensor:
-    """``Pi ⊗ Ej`` for prefixes ``Pi = [b | C] (n, Dz, Dz + 1)``: :func:`_combine` with
-    ``A_i = J_i = zeta_i = 0``, that is a measurement update by ``(eta_j, J_j)`` followed by
-    the prediction ``(A_j, b_j, C_j)``."""
-    d = Pi.shape[-2]
-    Aj, bj, Cj, Jj, zj = Ej.split([d, 1, d, d, 1], -1)
-    # X = M [b_i | C_i]
-    X = torch.linalg.solve_ex(torch.baddbmm(_eye(d, Pi.shape[0], Pi), Pi.split([1, d], -1)[1],
-                                            Jj), Pi)[0]
-    AXb, AXC = torch.bmm(Aj, X).split([1, d], -1)
-    return torch.cat([torch.baddbmm(AXb + bj, AXC, zj, alpha=-1.0),
-                      torch.baddbmm(Cj, AXC, Aj.mT)], -1)
-
-
-def _prefix_scan(E: Tensor, N: int, n: int) -> Tensor:
-    """All prefixes ``a_1 ⊗ ... ⊗ a_k`` of ``E (N * n, Dz, 3 Dz + 2)`` (N sequences of n
-    elements, time-minor) as ``[b | C] (N * n, Dz, Dz + 1)``.
-
-    The odd/even recursion of ``jax.lax.associative_scan`` (Blelloch 1990): combine
-    neighbouring pairs, scan the n // 2 pairs (which gives the prefixes at odd positions),
-    then one more combine each gives the even ones: 2n combines in 2 log2(n) rounds.
-    """
-    d, w = E.shape[-2:]
-    if n == 1:
-        return E.split([d, d + 1, d + 1], -1)[1]
-    m = n // 2
-    Ev = E.view(N, n, d, w)
-    left, right = (Ev if n % 2 == 0 else Ev[:, :2 * m]).reshape(N * m, 2, d, w).unbind(1)
-    odd = _prefix_scan(_combine(left, right), N, m).view(N, m, d, d + 1)
-    # positions 0, 2, 4, ...: the first element's own [b | C], then prefix(2i - 1) ⊗ e_2i
-    left = left.view(N, m, d, w)
-    head, tail = left.split([1, m - 1], 1)
-    if n % 2:
-        tail = torch.cat([tail, Ev[:, -1:]], 1)
-    k = tail.shape[1]
-    evens = head.split([d, d + 1, d + 1], -1)[1]
-    if k:
-        pre = odd if k == m else odd.split([k, m - k], 1)[0]
-        even = _combine_prefix(pre.reshape(N * k, d, d + 1), tail.reshape(N * k, d, w))
-        evens = torch.cat([evens, even.view(N, k, d, d + 1)], 1)
-    # interleave evens[0], odd[0], evens[1], odd[1], ...
-    if n % 2:
-        evens, last = evens.split([m, 1], 1)
-        return torch.cat([torch.stack([evens, odd], 2).view(N, 2 * m, d, d + 1), last],
-                         1).view(N * n, d, d + 1)
-    return torch.stack([evens, odd], 2).view(N * n, d, d + 1)
-
-
-def _sqrt_or_zero(alpha: Tensor) -> Tensor:
-    """``sqrt(alpha)`` with a finite gradient (0) where ``alpha = 0``."""
-    keep = alpha > 0
-    return torch.where(keep, torch.where(keep, alpha, torch.ones_like(alpha)).sqrt(),
-                       torch.zeros_like(alpha))
-
-
-def _forward_parallel(p: LGSSMParams, batch: torch.Size, a: Tensor, u: Optional[Tensor],
-                      alpha: Optional[Tensor]) -> _Run:
-    """The filtered moments by :func:`_prefix_scan` of all T elements at once, then the
-    predictions and log-likelihood terms of all steps at once."""
-    T, Dz, Da = a.shape[-2], p.init_mean.shape[-1], a.shape[-1]
-    A, C, R = _flat(p.A, batch, 3), _flat(p.C, batch, 3), _flat(p.R, batch, 3)
-    N = A.shape[0]
-    n = N * T
-    Q, P0 = _flat(p.Q, batch, 2), _flat(p.init_cov, batch, 2)
-    m0 = _flat(p.init_mean, batch, 1).unsqueeze(-1)
-    y = _flat(a, batch, 2).unsqueeze(-1)  # (N, T, Da, 1)
-    H = C.expand(N, T, Da, Dz)
-    if alpha is not None:
-        s = _sqrt_or_zero(_flat(alpha, batch, 1))[..., None, None]
-        H, y = s * C, s * y
-    # step k's prior before its measurement, [Sigma | F | c]: N(F z_{k-1} + c, Sigma); the
-    # first step has no predecessor (F = 0) and N(init_mean, init_cov)
-    SFc = torch.cat([P0.unsqueeze(1), P0.new_zeros(()).expand(N, 1, Dz, Dz), m0.unsqueeze(1)], -1)
-    if T > 1:
-        Bu = (m0.new_zeros(()).expand(N, T - 1, Dz, 1) if u is None
-              else _flat(p.B @ u.unsqueeze(-1), batch, 3).expand(N, T - 1, Dz, 1))
-        SFc = torch.cat([SFc, torch.cat([Q.unsqueeze(1).expand(N, T - 1, Dz, Dz),
-                                         A.expand(N, T - 1, Dz, Dz), Bu], -1)], 1)
-    SFc = SFc.reshape(n, Dz, 2 * Dz + 1)
-    Sig, Fc = SFc.split([Dz, Dz + 1], -1)
-    F, c = Fc.split([Dz, 1], -1)
-    H, R, y = H.reshape(n, Da, Dz), R.expand(N, T, Da, Da).reshape(n, Da, Da), y.reshape(n, Da, 1)
-    # the elements, with G = [H Sigma | H F | H c - a] and S = H Sigma H^T + R.
-    # S is solved by LU, not Cholesky: for these many tiny matrices the triangular solves
-    # (forward, and the backward of the factorisation) cost four to five times more
-    G = torch.baddbmm(torch.nn.functional.pad(y, (2 * Dz, 0)), H, SFc, beta=-1.0)
-    X, info = torch.linalg.solve_ex(torch.baddbmm(R, G.split([Dz, Dz + 1], -1)[0], H.mT), G)
-    # with K = Sigma H^T S^{-1} = (S^{-1} H Sigma)^T, the rows of [H Sigma | H F]^T S^{-1}
-    # [H F | H c - a] are K [H F | H c - a] and [J | zeta] = F^T H^T S^{-1} [H F | H c - a]
-    XS, XFc = X.split([Dz, Dz + 1], -1)
-    KG, Jz = torch.bmm(G.split([2 * Dz, 1], -1)[0].mT, XFc).split([Dz, Dz], -2)
-    K = XS.mT
-    # C = (I - K H) Sigma (I - K H)^T + K R K^T (Joseph form)
-    IKH = torch.baddbmm(_eye(Dz, n, y), K, H, alpha=-1.0)
-    Cel = torch.baddbmm(torch.bmm(torch.bmm(K, R), K.mT), torch.bmm(IKH, Sig), IKH.mT)
-    # [A | b] = [F - K H F | c + K (a - H c)]
-    filt = _prefix_scan(torch.cat([Fc - KG, Cel, Jz], -1), N, T).view(N, T, Dz, Dz + 1)
-    # predictions m^-_k = F m_{k-1} + c, P^-_k = F P_{k-1} F^T + Sigma, all k at once
-    prev = torch.cat([filt.new_zeros(()).expand(N, 1, Dz, Dz + 1), filt.split([T - 1, 1], 1)[0]],
-                     1).reshape(n, Dz, Dz + 1)
-    Fm, FP = torch.bmm(F, prev).split([1, Dz], -1)
-    pm = Fm + c
-    pP = torch.baddbmm(Sig, FP, F.mT)
-    # log N(a; C m^-, C P^- C^T + R / alpha) from r = a - H m^-, S = H P^- H^T + R
-    S = torch.baddbmm(R, torch.bmm(H, pP), H.mT)
-    r = torch.baddbmm(y, H, pm, alpha=-1.0)
-    Sr, info2 = torch.linalg.solve_ex(S, r)
-    sign, logdet = torch.linalg.slogdet(S)
-    ll = -0.5 * (Da * _LOG_2PI + logdet + (r * Sr).sum((-2, -1))).view(N, T)
-    if alpha is not None:
-        al = _flat(alpha, batch, 1)
-        keep = al > 0
-        # alpha^{Da/2} of the tempered normaliser; log(1) where alpha == 0 keeps the
-        # discarded branch, and so its gradient, finite
-        ll = torch.where(keep, ll + 0.5 * Da * torch.where(keep, al, torch.ones_like(al)).log(),
-                         torch.zeros_like(ll))
-    ll = ll.sum(-1)
-    # one synchronisation for every failure: a singular or indefinite S, a non-finite result
-    _check_info(torch.stack([info.any(), info2.any(), (sign <= 0).any(),
-                             ~torch.isfinite(ll).all()]), "filter (parallel)")
-    ms, Ps = filt.split([1, Dz], -1)
-    return _Run(batch, ll, ms, _sym(Ps), pm.view(N, T, Dz, 1), _sym(pP).view(N, T, Dz, Dz))
+    return Run(batch, ll, torch.stack(ms, 1), symmetrize(torch.stack(Ps, 1)), pm,
+                symmetrize(torch.stack(pP, 1)))
 
 
 def filter(params: LGSSMParams, a: Tensor, u: Optional[Tensor] = None,
@@ -876,13 +516,13 @@ def _backward_conditionals(A: Tensor, Q: Tensor, ms: Tensor, Ps: Tensor, pm: Ten
     mf = ms[:, :-1].reshape(n, Dz, 1)
     A = A.expand(N, T - 1, Dz, Dz).reshape(n, Dz, Dz)
     Q = Q.unsqueeze(1).expand(N, T - 1, Dz, Dz).reshape(n, Dz, Dz)
-    eye = _eye(Dz, n, Q)
-    Sigma, _, G, info = _update(Ps[:, :-1].reshape(n, Dz, Dz), A, Q, A, A.mT, Q, eye, eye)
-    _check_info(info, "smoother (A P A^T + Q)")
+    eye = batch_eye(Dz, n, Q)
+    Sigma, _, G, info = update_covariance(Ps[:, :-1].reshape(n, Dz, Dz), A, Q, A, A.mT, Q, eye, eye)
+    check_info(info, "smoother (A P A^T + Q)")
     # b_k = m_k - G_k m^-_{k+1}
     b = torch.baddbmm(mf, G, pm[:, 1:].reshape(n, Dz, 1), alpha=-1.0)
     shape = (N, T - 1, Dz)
-    return b.reshape(*shape, 1), G.reshape(*shape, Dz), _sym(Sigma).reshape(*shape, Dz)
+    return b.reshape(*shape, 1), G.reshape(*shape, Dz), symmetrize(Sigma).reshape(*shape, Dz)
 
 
 def smooth(params: LGSSMParams, filtered: Filtered, u: Optional[Tensor] = None) -> Smoothed:
@@ -901,16 +541,16 @@ def smooth(params: LGSSMParams, filtered: Filtered, u: Optional[Tensor] = None) 
     a_like = filtered.means.new_zeros(()).expand(*filtered.means.shape[:-1], params.C.shape[-2])
     p = validate_params(params, a_like, u)
     batch = filtered.log_marginal.shape
-    ms, pm = (_flat(x, batch, 2).unsqueeze(-1) for x in (filtered.means, filtered.pred_means))
-    Ps = _flat(filtered.covs, batch, 3)
+    ms, pm = (flat(x, batch, 2).unsqueeze(-1) for x in (filtered.means, filtered.pred_means))
+    Ps = flat(filtered.covs, batch, 3)
     m, P = ms[:, -1], Ps[:, -1]
     out_m, out_P = [m], [P]
     if T > 1:
-        b, G, Sigma = _backward_conditionals(_flat(p.A, batch, 3), _flat(p.Q, batch, 2), ms, Ps,
+        b, G, Sigma = _backward_conditionals(flat(p.A, batch, 3), flat(p.Q, batch, 2), ms, Ps,
                                              pm)
         for bk, Gk, Sk in zip(b.unbind(1)[::-1], G.unbind(1)[::-1], Sigma.unbind(1)[::-1]):
             m = torch.baddbmm(bk, Gk, m)
-            P = _sym(torch.baddbmm(Sk, torch.bmm(Gk, P), Gk.mT))
+            P = symmetrize(torch.baddbmm(Sk, torch.bmm(Gk, P), Gk.mT))
             out_m.append(m)
             out_P.append(P)
     means = torch.stack(out_m[::-1], 1).reshape(*batch, T, Dz)
@@ -938,7 +578,7 @@ def sample_posterior(params: LGSSMParams, a: Tensor, u: Optional[Tensor] = None,
     z = torch.baddbmm(ms[:, -1], torch.linalg.cholesky(Ps[:, -1]), eps[:, -1])
     out = [z]
     if T > 1:
-        b, G, Sigma = _backward_conditionals(_flat(p.A, run.batch, 3), _flat(p.Q, run.batch, 2),
+        b, G, Sigma = _backward_conditionals(flat(p.A, run.batch, 3), flat(p.Q, run.batch, 2),
                                              ms, Ps, pm)
         # chol(Sigma_k) eps_k for all k at once
         noise = (torch.linalg.cholesky(Sigma) @ eps[:, :-1]).unbind(1)
@@ -971,11 +611,11 @@ def predict(params: LGSSMParams, z_mean: Tensor, z_cov: Tensor,
     m, P = f.m0, f.P0
     ms, Ps = [], []
     for A, At, Bu in zip(f.As, f.Ats, f.Bus):
-        m, P = _predict(m, P, A, At, Bu, f.Q)
+        m, P = predict_moments(m, P, A, At, Bu, f.Q)
         ms.append(m)
         Ps.append(P)
     return (torch.stack(ms, 1).reshape(*batch, H, Dz),
-            _sym(torch.stack(Ps, 1)).reshape(*batch, H, Dz, Dz))
+            symmetrize(torch.stack(Ps, 1)).reshape(*batch, H, Dz, Dz))
 
 
 def to_gaussian_hmm(params: LGSSMParams, u: Optional[Tensor] = None, T: Optional[int] = None):

@@ -26,6 +26,9 @@ logged as a warning and reported in ``QPSolution.status``; anything else (infeas
 or time limit, non-convex, solver error) raises :class:`MPCSolveError`. Controls are clipped to
 the bounds only when they violate them by less than the solver tolerance; a larger violation
 raises :class:`MPCSolveError` as well. A controller never receives a silent garbage control.
+
+The reference solvers the tests and benchmarks compare against (an unbounded Riccati LQR, a
+fresh cvxpy build per solve) are ``bench/mpc_reference.py``.
 """
 from __future__ import annotations
 
@@ -46,8 +49,6 @@ __all__ = [
     "Plan",
     "LatentMPC",
     "compose_action_repeat",
-    "lqr_finite_horizon",
-    "naive_cvxpy_solve",
 ]
 
 _log = logging.getLogger(__name__)
@@ -283,52 +284,6 @@ def compose_action_repeat(A: np.ndarray, B: np.ndarray, r: int) -> tuple[np.ndar
     return At, Bt
 
 
-def lqr_finite_horizon(A, B, Q, R, T: int | None = None, z_goal=None):
-    """Finite-horizon LQR for eq. 14 without bounds, by the backward Riccati recursion.
-
-    Cost ``Σ_{k=1}^{T} (z_{k+1} - g)ᵀ Q (z_{k+1} - g) + u_kᵀ R u_k``, ``z_{k+1} = A_k z_k + B_k u_k``.
-    The goal need not be an equilibrium, so the value function keeps an affine term:
-    ``V_k(z) = zᵀ P_k z + 2 p_kᵀ z + c``, ``V_{T+1}(z) = (z - g)ᵀ Q (z - g)``, and
-    ``u_k = -K_k z_k - k_k`` with ``S = R + Bᵀ P B``, ``K = S⁻¹ Bᵀ P A``, ``k = S⁻¹ Bᵀ p``.
-    There is no state cost on ``z_1`` (it is given).
-
-    Args:
-        A: ``(T, Dz, Dz)`` or constant ``(Dz, Dz)`` (then ``T`` is required); B likewise.
-        Q: ``(Dz, Dz)`` PSD; R: ``(Du, Du)`` PD; z_goal: ``(Dz,)`` (default 0).
-    Returns:
-        ``K (T, Du, Dz)``, ``k (T, Du)``.
-    """
-    A = np.asarray(A, dtype=np.float64)
-    B = np.asarray(B, dtype=np.float64)
-    if A.ndim == 2:
-        if T is None:
-            raise ValueError("a constant A needs the horizon T")
-        A = np.broadcast_to(A, (T, *A.shape))
-        B = np.broadcast_to(B, (T, *B.shape))
-    T, n, m = B.shape
-    Q = _weight(Q, n, "Q", definite=False)
-    R = _weight(R, m, "R", definite=True)
-    g = np.zeros(n) if z_goal is None else _as_array(z_goal, (n,), "z_goal")
-    K = np.empty((T, m, n))
-    k = np.empty((T, m))
-    # V_{T+1}(z) = (z - g)ᵀ Q (z - g)
-    P, p = Q.copy(), -Q @ g
-    for t in reversed(range(T)):
-        At, Bt = A[t], B[t]
-        S = R + Bt.T @ P @ Bt
-        K[t] = np.linalg.solve(S, Bt.T @ P @ At)
-        k[t] = np.linalg.solve(S, Bt.T @ p)
-        # V_t(z) = min_u uᵀRu + V_{t+1}(A z + B u) (+ the stage cost on z_t, except at t = 1)
-        Acl = At - Bt @ K[t]
-        P = At.T @ P @ Acl
-        p = Acl.T @ p
-        if t > 0:
-            P = P + Q
-            p = p - Q @ g
-        P = 0.5 * (P + P.T)
-    return K, k
-
-
 def _rollout(z0: np.ndarray, A: np.ndarray, B: np.ndarray, u: np.ndarray,
              offset: np.ndarray | None = None) -> np.ndarray:
     z = np.empty((A.shape[0] + 1, z0.shape[0]))
@@ -399,60 +354,6 @@ def _bound_tol(config: MPCConfig, lo: np.ndarray, hi: np.ndarray) -> float:
     scale = max(1.0, float(finite[np.isfinite(finite)].max(initial=0.0)))
     # OSQP's primal criterion is ||Ax - z|| <= eps_abs + eps_rel * max(||Ax||, ||z||).
     return _BOUND_SLACK * (config.eps_abs + config.eps_rel * scale)
-
-
-def naive_cvxpy_solve(z0, z_goal, A, B, config: MPCConfig, solver: str | None = None,
-                      offset=None, **solver_opts) -> QPSolution:
-    """Eq. 14 built from scratch in cvxpy and solved once, as the authors' controller does.
-
-    States and controls are both variables, with one equality constraint per step; nothing is
-    cached, so every call pays for canonicalisation. It serves as the benchmark baseline and as
-    an independent reference in the tests (e.g. ``solver="CLARABEL"``).
-
-    Args:
-        z0, z_goal: ``(Dz,)``; A: ``(T, Dz, Dz)``; B: ``(T, Dz, Du)``; config: weights and bounds
-        (its ``horizon`` must equal ``T``); solver: a cvxpy solver name, default cvxpy's choice;
-        offset: ``(T, Dz)`` or ``(Dz,)`` added to every step's dynamics (see
-        :meth:`LatentMPC.solve`), or None;
-        solver_opts: passed to ``Problem.solve`` (e.g. tighter tolerances for a reference).
-    """
-    import cvxpy as cp
-
-    t0 = time.perf_counter()
-    B_arr = np.asarray(B, dtype=np.float64)
-    if B_arr.ndim != 3:
-        raise ValueError(f"B must have shape (T, Dz, Du), got {B_arr.shape}")
-    T, n, m = B_arr.shape
-    if T != config.horizon:
-        raise ValueError(f"dynamics cover {T} steps but config.horizon is {config.horizon}")
-    A, B = _check_dynamics(A, B_arr, T, n, m, "naive_cvxpy_solve")
-    z0 = _as_array(z0, (n,), "z0")
-    zg = _as_array(z_goal, (n,), "z_goal")
-    Q = _weight(config.Q_mpc, n, "Q_mpc", definite=False)
-    R = _weight(config.R_mpc, m, "R_mpc", definite=True)
-    lo, hi = _bounds(config, m)
-    off = _offset(offset, T, n)
-
-    z = cp.Variable((T + 1, n))
-    u = cp.Variable((T, m))
-    cost = 0
-    constraints = [z[0] == z0]
-    for k in range(T):
-        cost += cp.quad_form(z[k + 1] - zg, Q) + cp.quad_form(u[k], R)
-        constraints.append(z[k + 1] == A[k] @ z[k] + B[k] @ u[k]
-                           + (0 if off is None else off[k]))
-    for j in range(m):
-        if np.isfinite(lo[j]):
-            constraints.append(u[:, j] >= lo[j])
-        if np.isfinite(hi[j]):
-            constraints.append(u[:, j] <= hi[j])
-    problem = cp.Problem(cp.Minimize(cost), constraints)
-    problem.solve(solver=solver, **solver_opts)
-    status = _cvxpy_status(problem)
-    prob = _Problem(z0, zg, A, B, Q, R, lo, hi, off)
-    iters = problem.solver_stats.num_iters or 0
-    return _finish(prob, np.asarray(u.value), lambda u_: _rollout(z0, A, B, u_, off), status, iters,
-                   problem.solver_stats.solver_name, t0, _bound_tol(config, lo, hi))
 
 
 def _offset(offset, T: int, n: int) -> np.ndarray | None:

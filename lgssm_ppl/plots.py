@@ -112,7 +112,7 @@ def plot_mse_curves(
 
     Args:
         steps: ``(H,)`` step indices (x axis).
-        curves: label -> ``(mean, low, high)`` arrays ``(H,)`` (a :class:`~lgssm_ppl.experiments.ConfidenceInterval`).
+        curves: label -> ``(mean, low, high)`` arrays ``(H,)`` (a :class:`~lgssm_ppl.metrics.ConfidenceInterval`).
         path: output PNG.
         level: the confidence level, for the legend.
     """

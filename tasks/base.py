@@ -16,7 +16,38 @@ from typing import Callable
 
 import numpy as np
 
-__all__ = ["Task", "ActionClipWarning", "check_action", "gaussian_exploration"]
+__all__ = ["Task", "ActionClipWarning", "GrayRenderer", "LUMA", "check_action", "gaussian_exploration"]
+
+# ITU-R BT.601 luma weights: RGB -> grayscale.
+LUMA = np.array([0.299, 0.587, 0.114], dtype=np.float32)
+
+
+class GrayRenderer:
+    """One ``mujoco.Renderer`` built once and reused by a task, with shadows, reflections and the
+    skybox off; :meth:`render` gives a uint8 ``(H, W)`` grayscale frame (BT.601 luma).
+
+    A frame then costs well under a millisecond (a fresh ``physics.render()`` per frame with
+    default settings costs ~20 ms). Set ``model.vis.quality.offsamples`` before building it:
+    multi-sampling is read when the framebuffer is made.
+    """
+
+    def __init__(self, model, size: int):
+        import mujoco
+
+        self._renderer = mujoco.Renderer(model, size, size)
+        for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION,
+                     mujoco.mjtRndFlag.mjRND_SKYBOX):
+            self._renderer.scene.flags[flag] = 0
+        self._rgb = np.empty((size, size, 3), dtype=np.uint8)
+
+    def render(self, data, camera, scene_option=None) -> np.ndarray:
+        """``data`` seen by ``camera`` (an id, a name or an ``MjvCamera``) as uint8 ``(H, W)``."""
+        self._renderer.update_scene(data, camera, scene_option)
+        self._renderer.render(out=self._rgb)
+        return np.rint(self._rgb @ LUMA).astype(np.uint8)
+
+    def close(self) -> None:
+        self._renderer.close()
 
 
 class ActionClipWarning(UserWarning):
@@ -116,6 +147,10 @@ class Task(abc.ABC):
 
     def close(self) -> None:
         """Release the renderer (the task is unusable afterwards)."""
+        renderer = getattr(self, "_renderer", None)
+        if renderer is not None:
+            renderer.close()
+            self._renderer = None
 
     def __enter__(self):
         return self

@@ -5,21 +5,17 @@ a damped hinge, torque limited to the actuator's ctrlrange [-1, 1] N m, 0.02 s p
 hinge angle is 0 with the pole upright; gravity alone needs ~4.9 N m to hold it level, so the
 torque can only pump energy in and the pendulum swings rather than being driven anywhere.
 
-One ``mujoco.Renderer`` is built once and reused, with shadows, reflections, skybox and
-multi-sampling off: a frame then costs well under a millisecond (a fresh ``physics.render()``
-per frame with default settings costs ~20 ms).
+Frames come from the tasks' shared :class:`~lgssm_ppl.tasks.base.GrayRenderer`, with
+multi-sampling off too. The physics is read by name (the ``hinge`` joint), as dm-control's own
+suite does.
 """
 from __future__ import annotations
 
-import os
+import mujoco
+import numpy as np
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-
-from lgssm_ppl.plugins import TASKS  # noqa: E402
-from lgssm_ppl.tasks.base import Task, check_action, gaussian_exploration  # noqa: E402
+from lgssm_ppl.plugins import TASKS
+from lgssm_ppl.tasks.base import GrayRenderer, Task, check_action, gaussian_exploration
 
 __all__ = ["PendulumTask"]
 
@@ -41,8 +37,7 @@ _MAX_INITIAL_SPEED = 3.0
 # add a band of grid texture that carries no state.
 _CAMERA = dict(lookat=(0.0, 0.0, 0.6), distance=1.4, azimuth=90.0, elevation=0.0)
 _HIDDEN_GROUP = 5  # MuJoCo draws geom groups 0-5; 5 is unused by the model
-# ITU-R BT.601 luma weights: RGB -> grayscale.
-_LUMA = np.array([0.299, 0.587, 0.114], dtype=np.float32)
+_HINGE = "hinge"  # dm-control's name for the pole's joint
 
 
 def _wrap(angle: float) -> float:
@@ -75,6 +70,8 @@ class PendulumTask(Task):
         if abs(model.opt.timestep * _SUBSTEPS - self.control_period) > 1e-12:
             raise ValueError(f"dm-control pendulum timestep changed to {model.opt.timestep} s")
         self._model, self._data = model, data
+        joint = model.joint(_HINGE).id
+        self._q, self._qd = int(model.jnt_qposadr[joint]), int(model.jnt_dofadr[joint])
         self._low = model.actuator_ctrlrange[:, 0].astype(np.float64).copy()
         self._high = model.actuator_ctrlrange[:, 1].astype(np.float64).copy()
         half_range = 0.5 * (self._high - self._low)
@@ -87,11 +84,7 @@ class PendulumTask(Task):
             raise ValueError(f"exploration_std must be > 0, got {exploration_std!r}")
         # Multi-sampling is read when the renderer's framebuffer is made: set it first.
         model.vis.quality.offsamples = 0
-        size = self.image_shape[-1]
-        self._renderer = mujoco.Renderer(model, size, size)
-        for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION,
-                     mujoco.mjtRndFlag.mjRND_SKYBOX):
-            self._renderer.scene.flags[flag] = 0
+        self._renderer = GrayRenderer(model, self.image_shape[-1])
         self._camera = mujoco.MjvCamera()
         self._camera.type = mujoco.mjtCamera.mjCAMERA_FREE
         self._camera.lookat[:] = _CAMERA["lookat"]
@@ -115,8 +108,8 @@ class PendulumTask(Task):
                 f"got {state.shape} {state.tolist()}"
             )
         mujoco.mj_resetData(self._model, self._data)
-        self._data.qpos[0] = state[0]
-        self._data.qvel[0] = state[1]
+        self._data.qpos[self._q] = state[0]
+        self._data.qvel[self._qd] = state[1]
         self._data.ctrl[:] = 0.0
         mujoco.mj_forward(self._model, self._data)
 
@@ -125,12 +118,10 @@ class PendulumTask(Task):
         mujoco.mj_step(self._model, self._data, nstep=_SUBSTEPS)
 
     def render(self) -> np.ndarray:
-        self._renderer.update_scene(self._data, self._camera, self._option)
-        rgb = self._renderer.render()
-        return np.rint(rgb @ _LUMA).astype(np.uint8)
+        return self._renderer.render(self._data, self._camera, self._option)
 
     def state(self) -> np.ndarray:
-        return np.array([_wrap(self._data.qpos[0]), float(self._data.qvel[0])])
+        return np.array([_wrap(self._data.qpos[self._q]), float(self._data.qvel[self._qd])])
 
     def exploration_policy(self, rng: np.random.Generator):
         return gaussian_exploration(rng, self._exploration_std, self._low, self._high,
@@ -144,8 +135,3 @@ class PendulumTask(Task):
         """MuJoCo warnings raised since the last reset, by name (empty when none)."""
         return {mujoco.mjtWarning(i).name: int(w.number)
                 for i, w in enumerate(self._data.warning) if w.number}
-
-    def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None

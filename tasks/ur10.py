@@ -20,7 +20,7 @@ import mujoco
 import numpy as np
 
 from lgssm_ppl.plugins import TASKS
-from lgssm_ppl.tasks.base import Task, check_action, gaussian_exploration
+from lgssm_ppl.tasks.base import GrayRenderer, Task, check_action, gaussian_exploration
 
 __all__ = ["UR10ReacherTask", "SCENE_XML", "HOME", "WORKSPACE_LOW", "WORKSPACE_HIGH"]
 
@@ -62,8 +62,6 @@ SPEED_LIMIT = 0.5  # rad/s on joints 2 and 3 (section IV-B)
 EXPLORATION_STD = 0.2
 ACTION_REPEAT = 3  # each exploration draw is held for 3 steps
 
-# Luma of ITU-R BT.601, the usual RGB -> grayscale weights.
-_LUMA = np.array([0.299, 0.587, 0.114], dtype=np.float32)
 
 
 @TASKS.register("ur10")
@@ -120,12 +118,8 @@ class UR10ReacherTask(Task):
         size = self.image_shape[1]
         m.vis.global_.offwidth = max(m.vis.global_.offwidth, size)
         m.vis.global_.offheight = max(m.vis.global_.offheight, size)
-        self._renderer = mujoco.Renderer(m, size, size)
-        for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION,
-                     mujoco.mjtRndFlag.mjRND_SKYBOX):
-            self._renderer.scene.flags[flag] = False
+        self._renderer = GrayRenderer(m, size)
         self._camera = m.camera(CAMERA).id
-        self._rgb = np.empty((size, size, 3), dtype=np.uint8)
         self._low = np.full(2, -SPEED_LIMIT)
         self._high = np.full(2, SPEED_LIMIT)
         self.reset(seed=0)
@@ -193,9 +187,7 @@ class UR10ReacherTask(Task):
 
     def render(self) -> np.ndarray:
         """The side camera's view, uint8 ``(H, W)`` grayscale (BT.601 luma)."""
-        self._renderer.update_scene(self.data, camera=self._camera)
-        self._renderer.render(out=self._rgb)
-        return np.rint(self._rgb @ _LUMA).astype(np.uint8)
+        return self._renderer.render(self.data, self._camera)
 
     def state(self) -> np.ndarray:
         """``(q2, q3, q̇2, q̇3)``, float64 ``(4,)``, rad and rad/s."""
@@ -229,8 +221,3 @@ class UR10ReacherTask(Task):
         offsets = np.stack([0.3 * np.cos(angles), 0.45 * np.sin(angles)], axis=-1)
         q = self.goal_state()[:2] + offsets
         return np.concatenate([q, np.zeros_like(q)], axis=-1)
-
-    def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None

@@ -1,5 +1,10 @@
-"""Test-session settings that must hold before torch or MuJoCo is imported."""
+"""Test-session settings that must hold before torch or MuJoCo is imported, and shared fixtures."""
 import os
+import sys
+from pathlib import Path
+
+# the reference solvers the tests share with the benchmarks (bench/mpc_reference.py)
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 
 # Headless rendering; osmesa does not work on these machines.
 os.environ.setdefault("MUJOCO_GL", "egl")

@@ -151,7 +151,7 @@ def test_fused_mean_rollout_matches_the_torch_loop(name, dtype, batch_shape):
     z0 = f.means[..., -1, :].detach()
     state = type(f.state)(f.state.h.detach(), f.state.a.detach())
     with torch.no_grad():
-        assert dynamics_module._fused_rollout(dyn, z0, state, uf) is not None  # the kernel ran
+        assert dynamics_module.fused_rollout(dyn, z0, state, uf) is not None  # the kernel ran
         fused = rollout(dyn, z0, None, state, uf)
     reference = rollout(dyn, z0, None, state, uf)  # autograd records: the torch loop
     assert reference.A.requires_grad and not fused.A.requires_grad
@@ -190,7 +190,7 @@ def test_native_disabled_runs_the_torch_loop():
     state = type(f.state)(f.state.h.detach(), f.state.a.detach())
     with torch.no_grad():
         with native.disabled():
-            assert dynamics_module._fused_rollout(dyn, f.means[:, -1], state,
+            assert dynamics_module.fused_rollout(dyn, f.means[:, -1], state,
                                                   torch.randn(2, 4, 2)) is None
             assert "disabled()" in native.unavailable_reason()
         assert native.library() is not None and native.unavailable_reason() is None

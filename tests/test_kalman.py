@@ -211,7 +211,7 @@ def test_parallel_equals_sequential_float32():
 def test_auto_picks_the_faster_path():
     # the decisions bench/kalman.py measured: parallel for long sequences of small states
     # (sooner with gradients), sequential for the larger state at any length
-    pick = kalman._pick
+    pick = kalman.torch_path
     assert pick("auto", 32, 1024, 3, grad=False) == "parallel"
     assert pick("auto", 32, 32, 3, grad=False) == "sequential"
     assert pick("auto", 32, 64, 3, grad=True) == "parallel"
@@ -227,7 +227,7 @@ def test_auto_picks_the_faster_path():
 
 
 def test_auto_takes_the_fused_kernel_without_gradients(monkeypatch):
-    path = kalman._path
+    path = kalman.filter_path
     cpu = torch.device("cpu")
     assert path("auto", 32, 32, 3, 2, 1, False, cpu) == "fused"
     assert path("auto", 32, 16, 3, 2, 1, True, cpu) == "sequential"   # autograd records
@@ -668,17 +668,15 @@ def test_fused_reports_a_numerical_failure():
         kalman.filter(p, a, u, method="fused")
 
 
-def test_without_the_kernel_auto_falls_back(monkeypatch):
+def test_without_the_kernel_auto_falls_back():
     from lgssm_ppl import native
 
     p, a, u = system((2,), seed=55)
-    monkeypatch.setattr(native, "_tried", True)
-    monkeypatch.setattr(native, "_lib", None)
-    monkeypatch.setattr(native, "_reason", "no C compiler found (set $CC, or install gcc or clang)")
-    for x, y in zip(kalman.filter(p, a, u), kalman.filter(p, a, u, method="sequential")):
-        assert torch.equal(x, y)
-    with pytest.raises(ValueError, match=r"the C kernel is unavailable: no C compiler found"):
-        kalman.filter(p, a, u, method="fused")
+    with native.disabled():
+        for x, y in zip(kalman.filter(p, a, u), kalman.filter(p, a, u, method="sequential")):
+            assert torch.equal(x, y)
+        with pytest.raises(ValueError, match=r"the C kernel is unavailable: turned off by"):
+            kalman.filter(p, a, u, method="fused")
 
 
 _BUILD = """
@@ -716,10 +714,10 @@ def test_kernel_cache_refuses_a_shared_temp_folder(tmp_path):
     from lgssm_ppl import native
 
     private = tmp_path / "mine"
-    native._check_private(private)
+    native.check_private(private)
     assert (private.stat().st_mode & 0o777) == 0o700
     open_folder = tmp_path / "open"
     open_folder.mkdir()
     open_folder.chmod(0o777)
     with pytest.raises(OSError, match="not private to this user"):
-        native._check_private(open_folder)
+        native.check_private(open_folder)

@@ -11,9 +11,8 @@ from lgssm_ppl.mpc import (
     OffsetEstimator,
     compose_action_repeat,
     compose_offset,
-    lqr_finite_horizon,
-    naive_cvxpy_solve,
 )
+from mpc_reference import lqr_finite_horizon, naive_cvxpy_solve  # bench/, on the path by conftest
 
 BACKENDS = ["osqp", "cvxpy"]
 TIGHT = dict(eps_abs=1e-10, eps_rel=1e-10, solver_max_iter=20000)

@@ -5,7 +5,7 @@ For a trained run (``lgssm train``, e.g. ``logs/pendulum/run3/checkpoint.pt``) i
 1. loads the checkpoint and its ``L̄_train`` (eq. 13); if the run left it unset (a run still
    training, or stopped by its time budget) it measures it on the loaded weights and leaves the
    file alone;
-2. picks the validation episodes of the checkpoint's own split (:func:`split_episodes` with the
+2. picks the validation episodes of the checkpoint's own split (:func:`lgssm_ppl.dataset.split_episodes` with the
    config's ``data.val_fraction`` and ``data.split_seed``, as training did), or every episode
    of a separate held-out folder (``--split all``), keeping those long enough to predict;
 3. runs the prediction experiment with and without α from corrupted initial frames, the

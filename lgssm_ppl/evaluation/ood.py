@@ -19,7 +19,7 @@ class OODResult:
 
     Attributes:
         alpha: ``"clean"`` and each corruption kind -> α of every frame ``(N * T,)``.
-        auc: kind -> ``P(α_clean > α_corrupted) + ½ P(=)`` (:func:`roc_auc`).
+        auc: kind -> ``P(α_clean > α_corrupted) + ½ P(=)`` (:func:`lgssm_ppl.metrics.roc_auc`).
     """
 
     alpha: dict

@@ -31,7 +31,7 @@ from typing import Iterator, Optional
 
 from lgssm_ppl._atomic import file_lock
 
-__all__ = ["library", "unavailable_reason", "cache_dir", "disabled"]
+__all__ = ["library", "unavailable_reason", "cache_dir", "check_private", "disabled"]
 
 _HERE = Path(__file__).resolve().parent
 _SOURCES = ("kernels.c", "kf_body.h", "rollout_body.h")
@@ -111,7 +111,7 @@ def _bind(lib: ctypes.CDLL) -> ctypes.CDLL:
     return lib
 
 
-def _check_private(folder: Path) -> None:
+def check_private(folder: Path) -> None:
     """Create ``folder`` for this user only, and refuse one that another user could write:
     a library loaded from a shared temp directory must not be someone else's."""
     folder.mkdir(mode=0o700, parents=True, exist_ok=True)
@@ -140,7 +140,7 @@ def _load() -> ctypes.CDLL:
         target = folder / name
         try:
             if folder == shared:
-                _check_private(folder)
+                check_private(folder)
             if not target.exists():
                 # concurrent first uses (DataLoader workers, torchrun ranks) build it once
                 with file_lock(target.with_suffix(".lock")):
