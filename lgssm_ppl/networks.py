@@ -13,7 +13,16 @@ pair for toy problems and tests. With ``bf16=True`` the convolutions run under C
 (AMX units) while the module is training (``module.training``) and their outputs are cast back
 to float32, so the Kalman part stays in float32; in eval mode (validation, alpha calibration,
 replay, control) they run in float32, which is more accurate and, for the few frames a
-controller encodes at a time, 2-3x faster than bf16.
+controller encodes at a time, 2-3x faster than bf16. ``bf16="auto"`` (``model.conv_bf16``'s
+default) lets :func:`lgssm_ppl.precision.conv_choice` decide bf16 and channels-last by a
+cached measurement on the CPU at hand (bf16 is 10x slower than fp32 where the CPU has no bf16
+units, e.g. AVX2-only AMD EPYC).
+
+A stride-2 transposed convolution with few output channels (the decoder's last, 32 -> 1) runs
+as the equivalent ordinary convolution to ``4 * C_out`` channels and a pixel shuffle
+(:func:`_subpixel_deconv`): the same function with the same parameters, 1.7x faster forward +
+backward for that layer on an AVX2 EPYC (oneDNN's transposed convolution with one output
+channel is poorly vectorised).
 """
 from __future__ import annotations
 
@@ -94,21 +103,63 @@ def _native_convolutions():
         torch.backends.mkldnn.enabled = previous
 
 
-def _convolve(layers: nn.Sequential, h: Tensor) -> Tensor:
+# a stride-2 transposed convolution with at most this many output channels runs as a
+# convolution + pixel shuffle (module docstring); wider ones stay transposed convolutions,
+# which measured faster for the decoder's 128 -> 64 (k5) and 64 -> 32 (k6) layers
+_SUBPIXEL_MAX_OUT = 4
+
+
+def _subpixel_weight(w: Tensor) -> Tensor:
+    """The ``(4 C_out, C_in, k', k')`` convolution weight (``k' = ceil(k / 2)``) whose output,
+    pixel-shuffled by 2, is the stride-2 transposed convolution by ``w (C_in, C_out, k, k)``:
+    output pixel ``(2p + r, 2q + s)`` sums ``x[p - j, q - l] w[r + 2j, s + 2l]``, a correlation
+    with the flipped ``w[r::2, s::2]``. An odd ``k`` is padded with a zero row and column."""
+    cin, cout, k, _ = w.shape
+    if k % 2:
+        w, k = F.pad(w, (0, 1, 0, 1)), k + 1
+    h = k // 2
+    w = w.flip(-1, -2).reshape(cin, cout, h, 2, h, 2).flip(3, 5)
+    return w.permute(1, 3, 5, 0, 2, 4).reshape(4 * cout, cin, h, h)
+
+
+def _subpixel_deconv(h: Tensor, layer: nn.ConvTranspose2d, channels_last: bool) -> Tensor:
+    """``layer(h)`` for a stride-2, unpadded transposed convolution, as conv + pixel shuffle."""
+    k = layer.kernel_size[0]
+    w = _subpixel_weight(layer.weight)
+    if channels_last:
+        w = w.contiguous(memory_format=torch.channels_last)
+    b = None if layer.bias is None else layer.bias.repeat_interleave(4)
+    y = F.pixel_shuffle(F.conv2d(h, w, b, padding=(k + 1) // 2 - 1), 2)
+    n = (h.shape[-1] - 1) * 2 + k
+    return y if y.shape[-1] == n else y[..., :n, :n]
+
+
+def _subpixel_ok(layer: nn.Module) -> bool:
+    return (isinstance(layer, nn.ConvTranspose2d) and layer.out_channels <= _SUBPIXEL_MAX_OUT
+            and layer.stride == (2, 2) and layer.padding == (0, 0)
+            and layer.output_padding == (0, 0) and layer.dilation == (1, 1)
+            and layer.groups == 1 and layer.kernel_size[0] == layer.kernel_size[1])
+
+
+def _convolve(layers: nn.Sequential, h: Tensor, channels_last: bool = True) -> Tensor:
     """Run ``layers`` on ``h (N, C, H, W)``.
 
-    From ``_FEW_FRAMES`` frames on, activations and weights are in channels-last layout, the
-    one oneDNN's convolutions use: converted once here instead of reordered inside every
-    convolution and its backward (1.5x faster for these nets in bf16). The parameters keep the
-    default layout, so checkpoints hold contiguous tensors. Fewer frames (a controller's one
-    image) run in the default layout with PyTorch's own kernels."""
+    From ``_FEW_FRAMES`` frames on, activations and weights are in channels-last layout (if
+    ``channels_last``; the probe in :mod:`lgssm_ppl.precision` decides), the one oneDNN's
+    convolutions use: converted once here instead of reordered inside every convolution and
+    its backward (1.5x faster for these nets in bf16). The parameters keep the default layout,
+    so checkpoints hold contiguous tensors. Fewer frames (a controller's one image) run in the
+    default layout with PyTorch's own kernels."""
     if h.shape[0] < _FEW_FRAMES:
         with _native_convolutions():
             return layers(h)
-    h = h.contiguous(memory_format=torch.channels_last)
+    fmt = torch.channels_last if channels_last else torch.contiguous_format
+    h = h.contiguous(memory_format=fmt)
     for layer in layers:
-        if isinstance(layer, (nn.Conv2d, nn.ConvTranspose2d)):
-            w = layer.weight.to(memory_format=torch.channels_last)
+        if _subpixel_ok(layer):
+            h = _subpixel_deconv(h, layer, channels_last)
+        elif isinstance(layer, (nn.Conv2d, nn.ConvTranspose2d)):
+            w = layer.weight.contiguous(memory_format=fmt)
             if isinstance(layer, nn.Conv2d):
                 h = F.conv2d(h, w, layer.bias, layer.stride, layer.padding)
             else:
@@ -117,6 +168,17 @@ def _convolve(layers: nn.Sequential, h: Tensor) -> Tensor:
         else:
             h = layer(h)
     return h
+
+
+def _precision(bf16) -> tuple[bool, bool, object]:
+    """``(bf16, channels_last, choice)`` for a ``bf16`` argument: a bool as given
+    (channels-last), or a ``model.conv_bf16`` string resolved by :mod:`lgssm_ppl.precision`."""
+    if isinstance(bf16, bool):
+        return bf16, True, None
+    from lgssm_ppl.precision import conv_choice
+
+    choice = conv_choice(bf16)
+    return choice.bf16, choice.channels_last, choice
 
 
 def _gaussian_head(h: Tensor, a_dim: int) -> tuple[Tensor, Tensor]:
@@ -130,11 +192,12 @@ class ConvEncoder(nn.Module):
 
     For 64x64 images and channels (32, 64, 128, 256) the maps are 31, 14, 6, 2 px and the
     flattened feature has 1024 entries. ``x (*batch, T, C, H, W)`` -> two ``(*batch, T, Da)``.
-    ``bf16``: bf16 autocast of the layers while training (module docstring).
+    ``bf16``: bf16 autocast of the layers while training, or ``"auto"``/``"true"``/``"false"``
+    (module docstring); ``choice`` then holds the :class:`~lgssm_ppl.precision.ConvChoice`.
     """
 
     def __init__(self, a_dim: int, image_size: int = 64, in_channels: int = 1,
-                 channels: Sequence[int] = (32, 64, 128, 256), bf16: bool = False):
+                 channels: Sequence[int] = (32, 64, 128, 256), bf16: bool | str = False):
         super().__init__()
         layers, c, size = [], in_channels, image_size
         for c_out in channels:
@@ -144,27 +207,30 @@ class ConvEncoder(nn.Module):
                 raise ValueError(f"encoder: image_size {image_size} is too small for "
                                  f"{len(channels)} stride-2 4x4 convolutions; use image_size "
                                  "64 or fewer encoder_channels")
-        self.a_dim, self.bf16 = a_dim, bf16
+        self.a_dim = a_dim
+        self.bf16, self.channels_last, self.choice = _precision(bf16)
         self.features = nn.Sequential(*layers, nn.Flatten())
         self.head = nn.Linear(c * size * size, 2 * a_dim)
 
     def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
         with _autocast(self.bf16 and self.training):
-            h = _frames(lambda f: self.head(_convolve(self.features, f)), x, 3)
+            h = _frames(lambda f: self.head(_convolve(self.features, f, self.channels_last)),
+                        x, 3)
         return _gaussian_head(h, self.a_dim)
 
 
 class ConvDecoder(nn.Module):
     """The paper's decoder: linear ``Da -> 1024``, reshaped to ``(1024, 1, 1)``, transposed
     convolutions with stride 2 and kernels 5, 5, 6, 6 (ReLU between; 1 -> 5 -> 13 -> 30 -> 64 px),
-    sigmoid. ``a (*batch, T, Da)`` -> ``x_mean (*batch, T, C, 64, 64)``. ``bf16``: bf16
-    autocast of the layers while training (module docstring).
+    sigmoid. ``a (*batch, T, Da)`` -> ``x_mean (*batch, T, C, 64, 64)``. ``bf16``: as for
+    :class:`ConvEncoder`.
     """
 
     kernels = (5, 5, 6, 6)
 
     def __init__(self, a_dim: int, image_size: int = 64, out_channels: int = 1,
-                 channels: Sequence[int] = (128, 64, 32), hidden: int = 1024, bf16: bool = False):
+                 channels: Sequence[int] = (128, 64, 32), hidden: int = 1024,
+                 bf16: bool | str = False):
         super().__init__()
         if len(channels) != len(self.kernels) - 1:
             raise ValueError(f"decoder_channels: got {tuple(channels)}, expected "
@@ -181,7 +247,8 @@ class ConvDecoder(nn.Module):
         for c_out, k in zip((*channels, out_channels), self.kernels):
             layers += [nn.ConvTranspose2d(c, c_out, k, stride=2), nn.ReLU(inplace=True)]
             c = c_out
-        self.bf16, self.hidden = bf16, hidden
+        self.hidden = hidden
+        self.bf16, self.channels_last, self.choice = _precision(bf16)
         self.fc = nn.Linear(a_dim, hidden)
         self.deconv = nn.Sequential(*layers[:-1])
 
@@ -197,8 +264,8 @@ class ConvDecoder(nn.Module):
     def forward(self, a: Tensor) -> Tensor:
         with _autocast(self.bf16 and self.training):
             # (N, Da) -> (N, 1024) -> (N, 128, 5, 5) -> (N, C, 64, 64)
-            logits = _frames(lambda f: _convolve(self.deconv[1:], self._first(self.fc(f))),
-                             a, 1)
+            logits = _frames(lambda f: _convolve(self.deconv[1:], self._first(self.fc(f)),
+                                                 self.channels_last), a, 1)
         return torch.sigmoid(logits.float())
 
 
