@@ -72,9 +72,16 @@ class ModelConfig:
     novelty: str = "paper"  # NOVELTY plugin: "paper" (eq. 13), "released"
     recon_weight: float = 1.0
     kl_weight: float = 1.0
-    # bf16 autocast for the conv nets during training (module.train()); in eval mode they run
-    # fp32 (more accurate, and faster for the few frames of control); the Kalman part is fp32
-    conv_bf16: bool = True
+    # bf16 autocast for the conv nets during training (module.train()): "auto" (measured per
+    # CPU, lgssm_ppl.precision; bf16 only where it is faster), "true" or "false"; in eval mode
+    # they run fp32 (more accurate, and faster for the few frames of control); the Kalman part
+    # is fp32. A bool (old checkpoints) is read as "true"/"false".
+    conv_bf16: str = "auto"
+
+    def __post_init__(self):
+        from lgssm_ppl.precision import normalize_setting
+
+        object.__setattr__(self, "conv_bf16", normalize_setting(self.conv_bf16))
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -82,7 +89,10 @@ class ModelConfig:
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "ModelConfig":
         """Build from a dict (e.g. a checkpoint's); an unknown key or a value of the wrong type
-        is a ``ValueError`` naming it."""
+        is a ``ValueError`` naming it. An old checkpoint's bool ``conv_bf16`` is mapped to
+        "true"/"false"."""
+        if isinstance(d.get("conv_bf16"), bool):
+            d = {**d, "conv_bf16": "true" if d["conv_bf16"] else "false"}
         return _dataclass_from_dict(cls, d, "ModelConfig")
 
 

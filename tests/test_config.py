@@ -14,7 +14,7 @@ def test_overrides_nested_and_typed():
     c = base.override("model.z_dim=4", "train.lr=1e-3", "model.encoder_channels=4,8,8,16",
                       "model.conv_bf16=false", "data.task=ur10", "name=other", "train.max_time_s=5")
     assert (c.model.z_dim, c.train.lr, c.model.encoder_channels) == (4, 1e-3, (4, 8, 8, 16))
-    assert c.model.conv_bf16 is False and c.data.task == "ur10" and c.name == "other"
+    assert c.model.conv_bf16 == "false" and c.data.task == "ur10" and c.name == "other"
     assert isinstance(c.train.max_time_s, float)
     # everything not named is unchanged, and the original is untouched (frozen copies)
     assert diff_configs(base.to_dict(), c.to_dict()).keys() == {
@@ -34,7 +34,7 @@ def test_overrides_from_python_values_and_recipe_loader():
 @pytest.mark.parametrize("item, words", [
     ("train.batch_size=1.5", ["train.batch_size", "int", "1.5"]),
     ("train.lr=fast", ["train.lr", "float", "fast"]),
-    ("model.conv_bf16=maybe", ["model.conv_bf16", "bool", "maybe"]),
+    ("model.conv_bf16=maybe", ["model.conv_bf16", "auto", "maybe"]),
     ("train.keep_checkpoints=2", ["train.keep_checkpoints", "bool"]),
 ], ids=str)
 def test_override_type_errors(item, words):
