@@ -32,8 +32,9 @@ COMMAND_MODULES = (
 
 
 class _Version(argparse.Action):
-    """``--version``: the package, torch and whether the fused C kernels are built (computed
-    only when asked, since it may compile them)."""
+    """``--version``: the package, torch, whether the fused C kernels are built and the conv
+    nets' precision for ``model.conv_bf16=auto`` (computed only when asked, since it may
+    compile the kernels and probe the convolutions)."""
 
     def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS,
                  help="show the versions and the fused kernels' status, then exit"):
@@ -42,11 +43,13 @@ class _Version(argparse.Action):
     def __call__(self, parser, namespace, values, option_string=None):
         import torch
 
-        from lgssm_ppl import native
+        from lgssm_ppl import native, precision
 
         kernels = ("built" if native.library() is not None
                    else f"unavailable ({native.unavailable_reason()}): torch paths only")
         print(f"lgssm-ppl {__version__}\ntorch {torch.__version__}\nfused C kernels: {kernels}")
+        # model.conv_bf16=auto: measured on this CPU at first use (seconds), then cached
+        print(precision.describe(precision.conv_choice("auto")))
         parser.exit()
 
 

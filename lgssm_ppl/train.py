@@ -413,6 +413,11 @@ def train_model(config: RunConfig, data_dir: str | os.PathLike | None = None,
 
     torch.manual_seed(t.seed)
     model = LatentDynamicsModel(config.model).to(proc.device)
+    conv = getattr(model.encoder, "choice", None) or getattr(model.decoder, "choice", None)
+    if proc.main and conv is not None:
+        from lgssm_ppl.precision import describe
+
+        print(f"lgssm train: {describe(conv)}", file=sys.stderr)
     optimizer = torch.optim.Adam(model.parameters(), lr=t.lr)
     step, saved = 0, None
     if resume:
