@@ -26,6 +26,7 @@ from torch.utils.data import Dataset
 
 from lgssm_ppl._atomic import atomic_write, atomic_write_text, file_lock
 from lgssm_ppl.mcap_log import read_episode
+from lgssm_ppl.tasks.base import unit_frames
 
 __all__ = ["EpisodeDataset", "split_episodes", "episode_files", "stack_windows", "collate"]
 
@@ -178,9 +179,8 @@ class EpisodeDataset(Dataset):
         episode, start = (int(v) for v in self._windows[i])
         a = self._offsets[episode] + start
         b = a + self.window
-        x = torch.from_numpy(np.asarray(self.images[a:b], dtype=np.float32) / 255.0)
         return {
-            "x": x.unsqueeze(1),  # (T, 1, H, W)
+            "x": torch.from_numpy(unit_frames(self.images[a:b])),  # (T, 1, H, W)
             "u": torch.from_numpy(np.asarray(self.actions[a:b - 1], dtype=np.float32)),
             "state": torch.from_numpy(np.asarray(self.states[a:b], dtype=np.float32)),
             "episode": episode,

@@ -108,7 +108,7 @@ def run_episode(
     Returns:
         a :class:`Rollout`.
     """
-    from lgssm_ppl.tasks.base import check_action
+    from lgssm_ppl.tasks.base import check_action, unit_frames
 
     if n_frames < 1:
         raise ValueError(f"an episode needs at least 1 frame, got n_frames={n_frames}")
@@ -149,7 +149,7 @@ def run_episode(
             clean.append(x)
             states.append(s)
             if k < n_frames - 1:
-                u, extra = policy.act(k, _as_float(x_seen), _as_float(x))
+                u, extra = policy.act(k, unit_frames(x_seen), unit_frames(x))
                 u = check_action(task, u)
                 for topic, payload in extra.items():
                     writer.log(topic, payload, t)
@@ -169,11 +169,6 @@ def run_episode(
         corrupted=plan.corrupted if plan is not None else np.zeros(n_frames, bool),
         sim_warnings=sim_warnings,
     )
-
-
-def _as_float(image: np.ndarray) -> np.ndarray:
-    """uint8 ``(H, W)`` -> float32 ``(1, H, W)`` in [0, 1]."""
-    return (image.astype(np.float32) / 255.0)[None]
 
 
 def episode_path(out_dir: str | os.PathLike, index: int) -> str:

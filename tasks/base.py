@@ -16,10 +16,16 @@ from typing import Callable
 
 import numpy as np
 
-__all__ = ["Task", "ActionClipWarning", "GrayRenderer", "LUMA", "check_action", "gaussian_exploration"]
+__all__ = ["Task", "ActionClipWarning", "GrayRenderer", "LUMA", "unit_frames", "check_action",
+           "gaussian_exploration"]
 
 # ITU-R BT.601 luma weights: RGB -> grayscale.
 LUMA = np.array([0.299, 0.587, 0.114], dtype=np.float32)
+
+
+def unit_frames(frames) -> np.ndarray:
+    """uint8 frames ``(..., H, W)`` as the model sees them: float32 ``(..., 1, H, W)`` in [0, 1]."""
+    return (np.asarray(frames, dtype=np.float32) / 255.0)[..., None, :, :]
 
 
 class GrayRenderer:
@@ -112,7 +118,7 @@ class Task(abc.ABC):
 
     def observe(self) -> np.ndarray:
         """The current image as the model sees it: float32 ``(1, H, W)`` in [0, 1]."""
-        return (self.render().astype(np.float32) / 255.0)[None]
+        return unit_frames(self.render())
 
     @abc.abstractmethod
     def state(self) -> np.ndarray:

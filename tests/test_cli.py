@@ -32,13 +32,35 @@ def test_help_lists_commands():
 def test_public_names_resolve_and_do_not_shadow_submodules():
     import importlib
     import pkgutil
+    import types
 
     submodules = {m.name for m in pkgutil.iter_modules(lgssm_ppl.__path__)}
-    for name, target in lgssm_ppl._EXPORTS.items():
+    for name in lgssm_ppl.__all__:
         assert name not in submodules, f"export {name!r} would be replaced by the submodule"
-        module, _, attr = target.partition(":")
-        assert getattr(lgssm_ppl, name) is getattr(importlib.import_module(module), attr or name)
+        assert not isinstance(getattr(lgssm_ppl, name), types.ModuleType), name
     assert lgssm_ppl.kalman.filter is importlib.import_module("lgssm_ppl.kalman").filter
+    # names that moved keep their public spelling, from their new homes
+    assert lgssm_ppl.load_checkpoint is importlib.import_module("lgssm_ppl.checkpoint").load_checkpoint
+    assert lgssm_ppl.read_episode is importlib.import_module("lgssm_ppl.mcap_log").read_episode
+    assert lgssm_ppl.ModelConfig is importlib.import_module("lgssm_ppl.config").ModelConfig
+
+
+def test_old_import_paths_still_work():
+    from lgssm_ppl.checkpoint import calibrate, load_checkpoint
+    from lgssm_ppl.closed_loop import run_control_experiment
+    from lgssm_ppl.config import ModelConfig
+    from lgssm_ppl.evaluation import evaluate, prediction, replay
+    from lgssm_ppl.experiments import PredictionConfig, roc_auc
+    from lgssm_ppl.metrics import roc_auc as metrics_roc_auc
+    from lgssm_ppl.model import ModelConfig as old_model_config
+    from lgssm_ppl.replay import replay as old_replay
+    from lgssm_ppl.train import calibrate as old_calibrate, load_checkpoint as old_load
+
+    assert old_load is load_checkpoint and old_calibrate is calibrate
+    assert old_model_config is ModelConfig and roc_auc is metrics_roc_auc
+    assert PredictionConfig is prediction.PredictionConfig and old_replay is replay.replay
+    assert lgssm_ppl.evaluate_checkpoint is evaluate.evaluate
+    assert lgssm_ppl.run_control_experiment is run_control_experiment
 
 
 _TORCH_FREE = """

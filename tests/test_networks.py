@@ -28,7 +28,7 @@ def test_paper_feature_map_sizes():
     for layer in enc.features[:-1]:
         h = layer(h)
         sizes.append(h.shape[-1])
-    h = dec._first(dec.fc(torch.zeros(1, 2)))  # the first layer runs as a matrix product
+    h = dec.deconv[0](dec.fc(torch.zeros(1, 2))[..., None, None])  # on the 1x1 map
     sizes.append(h.shape[-1])
     for layer in dec.deconv[1:]:
         h = layer(h)

@@ -1,7 +1,8 @@
 """Logged episodes as the experiments read them: loading, clean frames, tensors, corruption.
 
-Frames are uint8 ``(T, H, W)`` in the logs; :func:`frames_tensor` is the one conversion to the
-model's float ``(*b, T, 1, H, W)`` in [0, 1].
+Frames are uint8 ``(T, H, W)`` in the logs; :func:`frames_tensor` gives the model's float
+``(*b, T, 1, H, W)`` in [0, 1] (by :func:`lgssm_ppl.tasks.base.unit_frames`, as the controller
+and the training windows see them).
 """
 from __future__ import annotations
 
@@ -48,7 +49,9 @@ def frames_tensor(frames: np.ndarray):
     """uint8 ``(*b, T, H, W)`` -> float32 tensor ``(*b, T, 1, H, W)`` in [0, 1]."""
     import torch
 
-    return torch.from_numpy(np.ascontiguousarray(frames)).float().div_(255.0).unsqueeze(-3)
+    from lgssm_ppl.tasks.base import unit_frames
+
+    return torch.from_numpy(unit_frames(frames))
 
 
 def corrupt_frames(frames: np.ndarray, which: dict, rng: np.random.Generator,
