@@ -29,7 +29,7 @@ import numpy as np
 
 __all__ = ["PROBE_STATES", "TOLERANCES", "StateProbe", "SkillConfig", "SkillResult",
            "BASELINES", "TRIVIAL", "SKILL_CONDITIONS", "run_skill", "blow_ups", "skill_score",
-           "fit_probe", "skill_experiment", "skill_rows", "record_skill"]
+           "fit_probe", "skill_experiment", "skill_rows", "skill_headline_rows", "record_skill"]
 
 # Which entries of the logged /state a single frame shows (velocities need two frames), and
 # whether each is an angle to wrap.
@@ -54,8 +54,8 @@ def _as_pixels(frames) -> np.ndarray:
     x = np.asarray(frames)
     if x.dtype == np.uint8:
         x = x.astype(np.float32) / 255.0
-    x = x.astype(np.float32, copy=False)
-    return x.reshape(-1, x.shape[-2] * x.shape[-1])
+    x = x.astype(np.float32, copy=False).reshape(-1, x.shape[-2] * x.shape[-1])
+    return x if x.flags.writeable else x.copy()
 
 
 class StateProbe:
@@ -355,3 +355,32 @@ def record_skill(results: dict, run_dir, order: int = 12) -> dict:
                  "rows": skill_rows(results, pick)}],
         figures=[{"path": "figures/skill.png", "caption": "Per-step state error with 95% bootstrap bands"}],
         data=data)
+
+
+def skill_headline_rows(results: dict, steps: Sequence[int] = (5, 10, 20)) -> list:
+    """Rows ``[measure, value, CI]`` for a headline table: the state error of the clean
+    prediction and of each baseline at ``steps``, the share within tolerance, the skill score,
+    blow-ups, and the corrupted predictions with and without α on the state."""
+    clean = results["clean"].summary()
+    unit = "angle" if results["clean"].task == "pendulum" else "joint"
+    H = len(clean["model"]["mean"])
+    st = [k for k in steps if k <= H]
+    fmt = lambda s, key: " / ".join(f"{s[key][k - 1]:.3f}" for k in st)  # noqa: E731
+    ci = lambda s: " / ".join(f"[{s['mean_low'][k - 1]:.3f}, {s['mean_high'][k - 1]:.3f}]" for k in st)  # noqa: E731
+    at = "/".join(map(str, st))
+    rows = [[f"{unit} error at step {at} (rad), clean, model: mean", fmt(clean["model"], "mean"), ci(clean["model"])],
+            [f"{unit} error at step {at}, clean, model: median", fmt(clean["model"], "median"), ""]]
+    rows += [[f"{unit} error at step {at}, baseline {b}: mean", fmt(clean[b], "mean"), ci(clean[b])]
+             for b in BASELINES]
+    rows.append([f"predicted frames within {results['clean'].tolerance} rad (steps 1-{H}), clean, model / "
+                 "last frame / reconstruction",
+                 f"{clean['model']['within_all']:.0%} / {clean['last frame']['within_all']:.0%} / "
+                 f"{clean['reconstruction']['within_all']:.0%}", ""])
+    rows.append([f"skill vs best trivial baseline at step {at}", " / ".join(f"{clean['skill'][k - 1]:.2f}" for k in st), ""])
+    rows.append(["blow-ups (sequences), clean", clean["model"]["blow_ups"], ""])
+    for cond in SKILL_CONDITIONS[1:]:
+        if cond in results:
+            s = results[cond].summary()["model"]
+            rows.append([f"{unit} error at step {at}, {cond}: mean", fmt(s, "mean"), ci(s)])
+            rows.append([f"blow-ups, {cond}", s["blow_ups"], ""])
+    return rows
