@@ -1,7 +1,7 @@
 """Time one SVI step (forward + backward + Adam) of the paper's model at its training shapes,
 against a baseline measured in the same run.
 
-    python bench/train_step.py --quick          # ~1-2 min: pendulum, batch 16 x 31, 2 steps
+    python bench/train_step.py --quick          # ~1 min: pendulum, batch 8 x 31, 2 steps
     python bench/train_step.py [--steps 3] [--batch 64] [--shapes pendulum ur10] [--bf16] [--parts]
 
 The baseline stands in for the authors' released code: the same model with a plain fp32
@@ -167,10 +167,10 @@ def main() -> None:
     parser.add_argument("--parts", action="store_true",
                         help="also time encoder / decoder / Kalman forward+backward alone")
     parser.add_argument("--quick", action="store_true",
-                        help="pendulum at batch 16, 2 timed steps (about a minute or two)")
+                        help="pendulum at batch 8, 2 timed steps (about a minute)")
     args = parser.parse_args()
     if args.quick:
-        args.batch, args.steps, args.shapes = 16, 2, ["pendulum"]
+        args.batch, args.steps, args.shapes = 8, 2, ["pendulum"]
     torch.set_num_threads(args.threads)
     choice = precision.conv_choice("auto")
     flags = precision.bf16_flags()
