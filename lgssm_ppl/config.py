@@ -42,6 +42,15 @@ def _check(condition: bool, message: str) -> None:
         raise ValueError(message)
 
 
+def _finite(x: float) -> bool:
+    return isinstance(x, (int, float)) and math.isfinite(x)
+
+
+def _positive(x: float) -> bool:
+    """Finite and > 0 (NaN and inf fail)."""
+    return _finite(x) and x > 0
+
+
 @dataclass(frozen=True)
 class ModelConfig:
     """Every size and option of :class:`LatentDynamicsModel`; defaults are the paper's pendulum
@@ -82,6 +91,26 @@ class ModelConfig:
         from lgssm_ppl.precision import normalize_setting
 
         object.__setattr__(self, "conv_bf16", normalize_setting(self.conv_bf16))
+        _check(self.image_size >= 8, f"model.image_size must be >= 8, got {self.image_size}")
+        for name in ("channels", "z_dim", "a_dim", "num_bases", "rnn_hidden"):
+            _check(getattr(self, name) >= 1,
+                   f"model.{name} must be a positive size (>= 1), got {getattr(self, name)}")
+        _check(self.u_dim >= 0, f"model.u_dim must be >= 0, got {self.u_dim}")
+        for name in ("encoder_channels", "decoder_channels"):
+            value = getattr(self, name)
+            _check(
+                len(value) >= 1 and all(type(c) is int and c >= 1 for c in value),
+                f"model.{name} must be positive ints, written e.g. 32,64 (an empty tuple is "
+                f"not allowed), got {','.join(map(str, value)) or '()'}",
+            )
+        for name in ("likelihood_scale", "Q_init", "R_init", "init_cov"):
+            _check(_positive(getattr(self, name)),
+                   f"model.{name} must be finite and > 0, got {getattr(self, name)}")
+        _check(_positive(self.recon_weight),
+               f"model.recon_weight must be finite and > 0, got {self.recon_weight}")
+        _check(_finite(self.kl_weight) and self.kl_weight >= 0,
+               f"model.kl_weight must be finite and >= 0 (0 drops the KL term), got "
+               f"{self.kl_weight}")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -135,6 +164,8 @@ class DataConfig:
             f"data.val_fraction must be in (0, 1), got {self.val_fraction}",
         )
         _check(self.image_size >= 8, f"data.image_size must be >= 8, got {self.image_size}")
+        for name in ("split_seed", "collect_seed"):
+            _check(getattr(self, name) >= 0, f"data.{name} must be >= 0, got {getattr(self, name)}")
 
 
 @dataclass(frozen=True)
@@ -192,11 +223,13 @@ class TrainConfig:
     def __post_init__(self):
         for name in ("max_steps", "batch_size", "log_every", "eval_every", "checkpoint_every", "val_size"):
             _check(getattr(self, name) >= 1, f"train.{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("micro_batch_size", "dynamics_warmup_steps", "kl_anneal_steps", "num_workers"):
+        for name in ("seed", "micro_batch_size", "dynamics_warmup_steps", "kl_anneal_steps", "num_workers"):
             _check(getattr(self, name) >= 0, f"train.{name} must be >= 0, got {getattr(self, name)}")
-        _check(self.max_time_s >= 0, f"train.max_time_s must be >= 0, got {self.max_time_s}")
-        _check(self.lr > 0, f"train.lr must be > 0, got {self.lr}")
-        _check(self.clip_norm > 0, f"train.clip_norm must be > 0, got {self.clip_norm}")
+        _check(_finite(self.max_time_s) and self.max_time_s >= 0,
+               f"train.max_time_s must be finite and >= 0 (0: no limit), got {self.max_time_s}")
+        _check(_positive(self.lr), f"train.lr must be finite and > 0, got {self.lr}")
+        _check(_positive(self.clip_norm),
+               f"train.clip_norm must be finite and > 0, got {self.clip_norm}")
         _check(
             0.0 <= self.kl_anneal_start <= 1.0,
             f"train.kl_anneal_start must be in [0, 1], got {self.kl_anneal_start}",

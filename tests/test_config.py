@@ -1,5 +1,6 @@
 import dataclasses
 import json
+import re
 
 import pytest
 
@@ -133,3 +134,24 @@ def test_kl_schedule():
 def test_defaults_build():
     c = RunConfig()
     assert c.model == ModelConfig() and c.data == DataConfig() and c.train == TrainConfig()
+
+
+@pytest.mark.parametrize("override, rule", [
+    ("model.z_dim=-1", "model.z_dim must be a positive size"),
+    ("model.z_dim=0", "model.z_dim must be a positive size"),
+    ("model.a_dim=0", "model.a_dim must be a positive size"),
+    ("model.num_bases=0", "model.num_bases must be a positive size"),
+    ("model.encoder_channels=a,b", "model.encoder_channels must be positive ints"),
+    ("model.decoder_channels=8,0,8", "model.decoder_channels must be positive ints"),
+    ("model.kl_weight=nan", "model.kl_weight must be finite and >= 0"),
+    ("model.recon_weight=nan", "model.recon_weight must be finite and > 0"),
+    ("model.recon_weight=-1", "model.recon_weight must be finite and > 0"),
+    ("model.init_cov=inf", "model.init_cov must be finite and > 0"),
+    ("train.lr=inf", "train.lr must be finite and > 0"),
+    ("train.lr=nan", "train.lr must be finite and > 0"),
+    ("train.max_time_s=nan", "train.max_time_s must be finite"),
+    ("data.collect_seed=-1", "data.collect_seed must be >= 0"),
+], ids=str)
+def test_overrides_are_range_checked_with_the_rule_in_the_message(override, rule):
+    with pytest.raises(ValueError, match=re.escape(rule)):
+        load_recipe("smoke", [override])
