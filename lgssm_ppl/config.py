@@ -91,8 +91,7 @@ class ModelConfig:
         from lgssm_ppl.precision import normalize_setting
 
         object.__setattr__(self, "conv_bf16", normalize_setting(self.conv_bf16))
-        _check(self.image_size >= 8, f"model.image_size must be >= 8, got {self.image_size}")
-        for name in ("channels", "z_dim", "a_dim", "num_bases", "rnn_hidden"):
+        for name in ("image_size", "channels", "z_dim", "a_dim", "num_bases", "rnn_hidden"):
             _check(getattr(self, name) >= 1,
                    f"model.{name} must be a positive size (>= 1), got {getattr(self, name)}")
         _check(self.u_dim >= 0, f"model.u_dim must be >= 0, got {self.u_dim}")

@@ -32,7 +32,7 @@ The common protocol, used by :func:`filter_sequential`, :func:`rollout` and the 
 from __future__ import annotations
 
 import math
-from typing import NamedTuple, Optional
+from typing import Callable, NamedTuple, Optional
 
 import torch
 from torch import Tensor, nn
@@ -76,6 +76,8 @@ class SequentialFiltered(NamedTuple):
       and ``p(z_k | a_{1:k-1})``
     - ``A (*b, T-1, Dz, Dz)``, ``B (*b, T-1, Dz, Du)``, ``C (*b, T, Da, Dz)``: the matrices used
     - ``state``: :class:`DynamicsState` after the last measurement
+    - ``alpha (*b, T)``: the weights the filter used where an ``alpha_fn`` chose them frame by
+      frame (:func:`filter_sequential`), else ``None``
     """
 
     log_marginal: Tensor
@@ -87,6 +89,7 @@ class SequentialFiltered(NamedTuple):
     B: Tensor
     C: Tensor
     state: DynamicsState
+    alpha: Optional[Tensor] = None
 
 
 class Rollout(NamedTuple):
@@ -317,9 +320,15 @@ class FilterState(NamedTuple):
     log_lik: Optional[Tensor] = None
 
 
+AlphaFn = Callable[[Tensor, Tensor, Tensor, Tensor, Tensor, Optional[Tensor]], Tensor]
+"""``alpha_fn(pred_mean, pred_cov, a, C, R, alpha) -> alpha_k (*b,)``: a frame's weight chosen
+from the prediction it is about to update (innovation gating), given the weight it arrived with
+(``None`` = 1)."""
+
+
 def filter_step(dynamics, state: Optional[FilterState], a: Tensor, u_prev: Optional[Tensor],
-                alpha: Optional[Tensor], noise: Optional[tuple[Tensor, Tensor]] = None
-                ) -> FilterState:
+                alpha: Optional[Tensor], noise: Optional[tuple[Tensor, Tensor]] = None,
+                alpha_fn: Optional[AlphaFn] = None) -> FilterState:
     """One frame of the sequential filter: :func:`filter_sequential` loops over it, and the
     controller runs it once per image.
 
@@ -356,18 +365,23 @@ def filter_step(dynamics, state: Optional[FilterState], a: Tensor, u_prev: Optio
         # z_{k|k-1} = N(A m + B u, A P A^T + Q)
         mean, cov = kalman.predict_step(state.mean, state.cov, A, B, u_prev, Q)
         pred, pred_cov = mean, cov
+    if alpha_fn is not None:
+        alpha = alpha_fn(mean, cov, a, C, R, alpha)
     # p(z_k | a_{0:k}) with R_k = R / alpha_k
     post_mean, post_cov, ll = kalman.update_step(mean, cov, a, C, R, alpha)
     return FilterState(post_mean, post_cov, h, a, pred, pred_cov, A, B, C, ll)
 
 
 def filter_sequential(dynamics: LinearGaussianDynamics, a: Tensor, u: Tensor,
-                      alpha: Optional[Tensor] = None) -> SequentialFiltered:
+                      alpha: Optional[Tensor] = None,
+                      alpha_fn: Optional[AlphaFn] = None) -> SequentialFiltered:
     """Kalman filter with the dynamics network in the loop (eqs. 3, 4, 7, 9, 12): :func:`filter_step`
     over the frames.
 
     ``a (*b, T, Da)``, ``u (*b, T-1, Du)``, ``alpha (*b, T)`` or ``None`` (all ones; 0 drops a
     measurement exactly). Works for every plugin; for ``gru_filtered`` it is the only way.
+    ``alpha_fn`` (:data:`AlphaFn`) re-weights each frame from its one-step prediction, e.g. the
+    innovation gate of :mod:`lgssm_ppl.novelty`; the weights it chose are returned in ``alpha``.
     """
     batch = check_sequence(dynamics, a, u, alpha)
     Dz = dynamics.z_dim
@@ -377,9 +391,15 @@ def filter_sequential(dynamics: LinearGaussianDynamics, a: Tensor, u: Tensor,
     a_steps, u_steps = a.unbind(-2), u.unbind(-2)
     alphas = (None,) * len(a_steps) if alpha is None else alpha.expand(*batch, -1).unbind(-1)
     out = {k: [] for k in ("means", "covs", "pred_means", "pred_covs", "ll", "A", "B", "C")}
-    state = None
+    state, used = None, []
+
+    def record(*args):
+        used.append(alpha_fn(*args).expand(batch))
+        return used[-1]
+
     for k, a_k in enumerate(a_steps):
-        state = filter_step(dynamics, state, a_k, u_steps[k - 1] if k else None, alphas[k], noise)
+        state = filter_step(dynamics, state, a_k, u_steps[k - 1] if k else None, alphas[k], noise,
+                            None if alpha_fn is None else record)
         if k:
             out["A"].append(state.A.expand(*batch, Dz, Dz))
             out["B"].append(state.B.expand(*batch, *state.B.shape[-2:]))
@@ -402,7 +422,8 @@ def filter_sequential(dynamics: LinearGaussianDynamics, a: Tensor, u: Tensor,
                               stack("covs", -3, ()), stack("pred_means", -2, ()),
                               stack("pred_covs", -3, ()), stack("A", -3, (*batch, 0, Dz, Dz)),
                               stack("B", -3, (*batch, 0, Dz, Du)), stack("C", -3, ()),
-                              DynamicsState(state.h, a_steps[-1]))
+                              DynamicsState(state.h, a_steps[-1]),
+                              torch.stack(used, -1) if used else None)
 
 
 def smooth_sequential(dynamics: LinearGaussianDynamics, filtered: SequentialFiltered,
@@ -441,6 +462,9 @@ def rollout(dynamics: LinearGaussianDynamics, mean: Tensor, cov: Optional[Tensor
     if not isinstance(u, Tensor) or u.dim() < 2 or u.shape[-1] != dynamics.u_dim:
         got = tuple(u.shape) if isinstance(u, Tensor) else type(u).__name__
         raise ValueError(f"u: got {got}, expected (*batch, H, {dynamics.u_dim})")
+    if u.shape[-2] == 0:
+        raise ValueError(f"u: got {tuple(u.shape)}, expected (*batch, H, {dynamics.u_dim}) with a "
+                         "horizon H >= 1; pass one control per step to predict")
     if cov is None:
         fused = fused_rollout(dynamics, mean, state, u)
         if fused is not None:

@@ -139,6 +139,8 @@ def _with_time(name: str, M, rows: int, cols: Optional[int],
 def _asymmetry(M: Tensor) -> Tensor:
     """Largest ``|M - M^T|`` less a tolerance relative to ``M``'s scale: > 0 means not
     symmetric."""
+    if M.numel() == 0:  # an empty batch is symmetric
+        return M.new_full((), -1.0)
     tol = (1e-5 if M.dtype == torch.float32 else 1e-10) * (1.0 + M.abs().amax())
     return (M - M.mT).abs().amax() - tol
 
@@ -538,6 +540,10 @@ def smooth(params: LGSSMParams, filtered: Filtered, u: Optional[Tensor] = None) 
         raise ValueError(f"filtered: expected the Filtered result of kalman.filter, got "
                          f"{type(filtered).__name__}")
     T, Dz = filtered.means.shape[-2:]
+    if Dz != params.A.shape[-1]:
+        raise ValueError(f"filtered: got means of state dimension Dz={Dz}, but params.A is "
+                         f"{tuple(params.A.shape)} (Dz={params.A.shape[-1]}); smooth the result "
+                         "of kalman.filter with the same params")
     a_like = filtered.means.new_zeros(()).expand(*filtered.means.shape[:-1], params.C.shape[-2])
     p = validate_params(params, a_like, u)
     batch = filtered.log_marginal.shape
@@ -600,6 +606,8 @@ def predict(params: LGSSMParams, z_mean: Tensor, z_cov: Tensor,
     if not isinstance(u, Tensor) or u.dim() < 2:
         _fail("u", u if isinstance(u, Tensor) else type(u).__name__, "(*batch, H, Du)")
     H = u.shape[-2]
+    if H == 0:
+        _fail("u", u, "(*batch, H, Du) with a horizon H >= 1", "pass one control per step to predict")
     m0, P0 = z_mean, z_cov
     p = validate_params(params._replace(init_mean=m0, init_cov=P0), None, u)
     for name, M in (("params.A", p.A), ("params.B", p.B)):

@@ -22,6 +22,7 @@ Shapes: ``x (B, T, C, H, W)`` float in [0, 1], ``u (B, T-1, Du)``, ``alpha, mask
 from __future__ import annotations
 
 import contextlib
+import math
 from typing import NamedTuple, Optional
 
 import pyro
@@ -35,6 +36,7 @@ from lgssm_ppl.dynamics import (DynamicsState, LinearGaussianDynamics, Sequentia
                                 filter_sequential, rollout)
 from lgssm_ppl.config import ModelConfig  # re-exported: its old home
 from lgssm_ppl.networks import build_decoder, build_encoder, check_images
+from lgssm_ppl.novelty import FrameStatistics, Novelty, NoveltyCalibration, as_novelty
 from lgssm_ppl.plugins import DYNAMICS, GUIDES, LIKELIHOODS, NOVELTY
 
 __all__ = ["ModelConfig", "LatentDynamicsModel", "Posterior", "Prediction", "DiagNormalGuide",
@@ -82,11 +84,11 @@ class DeltaGuide(nn.Module):
         return dist.Delta(mean, event_dim=1)
 
 
-def _site_scale(scale: float):
+def _site_scale(scale: float, name: str):
     """``poutine.scale`` for a positive weight; a zero weight drops the site (Pyro's scale
-    must be positive), identically in model and guide."""
-    if scale < 0:
-        raise ValueError(f"kl_scale * kl_weight: got {scale}, expected >= 0")
+    must be positive), identically in model and guide. ``name`` says what ``scale`` is."""
+    if not (scale >= 0 and math.isfinite(scale)):
+        raise ValueError(f"{name}: got {scale}, expected a finite weight >= 0")
     if scale == 1:
         return contextlib.nullcontext()
     return poutine.scale(scale=scale) if scale > 0 else poutine.mask(mask=False)
@@ -122,6 +124,8 @@ class LatentDynamicsModel(nn.Module):
         self.likelihood = _plugin(LIKELIHOODS, config.likelihood, config)
         self.q = _plugin(GUIDES, config.guide, config)
         self.novelty = NOVELTY.get(config.novelty)
+        self.novelty_calibration: Optional[NoveltyCalibration] = None
+        """The scores' training statistics (:class:`~lgssm_ppl.novelty.NoveltyCalibration`)."""
 
     # ------------------------------------------------------------------ inputs
 
@@ -133,13 +137,22 @@ class LatentDynamicsModel(nn.Module):
         if x.dim() != 5:
             raise ValueError(f"x: got shape {tuple(x.shape)}, expected (B, T, {c.channels}, "
                              f"{c.image_size}, {c.image_size}) with one batch dim")
+        self._check_dtype(x)
         B, T = x.shape[:2]
+        if B == 0 or T == 0:
+            raise ValueError(f"x: got an empty batch of shape {tuple(x.shape)}, expected at least "
+                             "one sequence (B >= 1) of at least one frame (T >= 1)")
         if not isinstance(u, Tensor) or tuple(u.shape) != (B, T - 1, c.u_dim):
             got = tuple(u.shape) if isinstance(u, Tensor) else type(u).__name__
             raise ValueError(f"u: got {got}, expected ({B}, {T - 1}, {c.u_dim}): one control "
                              "per transition")
-        if u.dtype != x.dtype or not torch.isfinite(u).all():
-            raise ValueError(f"u: expected finite {x.dtype} controls, got {u.dtype}")
+        if u.dtype != x.dtype:
+            raise ValueError(f"u: got {u.dtype} controls, expected {x.dtype} like x; convert "
+                             f"with u.to(x.dtype)")
+        if not torch.isfinite(u).all():
+            bad = int((~torch.isfinite(u)).sum())
+            raise ValueError(f"u: got {bad} non-finite control value(s) (NaN or inf), expected "
+                             "finite controls")
         weights = None
         if alpha is not None:
             if not isinstance(alpha, Tensor) or tuple(alpha.shape) != (B, T) or \
@@ -159,11 +172,19 @@ class LatentDynamicsModel(nn.Module):
             weights = mask.to(x.dtype) if weights is None else weights * mask
         return weights, mask
 
+    def _check_dtype(self, x: Tensor) -> None:
+        """Images in the parameters' dtype; mixing them fails deep inside the networks."""
+        param = next(self.parameters(), None)
+        if param is not None and x.dtype != param.dtype:
+            raise ValueError(f"x: got {x.dtype} images, expected {param.dtype} like the "
+                             f"model's parameters; convert with x.to({param.dtype})")
+
     # ------------------------------------------------------------------ networks
 
     def encode(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """``x (*b, T, C, H, W)`` -> ``(a_mean, a_scale)``, each ``(*b, T, Da)`` (eq. 5)."""
         check_images(x, self.config.channels, self.config.image_size)
+        self._check_dtype(x)
         return self.encoder(x)
 
     def decode(self, a: Tensor) -> Tensor:
@@ -175,8 +196,48 @@ class LatentDynamicsModel(nn.Module):
         return (x - self.decode(self.encode(x)[0])).square().sum((-3, -2, -1))
 
     def alpha(self, x: Tensor, L_train: float) -> Tensor:
-        """Measurement weights ``(*b, T)`` from the novelty plugin (eq. 13)."""
-        return self.novelty(self.reconstruction_error(x), L_train)
+        """Per-frame measurement weights ``(*b, T)`` of eq. 13 (the configured novelty plugin
+        where it is a per-frame score of ``L``, else ``paper``). The robust pipeline, with every
+        plugin and the stored calibration, is :meth:`filter_images`."""
+        score = self.novelty if not isinstance(self.novelty, Novelty) else NOVELTY.get("paper")
+        return score(self.reconstruction_error(x), L_train)
+
+    def frame_statistics(self, x: Tensor) -> tuple[Tensor, Tensor, FrameStatistics]:
+        """Encode ``x (*b, T, C, H, W)`` once: ``(a_mean, a_scale)`` each ``(*b, T, Da)`` and
+        the :class:`~lgssm_ppl.novelty.FrameStatistics` (``L``, ``log sigma``) the scores read."""
+        a, scale = self.encode(x)
+        L = (x - self.decode(a)).square().sum((-3, -2, -1))
+        return a, scale, FrameStatistics(L, scale.log())
+
+    def filter_images(self, x: Tensor, u: Tensor, use_alpha: bool = True,
+                      novelty: Optional[str] = None) -> tuple[Posterior, Tensor]:
+        """The robust pipeline: encode ``x (*b, T, C, H, W)``, weigh each frame by the novelty
+        plugin (eqs. 11-13) and filter with ``u (*b, T-1, Du)``.
+
+        Per-frame scores are computed first; an innovation-gated plugin weighs frame k inside
+        the filter, against the prediction from frames ``< k``. The calibration is
+        ``self.novelty_calibration`` (set by :func:`lgssm_ppl.load_checkpoint`).
+
+        Args:
+            use_alpha: False filters every frame with ``alpha = 1``.
+            novelty: a NOVELTY plugin name instead of ``config.novelty``.
+        Returns:
+            ``(posterior, alpha)``: the :class:`Posterior` (continue with :meth:`predict`) and
+            the weight ``alpha (*b, T)`` each frame was filtered with.
+        """
+        a, _, stats = self.frame_statistics(x)
+        if not use_alpha:
+            return self.filter(a, u), torch.ones_like(stats.L)
+        plugin = as_novelty(self.novelty if novelty is None else NOVELTY.get(novelty))
+        cal = self.novelty_calibration
+        if cal is None:
+            raise ValueError("filter_images: the model has no novelty calibration; load it with "
+                             "lgssm_ppl.load_checkpoint from a calibrated checkpoint (`lgssm "
+                             "calibrate CKPT`), or set model.novelty_calibration")
+        alpha = plugin.frame_alpha(stats, cal)
+        post = filter_sequential(self.dynamics, a, u, alpha, plugin.alpha_fn(cal))
+        used = post.alpha if post.alpha is not None else alpha
+        return post, used.expand_as(stats.L)
 
     # ------------------------------------------------------------------ Pyro pair
 
@@ -187,12 +248,12 @@ class LatentDynamicsModel(nn.Module):
         pyro.module("lgssm", self)
         c = self.config
         with pyro.plate("sequences", x.shape[0], dim=-1):
-            with _site_scale(kl_scale * c.kl_weight):
+            with _site_scale(kl_scale * c.kl_weight, "kl_scale * model.kl_weight"):
                 a = pyro.sample("a", CollapsedLGSSM(self.dynamics, u, weights))
             px = self.likelihood(self.decode(a))
             if mask is not None:
                 px = px.mask(mask)
-            with _site_scale(c.recon_weight):
+            with _site_scale(c.recon_weight, "model.recon_weight"):
                 pyro.sample("x", px.to_event(1), obs=x)
         return a
 
@@ -205,7 +266,7 @@ class LatentDynamicsModel(nn.Module):
         if mask is not None:
             q = q.mask(mask)
         with pyro.plate("sequences", x.shape[0], dim=-1):
-            with _site_scale(kl_scale * self.config.kl_weight):
+            with _site_scale(kl_scale * self.config.kl_weight, "kl_scale * model.kl_weight"):
                 return pyro.sample("a", q.to_event(1))
 
     def loss_terms(self, x: Tensor, u: Tensor, alpha: Optional[Tensor] = None,

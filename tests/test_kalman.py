@@ -721,3 +721,23 @@ def test_kernel_cache_refuses_a_shared_temp_folder(tmp_path):
     open_folder.chmod(0o777)
     with pytest.raises(OSError, match="not private to this user"):
         native.check_private(open_folder)
+
+
+def test_degenerate_calls_are_clear_errors_or_work():
+    """A zero horizon, a Filtered of another Dz are clear errors; an empty batch works."""
+    def params(Dz):
+        eye = torch.eye(Dz, dtype=F64)
+        return LGSSMParams(A=eye, B=torch.ones(Dz, 1, dtype=F64), C=eye, Q=eye, R=eye,
+                           init_mean=torch.zeros(Dz, dtype=F64), init_cov=eye)
+
+    m, P = torch.zeros(3, 2, dtype=F64), torch.eye(2, dtype=F64).expand(3, 2, 2)
+    with pytest.raises(ValueError, match="horizon H >= 1"):
+        kalman.predict(params(2), m, P, torch.zeros(3, 0, 1, dtype=F64))
+    means, covs = kalman.predict(params(2), m[:0], P[:0], torch.zeros(0, 2, 1, dtype=F64))
+    assert means.shape == (0, 2, 2) and covs.shape == (0, 2, 2, 2)
+    a, u = torch.randn(3, 5, 2, dtype=F64), torch.zeros(3, 4, 1, dtype=F64)
+    f = kalman.filter(params(2), a, u)
+    with pytest.raises(ValueError, match=r"state dimension Dz=2, but params.A is \(3, 3\)"):
+        kalman.smooth(params(3), f)
+    empty = kalman.smooth(params(2), kalman.filter(params(2), a[:0], u[:0]))
+    assert empty.means.shape == (0, 5, 2)

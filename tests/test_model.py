@@ -328,3 +328,32 @@ def test_svi_learns_dynamics_that_predict_ten_steps_ahead():
     mean_err = (xt[:, -1] - x.mean((0, 1))).square().sum((-3, -2, -1)).mean().item()
     assert trained_err < 0.5 * untrained_err, (trained_err, untrained_err, mean_err)
     assert trained_err < 0.5 * mean_err, (trained_err, untrained_err, mean_err)
+
+
+def test_degenerate_calls_name_the_fix():
+    """An empty batch, images of another dtype, NaN controls and a zero horizon are one
+    clear ValueError each, not an error from deep inside torch."""
+    m = small_model()
+    x, u = batch()
+    with pytest.raises(ValueError, match=r"empty batch .* at least one sequence"):
+        m.loss_terms(x[:0], u[:0])
+    with pytest.raises(ValueError, match=r"torch.float64 images, expected torch.float32 .* x.to"):
+        m.loss_terms(x.double(), u.double())
+    with pytest.raises(ValueError, match=r"torch.float64 images"):
+        m.reconstruction_error(x.double())
+    u_nan = u.clone()
+    u_nan[0, 1] = float("nan")
+    with pytest.raises(ValueError, match=r"u: got 1 non-finite control value\(s\)"):
+        m.loss_terms(x, u_nan)
+    post = m.filter(m.encode(x)[0], u)
+    with pytest.raises(ValueError, match="horizon H >= 1"):
+        m.predict(post, torch.zeros(3, 0, 1))
+
+
+def test_weights_name_their_key():
+    with pytest.raises(ValueError, match="model.recon_weight must be finite and > 0"):
+        small_model(recon_weight=-1.0)
+    from lgssm_ppl.model import _site_scale
+
+    with pytest.raises(ValueError, match="model.recon_weight: got nan"):
+        _site_scale(float("nan"), "model.recon_weight")
