@@ -76,6 +76,8 @@ DEMO_FILES = (
     "results/prediction.json",
     "results/latent.json",
     "results/ood.json",
+    "results/skill.json",
+    "figures/skill.png",
     "results/replay.json",
     "results/replay-no-alpha.json",
     "report.md",
@@ -104,6 +106,10 @@ def demo_config(settings: DemoSettings, name: str = "demo"):
         "model.encoder=mlp", "model.decoder=mlp",
         "model.num_bases=8", "model.rnn_hidden=32",
         "model.conv_bf16=false",
+        # R = 0.1 I, not 1.0: the encoder reads the angle to ~0.08 rad, but with R = I the filter
+        # took each frame as ~0.15 rad noisy, so 4 frames gave the velocity to ~0.95 rad/s and the
+        # predicted angle was off by 0.52 rad at step 10; with 0.1, 0.28 rad (same 3000 steps)
+        "model.R_init=0.1",
         # cross-entropy keeps a gradient of (x - x_hat) on the few pole pixels; the summed squared
         # error's sigmoid gradient vanished and the decoder settled on the average frame
         "model.likelihood=bernoulli",
@@ -136,7 +142,7 @@ def run_demo(out_dir=None, settings: DemoSettings = FULL, seed: int = 0, progres
     """
     from lgssm_ppl.checkpoint import calibrate, load_checkpoint
     from lgssm_ppl.evaluation.episodes import load_episodes
-    from lgssm_ppl.evaluation.evaluate import run_experiments
+    from lgssm_ppl.evaluation.evaluate import run_experiments, run_skill_section, skill_summary
     from lgssm_ppl.evaluation.prediction import PredictionConfig
     from lgssm_ppl.evaluation.replay import replay, write_replay_section
     from lgssm_ppl.report import write_report, write_section
@@ -176,6 +182,10 @@ def run_demo(out_dir=None, settings: DemoSettings = FULL, seed: int = 0, progres
     val = load_episodes([out / "validation"], progress=progress)
     pconf = PredictionConfig(seed=seed, options=tuple(_SMALL_OBSTRUCTION.items()))
     prediction, ood = run_experiments(model, L_train, val, out, pconf, progress=progress)
+    # the state read from predicted frames against trivial baselines, by a probe fitted on the
+    # training episodes
+    train_eps = load_episodes([out / "episodes"], progress=progress)
+    skill = skill_summary(run_skill_section(model, L_train, train_eps, val, out, pconf, "pendulum"))
 
     # 4. offline replay of the obstructed logs, with and without α
     replays = {}
@@ -192,6 +202,7 @@ def run_demo(out_dir=None, settings: DemoSettings = FULL, seed: int = 0, progres
         "settings": dataclasses.asdict(settings),
         "prediction": prediction.summary(),
         "auc": ood.auc,
+        "skill": skill,
         "replay": {k: {"filtered_mse": v["filtered_mse"], "filtered_mse_corrupted": v["filtered_mse_corrupted"]}
                    for k, v in replays.items()},
     }
@@ -205,7 +216,7 @@ def _headline_table(result: dict) -> dict:
     from lgssm_ppl.evaluation.evaluate import headline_rows
 
     rp = result["replay"]
-    rows = headline_rows(result["prediction"], result["auc"])
+    rows = headline_rows(result["prediction"], result["auc"], skill=result.get("skill"))
     rows += [[f"replay of obstructed logs: filtered MSE on corrupted frames, {'with' if k == 'replay' else 'without'} α",
               v["filtered_mse_corrupted"], ""] for k, v in rp.items()]
     return {"caption": "Demo headline numbers (95% CI over validation episodes)",

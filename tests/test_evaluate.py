@@ -15,7 +15,7 @@ from lgssm_ppl.evaluation.prediction import CONDITIONS
 ev = importlib.import_module("lgssm_ppl.evaluation.evaluate")
 
 KEYS = {"checkpoint", "step", "L_train", "calibrated", "data_dir", "split", "episodes", "horizon", "skipped_short",
-        "prediction", "auc", "out_dir", "seconds"}
+        "prediction", "auc", "skill", "out_dir", "seconds"}
 
 
 @pytest.fixture(scope="module")
@@ -41,7 +41,7 @@ def test_evaluate_writes_every_promised_file_on_the_validation_split(run, capsys
     assert main(["evaluate", str(run["ckpt"]), "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     for row in ("20-step prediction MSE, corrupted, with α", "ratio without α / with α (corrupted)",
-                "ROC AUC of α, clean vs obstruction"):
+                "ROC AUC of α, clean vs obstruction", "angle error at step 5/10/20, baseline last frame: mean"):
         assert f"| {row} |" in printed
     assert str(out / "report.md") in printed
     missing = [f for f in ev.EVALUATE_FILES if not (out / f).is_file()]
@@ -65,6 +65,11 @@ def test_evaluate_writes_every_promised_file_on_the_validation_split(run, capsys
     used = json.loads((out / "results" / "prediction.json").read_text())["data"]["episodes"]
     names = lambda paths: sorted(p.rsplit("/", 1)[-1] for p in paths)  # noqa: E731
     assert names(used) == names(val.files[i] for i in val.episodes) and data["episodes"] == 2
+    # the skill section's probe is fitted on the training split, never on the evaluated episodes
+    sk = data["skill"]
+    assert set(sk) == {"clean", "corrupted, with α", "corrupted, without α"}
+    assert len(sk["clean"]["model"]["mean"]) == 20 and sk["clean"]["task"] == "pendulum"
+    assert sk["clean"]["episodes"] == 2
 
 
 def test_evaluate_measures_L_train_of_an_uncalibrated_checkpoint_without_rewriting_it(run, capsys):

@@ -23,12 +23,14 @@ from pathlib import Path
 from typing import Sequence
 
 __all__ = ["evaluate", "run_experiments", "headline_rows", "headline_table", "obstruction_options",
-           "select_episodes", "EVALUATE_FILES", "LATENT_FILES"]
+           "select_episodes", "EVALUATE_FILES", "LATENT_FILES", "SKILL_FILES",
+           "run_skill_section", "skill_summary"]
 
 # Files every evaluation writes, relative to its run folder (the test checks them all);
 # ``--no-latent`` leaves out the latent ones.
 LATENT_FILES = ("figures/latent_space.png", "figures/predicted_latents.png", "figures/measurements.png",
                 "results/latent.json")
+SKILL_FILES = ("figures/skill.png", "results/skill.json")
 EVALUATE_FILES = (
     "figures/prediction_strip.png",
     "figures/prediction_mse.png",
@@ -38,6 +40,7 @@ EVALUATE_FILES = (
     "results/evaluate.json",
     "report.md",
     *LATENT_FILES,
+    *SKILL_FILES,
 )
 _REFERENCE_SIZE = 64  # the released code's obstruction geometry is for 64-px frames
 
@@ -95,11 +98,39 @@ def run_experiments(model, L_train: float, episodes: Sequence, run_dir, config, 
     return prediction, ood
 
 
-def headline_rows(summary: dict, auc: dict, horizon: int = 20) -> list:
-    """Rows ``[measure, value, CI]`` of the headline table: the ``horizon``-step prediction MSE per
-    initialisation (:meth:`PredictionResult.summary`), the two ratios of the paper's claim, and
-    α's AUC per kind."""
-    rows = [[f"{horizon}-step prediction MSE, {k}", s["mse"], f"[{s['low']:.4g}, {s['high']:.4g}]"]
+def run_skill_section(model, L_train: float, probe_episodes: Sequence, episodes: Sequence, run_dir, config,
+                      task: str) -> dict:
+    """The predictive-skill experiment (:mod:`lgssm_ppl.evaluation.skill`): the state read from
+    predicted frames by a probe fitted on ``probe_episodes`` (training episodes, never the
+    evaluated ones), against the black, mean-frame, last-frame and reconstruction baselines, from
+    clean initial frames and from ``config.corruptions`` with and without α. Writes
+    ``figures/skill.png`` and the ``skill`` report section; returns condition ->
+    :class:`~lgssm_ppl.evaluation.skill.SkillResult`."""
+    from lgssm_ppl.evaluation import skill as sk
+
+    results = sk.skill_experiment(model, L_train, probe_episodes, episodes, task, config.corruptions,
+                                  config.corruption_options(),
+                                  sk.SkillConfig(n_init=config.n_init, horizon=config.horizon, seed=config.seed))
+    sk.record_skill(results, run_dir)
+    return results
+
+
+def skill_summary(results: dict) -> dict:
+    """condition -> :meth:`SkillResult.summary`, for JSON results and :func:`headline_rows`."""
+    return {cond: r.summary() for cond, r in results.items()}
+
+
+def headline_rows(summary: dict, auc: dict, horizon: int = 20, skill: dict | None = None) -> list:
+    """Rows ``[measure, value, CI]`` of the headline table: with ``skill`` (:func:`skill_summary`)
+    first the state error of predicted frames against the trivial baselines, then the
+    ``horizon``-step prediction MSE per initialisation (:meth:`PredictionResult.summary`), the two
+    ratios of the paper's claim, and α's AUC per kind."""
+    rows = []
+    if skill:
+        from lgssm_ppl.evaluation.skill import skill_headline_rows
+
+        rows += skill_headline_rows(skill)
+    rows += [[f"{horizon}-step prediction MSE, {k}", s["mse"], f"[{s['low']:.4g}, {s['high']:.4g}]"]
             for k, s in ((k, summary[k]) for k in ("corrupted, with α", "corrupted, without α", "clean, without α"))]
     rows += [["ratio without α / with α (corrupted)", summary["ratio without/with α"], ""],
              ["ratio with α / clean", summary["ratio with α/clean"], ""]]
@@ -135,6 +166,40 @@ def select_episodes(files: Sequence[Path], data_config, split: str, trained_file
     return [files[i] for i in val]
 
 
+_MAX_PROBE_EPISODES = 512  # ~16k frames: the nearest-neighbour bank stays small
+
+
+def _probe_episodes(probe_data, root: Path, files: Sequence[Path], chosen: Sequence[Path], split: str,
+                    trained: dict, run_config, progress: bool) -> list:
+    """Episodes to fit the state probe on: ``probe_data``'s, else the training split of the
+    checkpoint's folder; never one of the evaluated ``chosen`` files. ``[]`` when there are none."""
+    import numpy as np
+
+    from lgssm_ppl.dataset import split_episodes
+    from lgssm_ppl.evaluation.episodes import load_episodes
+
+    if probe_data is not None:
+        pool = sorted(Path(probe_data).glob("*.mcap"))
+        if not pool:
+            raise FileNotFoundError(f"no *.mcap episode logs in --probe-data {probe_data}")
+    else:
+        train_root = root if split == "val" else (Path(trained["root"]) if trained.get("root") else None)
+        if train_root is None or not train_root.is_dir():
+            return []
+        all_files = files if train_root == root else sorted(train_root.glob("*.mcap"))
+        if trained.get("files") is not None and trained["files"] != len(all_files):
+            return []
+        train_idx, _ = split_episodes(len(all_files), run_config.data.val_fraction, run_config.data.split_seed)
+        pool = [all_files[i] for i in train_idx]
+    evaluated = {Path(f).resolve() for f in chosen}
+    pool = [f for f in pool if Path(f).resolve() not in evaluated]
+    if len(pool) > _MAX_PROBE_EPISODES:
+        pool = [pool[i] for i in np.linspace(0, len(pool) - 1, _MAX_PROBE_EPISODES).round().astype(int)]
+    eps = load_episodes(pool, progress=progress) if pool else []
+    _check_episodes(eps, run_config, "the checkpoint")
+    return eps
+
+
 def _check_episodes(episodes: Sequence, run_config, ckpt) -> None:
     m = run_config.model
     for ep in episodes:
@@ -151,7 +216,8 @@ def _check_episodes(episodes: Sequence, run_config, ckpt) -> None:
 def evaluate(checkpoint, data_dir=None, out_dir=None, *, episodes: int | None = None, seed: int = 0,
              latent: bool = True, split: str = "val", n_init: int = 4, horizon: int = 20,
              corruptions: tuple = ((2, "noise"), (4, "obstruction")), ci: str = "t",
-             L_train: float | None = None, progress: bool = True) -> dict:
+             L_train: float | None = None, probe_data=None, skill: bool = True,
+             progress: bool = True) -> dict:
     """Run section IV's prediction, latent and OOD experiments on a trained checkpoint.
 
     Args:
@@ -167,6 +233,10 @@ def evaluate(checkpoint, data_dir=None, out_dir=None, *, episodes: int | None = 
         L_train: use this ``L̄_train`` instead of the checkpoint's (no calibration). Without it an
             uncalibrated checkpoint has it measured on the loaded weights (``calibrated`` is then
             true); the checkpoint file is never rewritten.
+        probe_data: episodes to fit the skill experiment's state probe on (default: the training
+            split of the checkpoint's own episode folder, when it is there); never the evaluated
+            episodes.
+        skill: run the predictive-skill experiment (state error against trivial baselines).
 
     Returns:
         ``{"checkpoint", "step", "L_train", "calibrated", "data_dir", "split", "episodes",
@@ -225,7 +295,19 @@ def evaluate(checkpoint, data_dir=None, out_dir=None, *, episodes: int | None = 
     L_train = float(L_train if L_train is not None else meta["L_train"])
 
     out = Path(out_dir) if out_dir is not None else ckpt.parent
+    probe_eps = _probe_episodes(probe_data, root, files, chosen, split, trained, run_config, progress) if skill else []
     prediction, ood = run_experiments(model, L_train, eligible, out, pconf, latent=latent, progress=progress)
+    skill_results = None
+    if probe_eps:
+        skill_results = skill_summary(run_skill_section(model, L_train, probe_eps, eligible, out, pconf,
+                                                        run_config.data.task))
+    else:
+        for rel in SKILL_FILES:  # an earlier run's would otherwise appear in this run's report
+            Path(out, rel).unlink(missing_ok=True)
+        if skill:
+            print("lgssm evaluate: no training episodes to fit the state probe on, so the skill section "
+                  "(state error against trivial baselines) is left out; pass --probe-data DIR with "
+                  f"episodes of the {run_config.data.task!r} task that are not evaluated", file=sys.stderr)
     result = {
         "checkpoint": str(ckpt),
         "step": meta.get("step"),
@@ -238,6 +320,7 @@ def evaluate(checkpoint, data_dir=None, out_dir=None, *, episodes: int | None = 
         "skipped_short": skipped,
         "prediction": prediction.summary(),
         "auc": ood.auc,
+        "skill": skill_results,
         "out_dir": str(out),
         "seconds": time.perf_counter() - t0,
     }
@@ -257,7 +340,7 @@ def headline_table(result: dict) -> dict:
     """The headline table (report-section form) of an :func:`evaluate` result."""
     return {"caption": f"Headline numbers (95% CI over {result['episodes']} episodes)",
             "columns": ["measure", "value", "95% CI"],
-            "rows": headline_rows(result["prediction"], result["auc"], result["horizon"])}
+            "rows": headline_rows(result["prediction"], result["auc"], result["horizon"], result.get("skill"))}
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -270,7 +353,7 @@ def _run(args: argparse.Namespace) -> int:
     result = evaluate(args.ckpt, args.data, args.out, episodes=args.episodes, seed=args.seed,
                       latent=not args.no_latent, split=args.split, n_init=args.n_init, horizon=args.horizon,
                       corruptions=PredictionConfig.parse_corruptions(args.corruptions), ci=args.ci,
-                      L_train=args.L_train)
+                      L_train=args.L_train, probe_data=args.probe_data, skill=not args.no_skill)
     print_table(headline_table(result))
     out = Path(result["out_dir"])
     print(f"\nevaluated {result['episodes']} episodes in {result['seconds']:.0f} s; report: {out / 'report.md'}")
@@ -300,6 +383,11 @@ def add_cli(subparsers) -> None:
     p.add_argument("--corruptions", default="2=noise,4=obstruction", metavar="SPEC",
                    help="corrupted initial frames, FRAME=KIND,... numbered from 1 ('' for none)")
     p.add_argument("--ci", choices=("t", "bootstrap"), default="t", help="confidence-interval method")
+    p.add_argument("--probe-data", default=None, metavar="DIR",
+                   help="episodes to fit the state probe of the skill section on (default: the training "
+                        "split of the checkpoint's folder)")
+    p.add_argument("--no-skill", action="store_true",
+                   help="skip the skill section (state error of predicted frames against trivial baselines)")
     p.add_argument("--L-train", dest="L_train", type=float, default=None,
                    help="use this L̄_train instead of the checkpoint's (no calibration)")
     p.set_defaults(func=_run)

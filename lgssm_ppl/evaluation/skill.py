@@ -186,6 +186,8 @@ class SkillResult:
             }
         out["skill"] = skill_score(out["model"]["mean"], {b: out[b]["mean"] for b in TRIVIAL}).tolist()
         out["tolerance"] = self.tolerance
+        out["task"] = self.task
+        out["episodes"] = int(self.state_error["model"].shape[0])
         return out
 
 
@@ -201,7 +203,7 @@ def _mean_median_ci(e: np.ndarray, c: SkillConfig):
 
 def run_skill(model, episodes: Sequence, probe: StateProbe, mean_frame: np.ndarray,
               config: SkillConfig = SkillConfig(), corrupt=None, L_train: float | None = None,
-              use_alpha: bool = False, progress: bool = False) -> SkillResult:
+              use_alpha: bool = False, progress: bool = False, novelty: str | None = None) -> SkillResult:
     """Score open-loop prediction from ``n_init`` frames of each episode on the state.
 
     Args:
@@ -212,6 +214,8 @@ def run_skill(model, episodes: Sequence, probe: StateProbe, mean_frame: np.ndarr
         mean_frame: uint8 or float ``(H, W)``, the mean training frame.
         corrupt: optional ``f(frames uint8 (n_init, H, W), rng) -> corrupted`` for the inputs.
         L_train, use_alpha: weight the initial frames by the model's α (needs ``L_train``).
+        novelty: filter through :meth:`~lgssm_ppl.model.LatentDynamicsModel.filter_images`
+            with this NOVELTY plugin (its stored calibration; ``L_train`` unused) instead.
     """
     import torch
 
@@ -233,9 +237,12 @@ def run_skill(model, episodes: Sequence, probe: StateProbe, mean_frame: np.ndarr
         for s in range(0, len(episodes), c.batch_size):
             x = to_t(inputs[s:s + c.batch_size])
             u = u_all[s:s + c.batch_size]
-            a, _ = model.encode(x)
-            alpha = model.alpha(x, L_train) if use_alpha else None
-            post = model.filter(a, u[:, : n - 1], alpha)
+            if novelty is not None:
+                post, _ = model.filter_images(x, u[:, : n - 1], use_alpha, novelty)
+            else:
+                a, _ = model.encode(x)
+                alpha = model.alpha(x, L_train) if use_alpha else None
+                post = model.filter(a, u[:, : n - 1], alpha)
             pred = model.predict(post, u[:, n - 1:])
             pred_frames.append(pred.images.float().clamp(0, 1).squeeze(-3).numpy())
             xt = to_t(clean[s:s + c.batch_size, n:])
@@ -357,12 +364,14 @@ def record_skill(results: dict, run_dir, order: int = 12) -> dict:
         data=data)
 
 
-def skill_headline_rows(results: dict, steps: Sequence[int] = (5, 10, 20)) -> list:
-    """Rows ``[measure, value, CI]`` for a headline table: the state error of the clean
-    prediction and of each baseline at ``steps``, the share within tolerance, the skill score,
-    blow-ups, and the corrupted predictions with and without α on the state."""
-    clean = results["clean"].summary()
-    unit = "angle" if results["clean"].task == "pendulum" else "joint"
+def skill_headline_rows(summaries: dict, steps: Sequence[int] = (5, 10, 20)) -> list:
+    """Rows ``[measure, value, CI]`` for a headline table from condition ->
+    :meth:`SkillResult.summary`: the state error of the clean prediction and of each baseline at
+    ``steps``, the share within tolerance, the skill score, blow-ups, and the corrupted
+    predictions with and without α on the state."""
+    results = summaries
+    clean = summaries["clean"]
+    unit = "angle" if clean["task"] == "pendulum" else "joint"
     H = len(clean["model"]["mean"])
     st = [k for k in steps if k <= H]
     fmt = lambda s, key: " / ".join(f"{s[key][k - 1]:.3f}" for k in st)  # noqa: E731
@@ -372,7 +381,7 @@ def skill_headline_rows(results: dict, steps: Sequence[int] = (5, 10, 20)) -> li
             [f"{unit} error at step {at}, clean, model: median", fmt(clean["model"], "median"), ""]]
     rows += [[f"{unit} error at step {at}, baseline {b}: mean", fmt(clean[b], "mean"), ci(clean[b])]
              for b in BASELINES]
-    rows.append([f"predicted frames within {results['clean'].tolerance} rad (steps 1-{H}), clean, model / "
+    rows.append([f"predicted frames within {clean['tolerance']} rad (steps 1-{H}), clean, model / "
                  "last frame / reconstruction",
                  f"{clean['model']['within_all']:.0%} / {clean['last frame']['within_all']:.0%} / "
                  f"{clean['reconstruction']['within_all']:.0%}", ""])
@@ -380,7 +389,7 @@ def skill_headline_rows(results: dict, steps: Sequence[int] = (5, 10, 20)) -> li
     rows.append(["blow-ups (sequences), clean", clean["model"]["blow_ups"], ""])
     for cond in SKILL_CONDITIONS[1:]:
         if cond in results:
-            s = results[cond].summary()["model"]
+            s = results[cond]["model"]
             rows.append([f"{unit} error at step {at}, {cond}: mean", fmt(s, "mean"), ci(s)])
             rows.append([f"blow-ups, {cond}", s["blow_ups"], ""])
     return rows
