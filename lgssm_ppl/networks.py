@@ -15,12 +15,12 @@ to float32, so the Kalman part stays in float32; in eval mode (validation, alpha
 replay, control) they run in float32, which is more accurate and, for the few frames a
 controller encodes at a time, 2-3x faster than bf16. ``bf16="auto"`` (``model.conv_bf16``'s
 default) lets :func:`lgssm_ppl.precision.conv_choice` decide bf16 and channels-last by a
-cached measurement on the CPU at hand (bf16 is 10x slower than fp32 where the CPU has no bf16
+cached measurement on the CPU at hand (bf16 is 10-20x slower than fp32 where the CPU has no bf16
 units, e.g. AVX2-only AMD EPYC).
 
 A stride-2 transposed convolution with few output channels (the decoder's last, 32 -> 1) runs
 as the equivalent ordinary convolution to ``4 * C_out`` channels and a pixel shuffle
-(:func:`_subpixel_deconv`): the same function with the same parameters, 1.7x faster forward +
+(:func:`_subpixel_deconv`): the same function with the same parameters, 1.5x faster forward +
 backward for that layer on an AVX2 EPYC (oneDNN's transposed convolution with one output
 channel is poorly vectorised).
 """

@@ -11,7 +11,9 @@ training mode on ``PROBE_FRAMES`` frames of 64x64, in
 - bf16 autocast, channels-last,
 
 interleaved and repeated, and picks the fastest (bf16 needs to win by ``BF16_MARGIN``, since
-it is also less accurate; NCHW by ``LAYOUT_MARGIN``). A bf16 run that is already twice as slow as fp32 is not repeated.
+it is also less accurate; NCHW by ``LAYOUT_MARGIN``). A bf16 run that is already far slower
+than fp32 is not repeated. On the AVX2 EPYC these were written on: fp32 channels-last 195 ms,
+fp32 NCHW 206 ms, bf16 2708 ms (14x slower) for 32 frames, 2 threads.
 The CPU's bf16 capability flags are recorded beside the figures, for the reader.
 
 The result is cached per CPU, torch version and thread count, like the fused C kernels (same
@@ -64,7 +66,8 @@ class ConvChoice:
 
     @property
     def label(self) -> str:
-        return f"{'bf16' if self.bf16 else 'fp32'} {'channels-last' if self.channels_last else 'NCHW'}"
+        layout = "channels-last" if self.channels_last else "NCHW"
+        return f"{'bf16' if self.bf16 else 'fp32'} {layout}"
 
 
 def normalize_setting(value: Union[bool, str]) -> str:
@@ -141,7 +144,8 @@ def probe(frames: int = PROBE_FRAMES, reps: int = PROBE_REPS) -> dict:
 def _decide(t: dict) -> tuple[bool, bool, str]:
     fp32 = "fp32-nchw" if t["fp32-nchw"] * LAYOUT_MARGIN < t["fp32-cl"] else "fp32-cl"
     pick = "bf16-cl" if t["bf16-cl"] * BF16_MARGIN < t[fp32] else fp32
-    figures = ", ".join(f"{k} {1000 * v:.0f} ms" for k, v in sorted(t.items(), key=lambda kv: kv[1]))
+    figures = ", ".join(f"{k} {1000 * v:.0f} ms"
+                        for k, v in sorted(t.items(), key=lambda kv: kv[1]))
     flags = bf16_flags()
     why = (f"fastest in a {PROBE_FRAMES}-frame conv fwd+bwd probe ({figures}); CPU "
            f"{_cpu_model()!r}, bf16 units: {', '.join(flags) if flags else 'none'}")
