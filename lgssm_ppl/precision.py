@@ -18,9 +18,9 @@ The CPU's bf16 capability flags are recorded beside the figures, for the reader.
 
 The result is cached per CPU, torch version and thread count, like the fused C kernels (same
 cache folder, :func:`lgssm_ppl.native.cache_dir`; same CPU signature; written atomically under
-a lock), so the probe runs once per machine: about 1-5 s. ``"true"`` / ``"false"`` skip the
-probe (channels-last then, as before). ``LGSSM_CONV_PROBE=0`` skips it too and means fp32
-channels-last.
+a lock), so the probe runs once per machine (~8 s on the EPYC, mostly the slow bf16 run).
+``"true"`` / ``"false"`` skip the probe (channels-last then, as before).
+``LGSSM_CONV_PROBE=0`` skips it too and means fp32 channels-last.
 """
 from __future__ import annotations
 
