@@ -8,12 +8,13 @@ leaves the old file in place.
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import tempfile
 from pathlib import Path
 from typing import Callable, IO, Iterator
 
-__all__ = ["atomic_write", "atomic_write_text", "file_lock"]
+__all__ = ["atomic_write", "atomic_write_text", "file_lock", "LockedError", "remove_stale_temps"]
 
 
 def atomic_write(path, write: Callable[[IO], object], *, binary: bool = True,
@@ -23,8 +24,13 @@ def atomic_write(path, write: Callable[[IO], object], *, binary: bool = True,
     The temp file is removed if ``write`` raises; ``path``'s folder is created if missing.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    if path.is_dir():
+        raise IsADirectoryError(errno.EISDIR, os.strerror(errno.EISDIR), str(path))
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    except OSError as err:
+        raise _naming(err, path) from None
     try:
         with os.fdopen(fd, "wb" if binary else "w", **({} if binary else {"encoding": "utf-8"})) as f:
             write(f)
@@ -32,11 +38,34 @@ def atomic_write(path, write: Callable[[IO], object], *, binary: bool = True,
             if fsync:
                 os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
+    except BaseException as err:
+        with contextlib.suppress(OSError):
             os.unlink(tmp)
+        if isinstance(err, OSError):
+            raise _naming(err, path) from None
         raise
     return path
+
+
+def _naming(err: OSError, path: Path) -> OSError:
+    """``err`` naming the target ``path`` where it names no file or only a temp file (a full
+    disk, a read-only folder), so that the user is told which file could not be written."""
+    name = None if err.filename is None else os.path.basename(os.fsdecode(err.filename))
+    if err.errno is not None and (name is None or name.startswith(f".{path.name}.")):
+        return OSError(err.errno, err.strerror, str(path))
+    return err
+
+
+def remove_stale_temps(folder, name: str) -> list[Path]:
+    """Delete the temp files :func:`atomic_write` left beside ``folder/name`` when its process
+    was killed mid-write (``.NAME.*.tmp``); returns those removed. Call it only while no other
+    process writes ``name`` (e.g. holding the folder's lock)."""
+    removed = []
+    for tmp in Path(folder).glob(f".{name}.*.tmp"):
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()
+            removed.append(tmp)
+    return removed
 
 
 def atomic_write_text(path, text: str) -> Path:
@@ -44,13 +73,18 @@ def atomic_write_text(path, text: str) -> Path:
     return atomic_write(path, lambda f: f.write(text), binary=False)
 
 
+class LockedError(OSError):
+    """:func:`file_lock` with ``blocking=False`` found the lock held by another process."""
+
+
 @contextlib.contextmanager
-def file_lock(path) -> Iterator[None]:
+def file_lock(path, blocking: bool = True) -> Iterator[None]:
     """Hold an exclusive lock on ``path`` (created if missing) for the ``with`` block:
     ``flock`` on POSIX, ``msvcrt.locking`` on Windows.
 
     Processes on one machine (e.g. the ranks of a ``torchrun`` job) serialise on it; the lock
-    is released when the block exits or the process dies.
+    is released when the block exits or the process dies. With ``blocking=False`` a lock held
+    elsewhere raises :class:`LockedError` at once instead of waiting.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -61,14 +95,20 @@ def file_lock(path) -> Iterator[None]:
         except ImportError:  # Windows: a byte-range lock on the file's first byte
             import msvcrt
 
-            msvcrt.locking(fd, msvcrt.LK_LOCK, 1)
+            try:
+                msvcrt.locking(fd, msvcrt.LK_LOCK if blocking else msvcrt.LK_NBLCK, 1)
+            except OSError:
+                raise LockedError(errno.EAGAIN, "locked by another process", str(path)) from None
             try:
                 yield
             finally:
                 os.lseek(fd, 0, os.SEEK_SET)
                 msvcrt.locking(fd, msvcrt.LK_UNLCK, 1)
             return
-        fcntl.flock(fd, fcntl.LOCK_EX)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX if blocking else fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise LockedError(errno.EAGAIN, "locked by another process", str(path)) from None
         try:
             yield
         finally:

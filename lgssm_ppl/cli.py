@@ -7,6 +7,7 @@ parsed arguments. Modules are listed here once.
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import os
 import sys
@@ -76,14 +77,43 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
-    except (ValueError, FileNotFoundError, UnknownPluginError) as err:
+    except (ValueError, OSError, UnknownPluginError) as err:
         # User-facing errors: one clear line, no traceback from deep inside torch.
         if os.environ.get("LGSSM_TRACEBACK"):
             raise
-        print(f"lgssm {args.command}: error: {err}", file=sys.stderr)
+        message = os_error_message(err) if isinstance(err, OSError) else str(err)
+        print(f"lgssm {args.command}: error: {message}", file=sys.stderr)
         print("(set LGSSM_TRACEBACK=1 for the full traceback)", file=sys.stderr)
         return 2
     return int(result or 0)
+
+
+# What each filesystem fault means for the user, and what to do about it.
+_OS_HINTS = {
+    errno.EISDIR: "is a directory, expected a file; name a file",
+    errno.ENOTDIR: "a part of this path is a file, expected a directory; choose another path",
+    errno.EEXIST: "already exists; remove it or choose another path",
+    errno.EROFS: "is on a read-only file system; choose a writable location",
+    errno.EACCES: "permission denied; choose a location you may write to (or fix its permissions)",
+    errno.EPERM: "operation not permitted; choose another location",
+    errno.ENOSPC: "no space left on the device; free some space or choose another location",
+    errno.EDQUOT: "disk quota exceeded; free some space or choose another location",
+    errno.ENOENT: "does not exist; check the path",
+    errno.ENAMETOOLONG: "the name is too long; choose a shorter path",
+}
+
+
+def os_error_message(err: OSError) -> str:
+    """One line for an ``OSError``: the path, the problem and the fix. An error raised with
+    its own message (``FileNotFoundError("no episodes in ...")``) keeps it."""
+    if err.strerror is None:
+        return str(err)
+    hint = _OS_HINTS.get(err.errno, err.strerror[:1].lower() + err.strerror[1:])
+    if err.errno == errno.EEXIST and err.filename is not None and os.path.isfile(err.filename):
+        hint = "is a file, expected a directory; choose another path"
+    paths = [p for p in (err.filename, err.filename2) if p is not None]
+    where = " -> ".join(repr(os.fsdecode(p)) for p in paths)
+    return f"{where}: {hint}" if where else f"{hint} ({err.strerror})"
 
 
 if __name__ == "__main__":

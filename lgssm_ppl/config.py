@@ -17,6 +17,7 @@ import importlib
 import importlib.util
 import math
 import pkgutil
+import traceback
 import types
 import typing
 from dataclasses import dataclass, field
@@ -520,6 +521,19 @@ def recipe_names() -> list[str]:
     return sorted(m.name for m in pkgutil.iter_modules(package.__path__) if not m.name.startswith("_"))
 
 
+def _recipe_error(path: Path, err: Exception) -> str:
+    """One line for an exception raised while running a recipe file: where and what."""
+    line = getattr(err, "lineno", None) if isinstance(err, SyntaxError) else None
+    if line is None:
+        frames = [f for f in traceback.extract_tb(err.__traceback__)
+                  if Path(f.filename).resolve() == path.resolve()]
+        line = frames[-1].lineno if frames else None
+    where = f"{path}, line {line}" if line else str(path)
+    what = err.msg if isinstance(err, SyntaxError) else str(err)
+    return (f"recipe file {where} failed to load: {type(err).__name__}: {what}; fix the file "
+            "(it must run on its own and define CONFIG = RunConfig(...))")
+
+
 def load_recipe(name_or_path: str, overrides: Iterable[str] | Mapping[str, Any] = ()) -> RunConfig:
     """The ``CONFIG`` of a recipe given by name (``"pendulum"``) or file path, overrides applied.
 
@@ -532,7 +546,10 @@ def load_recipe(name_or_path: str, overrides: Iterable[str] | Mapping[str, Any] 
             raise FileNotFoundError(f"recipe file {str(path)!r} does not exist")
         spec = importlib.util.spec_from_file_location(f"_lgssm_recipe_{path.stem}", path)
         module = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(module)
+        try:
+            spec.loader.exec_module(module)
+        except Exception as err:  # noqa: BLE001 - any fault of the user's file, reported as one line
+            raise ValueError(_recipe_error(path, err)) from err
     else:
         names = recipe_names()
         if name_or_path not in names:

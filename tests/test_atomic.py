@@ -1,10 +1,12 @@
 """Atomic writes: a failed write keeps the old file; concurrent writers never share a temp file."""
+import errno
+import os
 import threading
 import time
 
 import pytest
 
-from lgssm_ppl._atomic import atomic_write, atomic_write_text, file_lock
+from lgssm_ppl._atomic import LockedError, atomic_write, atomic_write_text, file_lock, remove_stale_temps
 
 
 def test_failed_write_keeps_the_old_file_and_leaves_no_temp(tmp_path):
@@ -61,3 +63,35 @@ def test_file_lock_serialises(tmp_path):
     for t in threads:
         t.join()
     assert overlaps == []
+
+
+@pytest.mark.parametrize("code", [errno.ENOSPC, errno.EROFS], ids=["full disk", "read-only"])
+def test_filesystem_faults_name_the_target_and_leave_no_temp(tmp_path, monkeypatch, code):
+    target = tmp_path / "checkpoint.pt"
+    atomic_write(target, lambda f: f.write(b"old"))
+
+    def fail(fd):
+        raise OSError(code, os.strerror(code))
+
+    monkeypatch.setattr(os, "fsync", fail)
+    with pytest.raises(OSError) as info:
+        atomic_write(target, lambda f: f.write(b"new"))
+    assert info.value.errno == code and info.value.filename == str(target)
+    assert target.read_bytes() == b"old" and [p.name for p in tmp_path.iterdir()] == ["checkpoint.pt"]
+
+
+def test_a_folder_where_a_file_is_expected(tmp_path):
+    with pytest.raises(IsADirectoryError) as info:
+        atomic_write(tmp_path, lambda f: f.write(b"x"))
+    assert info.value.filename == str(tmp_path) and list(tmp_path.iterdir()) == []
+
+
+def test_stale_temps_are_removed_and_a_held_lock_refuses(tmp_path):
+    (tmp_path / ".checkpoint.pt.abc123.tmp").write_bytes(b"half")
+    (tmp_path / "checkpoint.pt").write_bytes(b"whole")
+    assert [p.name for p in remove_stale_temps(tmp_path, "checkpoint.pt")] == [".checkpoint.pt.abc123.tmp"]
+    assert [p.name for p in tmp_path.iterdir()] == ["checkpoint.pt"]
+    with file_lock(tmp_path / ".lock", blocking=False):
+        with pytest.raises(LockedError):
+            with file_lock(tmp_path / ".lock", blocking=False):
+                pass

@@ -1,5 +1,8 @@
+import errno
 import subprocess
 import sys
+
+import pytest
 
 import lgssm_ppl
 from lgssm_ppl.cli import main
@@ -78,3 +81,40 @@ def test_help_and_the_cli_module_import_no_torch():
         out = subprocess.run([sys.executable, "-c", _TORCH_FREE.format(code)], capture_output=True,
                              text=True, check=True).stdout
         assert out.splitlines()[-1] == "none", out
+
+
+def _one_line_error(capsys, argv, *expected):
+    """``lgssm argv`` fails with exit status 2 and one error line holding ``expected``."""
+    assert main(argv) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 2 and err[1].startswith("(set LGSSM_TRACEBACK=1"), err
+    for text in expected:
+        assert text in err[0], err[0]
+    return err[0]
+
+
+def test_filesystem_faults_are_one_line_errors(tmp_path, capsys):
+    a_file = tmp_path / "a_file"
+    a_file.write_text("x")
+    _one_line_error(capsys, ["inspect", str(tmp_path)], str(tmp_path), "is a directory, expected a file")
+    for out in (a_file, a_file / "sub"):
+        _one_line_error(capsys, ["collect", "pendulum", "--episodes", "1", "--out", str(out)],
+                        str(a_file), "is a file, expected a directory")
+    from lgssm_ppl.cli import os_error_message
+
+    assert os_error_message(OSError(errno.EROFS, "Read-only file system", "/ro/x.png")) == \
+        "'/ro/x.png': is on a read-only file system; choose a writable location"
+    assert "no space left" in os_error_message(OSError(errno.ENOSPC, "No space left", "/d/c.pt"))
+    assert os_error_message(FileNotFoundError("no episodes in 'x'")) == "no episodes in 'x'"
+
+
+@pytest.mark.parametrize("source, expected", [
+    ("CONFIG = (\n", "line 1"),
+    ("import no_such_module_xyz\n", "line 1 failed to load: ModuleNotFoundError"),
+    ("x = 1\nraise RuntimeError('boom')\n", "line 2 failed to load: RuntimeError: boom"),
+], ids=["syntax", "import", "exception"])
+def test_recipe_file_faults_are_one_line_errors(tmp_path, capsys, source, expected):
+    recipe = tmp_path / "mine.py"
+    recipe.write_text(source)
+    _one_line_error(capsys, ["train", str(recipe), "--out", str(tmp_path / "run")],
+                    f"recipe file {recipe}", expected, "failed to load")
