@@ -39,6 +39,8 @@ __all__ = [
     "calibration_set",
     "measure_calibration",
     "calibrate",
+    "novelty_calibration",
+    "measure_novelty",
 ]
 
 CHECKPOINT_NAME = "checkpoint.pt"
@@ -210,6 +212,7 @@ def model_from_state(state: Mapping[str, Any], path, map_location="cpu",
     model = LatentDynamicsModel(run_config.model)
     load_model_state(model, state["model"], path)
     model.to(map_location).eval()
+    model.novelty_calibration = novelty_calibration(state)
     meta = {k: v for k, v in state.items() if k not in ("model", "optimizer", "rng")}
     meta["config"] = run_config
     meta["path"] = str(path)
@@ -268,9 +271,47 @@ def measure_calibration(model: nn.Module, meta: Mapping[str, Any],
     return measure_L_train(model, calibration_set(meta["config"], root), device=device, progress=progress)
 
 
+def novelty_calibration(state: Mapping[str, Any]):
+    """The :class:`~lgssm_ppl.novelty.NoveltyCalibration` a checkpoint dict holds: its
+    ``novelty_calibration`` entry, or for an older checkpoint ``L̄_train`` alone (None if
+    neither was measured)."""
+    from lgssm_ppl.novelty import NoveltyCalibration
+
+    if state.get("novelty_calibration"):
+        return NoveltyCalibration.from_dict({**state["novelty_calibration"],
+                                             "L_train": state.get("L_train")})
+    return None if state.get("L_train") is None else NoveltyCalibration(L_train=state["L_train"])
+
+
+def measure_novelty(model: nn.Module, config: RunConfig, root: Path, batch_size: int = 32,
+                    device="cpu", progress: bool = True):
+    """Every novelty score's calibration (:func:`lgssm_ppl.novelty.measure_novelty_calibration`)
+    over the training split of ``root``, in non-overlapping windows."""
+    from tqdm.auto import tqdm
+
+    from lgssm_ppl.novelty import measure_novelty_calibration
+
+    dataset = calibration_set(config, root)
+    starts = range(0, len(dataset), batch_size)
+
+    def windows():
+        for start in tqdm(starts, desc="novelty", unit="batch", disable=not progress, leave=False):
+            x, u = collate(dataset, range(start, min(start + batch_size, len(dataset))))
+            yield x.to(device), u.to(device)
+
+    was_training = model.training
+    model.eval()
+    try:
+        return measure_novelty_calibration(model, windows())
+    finally:
+        model.train(was_training)
+
+
 def calibrate(checkpoint: str | os.PathLike, data_dir: str | os.PathLike | None = None,
               device: str = "cpu", progress: bool = True) -> float:
-    """Recompute ``L̄_train`` over the checkpoint's training split and rewrite it atomically.
+    """Recompute ``L̄_train`` and every novelty score's calibration
+    (``novelty_calibration``, :class:`~lgssm_ppl.novelty.NoveltyCalibration`) over the
+    checkpoint's training split and rewrite the file atomically.
 
     The file is read once: the weights measured and the state written back are one snapshot.
 
@@ -285,6 +326,9 @@ def calibrate(checkpoint: str | os.PathLike, data_dir: str | os.PathLike | None 
     state = read_checkpoint(path)
     model, meta = model_from_state(state, path, map_location=device)
     L_train = measure_calibration(model, meta, data_dir, device=device, progress=progress)
+    root = Path(data_dir) if data_dir is not None else Path(meta.get("data", {}).get("root", ""))
     state["L_train"] = L_train
+    state["novelty_calibration"] = measure_novelty(model, meta["config"], root, device=device,
+                                                   progress=progress).to_dict()
     atomic_write(path, lambda f: torch.save(state, f))
     return L_train

@@ -1,10 +1,15 @@
-"""Novelty scores: the measurement weight ``alpha_k`` from a reconstruction error (eq. 13).
+"""Novelty scores: the measurement weight ``alpha_k`` of each frame (eqs. 11-13).
 
-A NOVELTY plugin is a function ``score(L, L_train, max_alpha=MAX_ALPHA) -> alpha`` taking the
-per-frame reconstruction errors ``L (*batch, T)`` (``||x_k - x_hat_k(a_k)||^2`` with ``a_k`` the
-encoder mean) and the training-set mean ``L_train > 0``, and returning ``alpha (*batch, T)``
-in ``(0, max_alpha]``, the power the measurement density is raised to (eq. 11), i.e. the
-filter uses ``R_k = R / alpha_k`` (eq. 12).
+The filter uses ``R_k = R / alpha_k`` (eq. 12): ``alpha_k = 1`` is an ordinary measurement,
+``alpha_k -> 0`` removes it, ``alpha_k = 0`` skips it exactly. A NOVELTY plugin is either
+
+* a per-frame function ``score(L, L_train, max_alpha=MAX_ALPHA) -> alpha (*batch, T)`` of the
+  reconstruction errors ``L_k = ||x_k - x_hat_k(a_k)||^2`` (``a_k`` the encoder mean) and the
+  training mean ``L_train`` (the paper's plugins and any third-party function), or
+* a :class:`Novelty`: a documented map from one or more scores to ``alpha``, each calibrated on
+  the training frames (:class:`NoveltyCalibration`, stored in the checkpoint).
+
+Reproduction (uncalibrated, per frame):
 
 - ``paper``: ``alpha_k = log(1 + L_train / L_k)`` (eq. 13); a frame as good as the training set
   average gets ``log 2``, a frame with a large error gets ``~ L_train / L_k -> 0``.
@@ -12,15 +17,42 @@ filter uses ``R_k = R / alpha_k`` (eq. 12).
   ``alpha'_k = 10 log(1 + L_k / L_train)``; as the filter's weight that is
   ``alpha_k = 1 / alpha'_k``. A perfect reconstruction (``L_k -> 0``) would give an infinite
   weight under either score; ``max_alpha`` caps it.
+
+Calibrated (each score ``s_k >= 0``, larger = more novel, with ``tau`` its ``quantile`` over the
+training frames, so that clean frames get ``alpha = 1`` with probability ``quantile``):
+
+- ``innovation``: ``s_k = d_k^2 = r_k^T S_k^{-1} r_k``, the squared Mahalanobis distance of the
+  innovation ``r_k = a_k - C_k m_k^-`` with ``S_k = C_k P_k^- C_k^T + R`` (``chi^2_Da`` for a
+  model that fits); ``alpha_k = min(1, tau / d_k^2)``, a Student-t / Huber style weight
+  computed *inside* the filter, so frame k is judged against the prediction from the frames
+  before it (``tau_first`` for frame 1, predicted by the prior). A rejected frame leaves ``P``
+  to grow, so the gate widens until the filter re-acquires.
+- ``scale``: ``s_k`` the squared Mahalanobis distance of the encoder's ``log sigma_phi(x_k)``
+  ``(Da,)`` from its training mean and covariance (two-sided: the encoder's posterior scale
+  moves on frames unlike its training set, fig. 6); ``alpha_k = min(1, tau / s_k)``.
+- ``recon``: eq. 13 calibrated: ``alpha_k = min(1, log(1 + tau / L_k) / log 2)``, i.e. 1 up to
+  the training quantile of ``L`` and ``~ tau / (L_k log 2)`` beyond.
+- ``combined``: ``min`` of ``innovation``, ``scale`` and ``recon``: each catches failures the
+  others miss (a clean frame from the wrong time reconstructs perfectly; a uniformly dark frame
+  may sit close to the prediction's measurement).
+
+``alpha_k < ALPHA_FLOOR`` becomes exactly 0 (the frame is skipped): a weight that small only
+moves the state by noise.
 """
 from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields
+from typing import Callable, Optional
 
 import torch
 from torch import Tensor
 
 from lgssm_ppl.plugins import NOVELTY
 
-__all__ = ["MAX_ALPHA", "paper_score", "released_score"]
+__all__ = ["MAX_ALPHA", "ALPHA_FLOOR", "QUANTILE", "paper_score", "released_score",
+           "FrameStatistics", "NoveltyCalibration", "Novelty", "as_novelty", "mahalanobis_sq",
+           "fit_calibration", "measure_novelty_calibration"]
 
 MAX_ALPHA = 1e3
 """Largest weight a frame can get: ``R_k >= R / 1000`` keeps the update well conditioned."""
@@ -54,3 +86,232 @@ def released_score(L: Tensor, L_train: float, max_alpha: float = MAX_ALPHA) -> T
     L = _check(L, L_train)
     # alpha' = 10 log(1 + L / L_train); R_k = alpha' R, i.e. alpha = 1 / alpha'
     return (1.0 / (10.0 * torch.log1p(L / float(L_train)))).clamp(max=max_alpha)
+
+
+# ---------------------------------------------------------------------------------------------
+# calibrated scores
+
+ALPHA_FLOOR = 0.02
+"""Weights below this are set to exactly 0: the frame is skipped (``alpha = 0`` is exact)."""
+
+QUANTILE = 0.99
+"""Default calibration quantile: 99 % of clean training frames get ``alpha = 1``."""
+
+
+@dataclass(frozen=True)
+class FrameStatistics:
+    """What a frame shows before filtering: ``L (*b, T)`` reconstruction errors (eq. 13) and
+    ``log_scale (*b, T, Da)``, the encoder's ``log sigma_phi(x_k)`` (eq. 5)."""
+
+    L: Tensor
+    log_scale: Tensor
+
+
+@dataclass(frozen=True)
+class NoveltyCalibration:
+    """Each score's training-set statistics, stored in the checkpoint as :meth:`to_dict`.
+
+    Attributes:
+        L_train: mean reconstruction error over the training frames (eq. 13).
+        quantile: the quantile the thresholds are taken at (:data:`QUANTILE`).
+        recon: quantile of ``L``; ``scale``: quantile of the ``log sigma`` Mahalanobis distance,
+            with ``scale_mean (Da,)``, ``scale_precision (Da, Da)`` its training mean and
+            inverse covariance; ``innovation``, ``innovation_first``: quantiles of ``d^2`` over
+            frames 2.. and over frame 1 (predicted by the prior).
+        frames: how many training frames were measured.
+    None where not measured (an old checkpoint carries ``L_train`` alone).
+    """
+
+    L_train: Optional[float] = None
+    quantile: Optional[float] = None
+    recon: Optional[float] = None
+    scale: Optional[float] = None
+    scale_mean: Optional[list] = None
+    scale_precision: Optional[list] = None
+    innovation: Optional[float] = None
+    innovation_first: Optional[float] = None
+    frames: Optional[int] = None
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "NoveltyCalibration":
+        known = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in known})
+
+    def need(self, *names: str) -> None:
+        missing = [n for n in names if getattr(self, n) is None]
+        if missing:
+            raise ValueError(f"novelty calibration lacks {', '.join(missing)}; run `lgssm calibrate "
+                             "CKPT` (or lgssm_ppl.calibrate) to measure every score on the training set")
+
+
+def mahalanobis_sq(r: Tensor, S: Tensor) -> Tensor:
+    """``r^T S^{-1} r`` for ``r (*b, D)``, ``S (*b, D, D)`` positive definite, by Cholesky."""
+    L = torch.linalg.cholesky(S)
+    # y = L^{-1} r, so |y|^2 = r^T S^{-1} r
+    y = torch.linalg.solve_triangular(L, r.unsqueeze(-1), upper=False)
+    return y.squeeze(-1).square().sum(-1)
+
+
+def _floor(alpha: Tensor) -> Tensor:
+    return torch.where(alpha < ALPHA_FLOOR, torch.zeros_like(alpha), alpha)
+
+
+def _inverse_weight(s: Tensor, tau: float) -> Tensor:
+    # alpha = min(1, tau / s); s = 0 divides to inf, clamped to 1
+    return (float(tau) / s).clamp(max=1.0)
+
+
+def recon_alpha(stats: FrameStatistics, cal: NoveltyCalibration) -> Tensor:
+    """``min(1, log(1 + tau_L / L_k) / log 2)``: eq. 13 with its threshold calibrated."""
+    cal.need("recon")
+    return (torch.log1p(float(cal.recon) / stats.L) / math.log(2.0)).clamp(max=1.0)
+
+
+def scale_statistic(log_scale: Tensor, cal: NoveltyCalibration) -> Tensor:
+    """Squared Mahalanobis distance ``(*b, T)`` of ``log sigma_phi (*b, T, Da)`` from training."""
+    cal.need("scale_mean", "scale_precision")
+    mu = log_scale.new_tensor(cal.scale_mean)
+    P = log_scale.new_tensor(cal.scale_precision)
+    d = log_scale - mu
+    return ((d @ P) * d).sum(-1)
+
+
+def scale_alpha(stats: FrameStatistics, cal: NoveltyCalibration) -> Tensor:
+    """``min(1, tau_s / s_k)`` with ``s_k`` the :func:`scale_statistic`."""
+    cal.need("scale")
+    return _inverse_weight(scale_statistic(stats.log_scale, cal), cal.scale)
+
+
+def innovation_statistic(pred_mean: Tensor, pred_cov: Tensor, a: Tensor, C: Tensor,
+                         R: Tensor) -> Tensor:
+    """``d^2 = r^T S^{-1} r``, ``r = a - C m^-``, ``S = C P^- C^T + R`` ``(*b,)``."""
+    r = a - (C @ pred_mean.unsqueeze(-1)).squeeze(-1)
+    S = C @ pred_cov @ C.mT + R
+    return mahalanobis_sq(r, 0.5 * (S + S.mT))
+
+
+@dataclass(frozen=True)
+class Novelty:
+    """A calibrated NOVELTY plugin: ``alpha_k = min(frame(stats)_k, gate(d_k^2))``.
+
+    Attributes:
+        name: registry name.
+        frame: ``(FrameStatistics, NoveltyCalibration) -> alpha (*b, T)`` computed before
+            filtering, or None.
+        gate: whether the innovation gate weighs each frame inside the filter.
+    """
+
+    name: str
+    frame: Optional[Callable[[FrameStatistics, NoveltyCalibration], Tensor]] = None
+    gate: bool = False
+
+    def frame_alpha(self, stats: FrameStatistics, cal: NoveltyCalibration) -> Optional[Tensor]:
+        return None if self.frame is None else _floor(self.frame(stats, cal))
+
+    def alpha_fn(self, cal: NoveltyCalibration):
+        """The filter's :data:`lgssm_ppl.dynamics.AlphaFn` for the gate (None without one):
+        ``min(alpha_in, min(1, tau / d_k^2))``, ``tau_first`` for the first frame."""
+        if not self.gate:
+            return None
+        cal.need("innovation", "innovation_first")
+        first = [True]
+
+        def alpha_fn(pred_mean, pred_cov, a, C, R, alpha):
+            tau = cal.innovation_first if first[0] else cal.innovation
+            first[0] = False
+            g = _floor(_inverse_weight(innovation_statistic(pred_mean, pred_cov, a, C, R), tau))
+            return g if alpha is None else torch.minimum(g, alpha)
+
+        return alpha_fn
+
+
+def as_novelty(plugin) -> Novelty:
+    """A :class:`Novelty` for any NOVELTY plugin: a per-frame ``score(L, L_train)`` function is
+    wrapped to read ``L`` and the calibration's ``L_train``."""
+    if isinstance(plugin, Novelty):
+        return plugin
+
+    def frame(stats: FrameStatistics, cal: NoveltyCalibration) -> Tensor:
+        cal.need("L_train")
+        return plugin(stats.L, cal.L_train)
+
+    return _Uncalibrated(getattr(plugin, "__name__", repr(plugin)), frame)
+
+
+@dataclass(frozen=True)
+class _Uncalibrated(Novelty):
+    """A per-frame score used as is (no floor): the paper's weights can exceed 1."""
+
+    def frame_alpha(self, stats, cal):
+        return self.frame(stats, cal)
+
+
+def _min_frame(stats: FrameStatistics, cal: NoveltyCalibration) -> Tensor:
+    return torch.minimum(recon_alpha(stats, cal), scale_alpha(stats, cal))
+
+
+NOVELTY.register("innovation", Novelty("innovation", gate=True))
+NOVELTY.register("scale", Novelty("scale", scale_alpha))
+NOVELTY.register("recon", Novelty("recon", recon_alpha))
+NOVELTY.register("combined", Novelty("combined", _min_frame, gate=True))
+
+
+def _quantile(x: Tensor, q: float) -> float:
+    x = x.double().flatten()
+    return float(torch.quantile(x, q)) if x.numel() <= 16_000_000 else float(x.sort().values[int(q * (x.numel() - 1))])
+
+
+def fit_calibration(L: Tensor, log_scale: Tensor, d2_first: Tensor, d2_rest: Tensor,
+                    quantile: float = QUANTILE) -> NoveltyCalibration:
+    """Thresholds from clean training frames: ``L (N,)``, ``log_scale (N, Da)``, the innovation
+    ``d^2`` of first frames ``(M,)`` and of the others ``(N - M,)`` (an ungated filter)."""
+    if not 0.5 <= quantile < 1:
+        raise ValueError(f"quantile: got {quantile}, expected in [0.5, 1) (the share of clean "
+                         "frames that keep alpha = 1)")
+    ls = log_scale.double().reshape(-1, log_scale.shape[-1])
+    mu = ls.mean(0)
+    cov = torch.cov(ls.T).reshape(ls.shape[1], ls.shape[1])
+    cov = cov + 1e-9 * cov.diagonal().mean().clamp(min=1e-12) * torch.eye(ls.shape[1], dtype=cov.dtype)
+    prec = torch.linalg.inv(cov)
+    partial = NoveltyCalibration(scale_mean=mu.tolist(), scale_precision=prec.tolist())
+    s = scale_statistic(ls, partial)
+    return NoveltyCalibration(
+        L_train=float(L.double().mean()), quantile=float(quantile), recon=_quantile(L, quantile),
+        scale=_quantile(s, quantile), scale_mean=mu.tolist(), scale_precision=prec.tolist(),
+        innovation=_quantile(d2_rest, quantile), innovation_first=_quantile(d2_first, quantile),
+        frames=int(L.numel()))
+
+
+@torch.no_grad()
+def measure_novelty_calibration(model, batches, quantile: float = QUANTILE) -> NoveltyCalibration:
+    """Every score of :func:`fit_calibration` over clean training windows.
+
+    Args:
+        model: a :class:`~lgssm_ppl.model.LatentDynamicsModel`.
+        batches: iterable of ``(x (B, T, C, H, W), u (B, T-1, Du))``; non-overlapping windows,
+            so that each frame counts once.
+    """
+    from lgssm_ppl.dynamics import filter_sequential
+
+    Ls, scales, first, rest = [], [], [], []
+    for x, u in batches:
+        a, _, stats = model.frame_statistics(x)
+        d2 = []
+
+        def record(pred_mean, pred_cov, a_k, C, R, alpha):
+            d2.append(innovation_statistic(pred_mean, pred_cov, a_k, C, R))
+            return torch.ones_like(d2[-1])
+
+        filter_sequential(model.dynamics, a, u, None, record)  # ungated: alpha = 1
+        Ls.append(stats.L.flatten())
+        scales.append(stats.log_scale.reshape(-1, stats.log_scale.shape[-1]))
+        first.append(d2[0].flatten())
+        if len(d2) > 1:
+            rest.append(torch.stack(d2[1:], -1).flatten())
+    if not Ls:
+        raise ValueError("cannot calibrate the novelty scores on an empty training split")
+    return fit_calibration(torch.cat(Ls), torch.cat(scales), torch.cat(first),
+                           torch.cat(rest) if rest else torch.cat(first), quantile)

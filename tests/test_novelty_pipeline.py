@@ -1,0 +1,150 @@
+"""The robust pipeline: model.filter_images, the calibrated NOVELTY plugins, their calibration."""
+import numpy as np
+import pytest
+import torch
+from filterpy.kalman import KalmanFilter
+
+from lgssm_ppl.config import RunConfig
+from lgssm_ppl.dynamics import filter_sequential
+from lgssm_ppl.novelty import (ALPHA_FLOOR, NoveltyCalibration, measure_novelty_calibration,
+                               scale_statistic)
+from lgssm_ppl.plugins import NOVELTY
+from test_model import SMALL, batch, small_model
+
+BATCH_SHAPES = [(), (4,), (3, 2)]
+
+
+def _calibrated(model, x, u, quantile=0.9):
+    model.novelty_calibration = measure_novelty_calibration(model, [(x, u)], quantile)
+    return model.novelty_calibration
+
+
+@pytest.mark.parametrize("name", ["innovation", "combined"])
+def test_gated_filter_equals_filterpy_with_the_same_alpha(name):
+    """Each alpha is min(frame alpha, tau / d^2) with d^2 from filterpy's own innovation of the
+    frames before it, and the posterior is filterpy's with R / alpha (alpha = 0: no update)."""
+    model = small_model(dynamics="constant")
+    x, u = batch(B=3, T=8)
+    cal = _calibrated(model, x, u)
+    cal = NoveltyCalibration(**{**cal.to_dict(), "innovation": 0.3 * cal.innovation})
+    model.novelty_calibration = cal
+    with torch.no_grad():
+        post, alpha = model.filter_images(x.double().float(), u, novelty=name)
+        a, _, stats = model.frame_statistics(x)
+        frame = NOVELTY.get(name).frame_alpha(stats, cal)
+    assert ((alpha > 0) & (alpha < 1)).any() and (alpha == 1).any()
+    d = model.dynamics
+    A, B, C = (M.detach().double().numpy() for M in (d.A_bases[0], d.B_bases[0], d.C_bases[0]))
+    for b in range(x.shape[0]):
+        kf = KalmanFilter(dim_x=d.z_dim, dim_z=d.a_dim, dim_u=d.u_dim)
+        kf.x, kf.P = np.zeros(d.z_dim), d.init_cov.double().numpy().copy()
+        kf.F, kf.B, kf.H, kf.Q = A, B, C, d.Q.double().numpy()
+        for k in range(x.shape[1]):
+            if k:
+                kf.predict(u=u[b, k - 1].double().numpy())
+            z = a[b, k].double().numpy()
+            r = z - C @ kf.x
+            S = C @ kf.P @ C.T + d.R.double().numpy()
+            d2 = r @ np.linalg.solve(S, r)
+            tau = cal.innovation_first if k == 0 else cal.innovation
+            want = min(1.0, tau / d2)
+            want = 0.0 if want < ALPHA_FLOOR else want
+            if frame is not None:
+                want = min(want, float(frame[b, k]))
+            assert float(alpha[b, k]) == pytest.approx(want, rel=1e-4, abs=1e-6)
+            if want > 0:
+                kf.update(z, R=d.R.double().numpy() / want)
+            np.testing.assert_allclose(post.means[b, k].double().numpy(), kf.x, rtol=1e-4, atol=1e-5)
+            np.testing.assert_allclose(post.covs[b, k].double().numpy(), kf.P, rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("batch_shape", BATCH_SHAPES, ids=str)
+def test_a_swapped_measurement_gets_low_alpha_and_the_rest_keep_one(batch_shape):
+    """A measurement sequence drawn from the model itself keeps alpha = 1 (it is well inside
+    the chi^2 gate); one measurement replaced by a far-away one gets alpha near 0."""
+    torch.manual_seed(3)
+    model = small_model(dynamics="constant", R_init=0.01, Q_init=0.01, init_cov=1.0)
+    d = model.dynamics
+    T = 10
+    u = torch.randn(*batch_shape, T - 1, 1)
+    z = torch.randn(*batch_shape, d.z_dim)
+    A, B, C = d.A_bases[0].detach(), d.B_bases[0].detach(), d.C_bases[0].detach()
+    a = []
+    for k in range(T):
+        if k:
+            z = z @ A.T + u[..., k - 1, :] @ B.T + 0.1 * torch.randn_like(z)
+        a.append(z @ C.T + 0.1 * torch.randn(*batch_shape, d.a_dim))
+    a = torch.stack(a, -2)
+    cal = NoveltyCalibration(innovation=30.0, innovation_first=30.0)
+    swapped = a.clone()
+    swapped[..., 6, :] += 20.0
+    gate = NOVELTY.get("innovation")
+    with torch.no_grad():
+        clean = filter_sequential(d, a, u, None, gate.alpha_fn(cal)).alpha
+        bad = filter_sequential(d, swapped, u, None, gate.alpha_fn(cal)).alpha
+    assert clean.shape == (*batch_shape, T)
+    assert (clean == 1).all()
+    assert (bad[..., 6] < 0.05).all()
+    assert (bad[..., :6] == 1).all()
+
+
+@pytest.mark.parametrize("name", ["recon", "scale"])
+def test_calibration_quantile_keeps_alpha_one_on_that_share_of_training_frames(name):
+    model = small_model()
+    x, u = batch(B=8, T=10)
+    q = 0.8
+    cal = _calibrated(model, x, u, q)
+    with torch.no_grad():
+        _, alpha = model.filter_images(x, u, novelty=name)
+    share = float((alpha == 1).double().mean())
+    N = alpha.numel()
+    assert q - 1.0 / N <= share <= q + 1.0 / N
+    with torch.no_grad():
+        L = model.reconstruction_error(x)
+    assert cal.frames == N and cal.L_train == pytest.approx(float(L.double().mean()), rel=1e-5)
+    # the scale statistic is a Mahalanobis distance: its training mean is Da
+    _, scale = model.encode(x)
+    assert float(scale_statistic(scale.log(), cal).double().mean()) == pytest.approx(SMALL["a_dim"], rel=0.05)
+
+
+def test_per_frame_plugins_and_no_alpha_match_the_plain_filter():
+    model = small_model()
+    x, u = batch()
+    with torch.no_grad():
+        L_train = float(model.reconstruction_error(x).mean())
+        model.novelty_calibration = NoveltyCalibration(L_train=L_train)
+        a, _ = model.encode(x)
+        post, alpha = model.filter_images(x, u, novelty="paper")
+        want = model.filter(a, u, model.alpha(x, L_train))
+        torch.testing.assert_close(alpha, model.alpha(x, L_train))
+        torch.testing.assert_close(post.means, want.means)
+        plain, ones = model.filter_images(x, u, use_alpha=False)
+        torch.testing.assert_close(plain.means, model.filter(a, u).means)
+        assert (ones == 1).all()
+        pred = model.predict(post, torch.zeros(x.shape[0], 3, 1))
+    assert pred.images.shape == (x.shape[0], 3, 1, 8, 8)
+    with pytest.raises(ValueError, match="lgssm calibrate"):
+        model.filter_images(x, u, novelty="innovation")
+    model.novelty_calibration = None
+    with pytest.raises(ValueError, match="no novelty calibration"):
+        model.filter_images(x, u)
+
+
+def test_checkpoint_stores_and_restores_the_calibration(tmp_path):
+    from lgssm_ppl.checkpoint import load_checkpoint, save_checkpoint
+    from lgssm_ppl.config import DataConfig, ModelConfig
+
+    model = small_model()
+    x, u = batch()
+    cal = _calibrated(model, x, u)
+    config = RunConfig(model=ModelConfig(**SMALL), data=DataConfig(image_size=SMALL["image_size"]))
+    save_checkpoint(tmp_path / "new.pt", model, config, L_train=cal.L_train,
+                    novelty_calibration=cal.to_dict())
+    save_checkpoint(tmp_path / "old.pt", model, config, L_train=1.5)
+    loaded, _ = load_checkpoint(tmp_path / "new.pt")
+    assert loaded.novelty_calibration == cal
+    old, _ = load_checkpoint(tmp_path / "old.pt")
+    assert old.novelty_calibration == NoveltyCalibration(L_train=1.5)
+    with torch.no_grad():
+        torch.testing.assert_close(loaded.filter_images(x, u, novelty="combined")[1],
+                                   model.filter_images(x, u, novelty="combined")[1])
