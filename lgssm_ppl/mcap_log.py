@@ -32,6 +32,7 @@ import math
 import os
 import struct
 import warnings
+import zlib
 from typing import Any
 
 import numpy as np
@@ -43,6 +44,7 @@ __all__ = [
     "EpisodeWriter",
     "Episode",
     "read_episode",
+    "read_metadata",
     "CorruptLogError",
     "TruncatedLogWarning",
     "IMAGE_TOPIC",
@@ -141,6 +143,35 @@ def jsonable(value: Any, nonfinite_as_str: bool = False) -> Any:
     return value
 
 
+# The metadata record sits outside any chunk, so no MCAP CRC covers it in an unfinished
+# ``.part`` file; this entry holds a CRC-32 of the others.
+_META_CRC = "_crc32"
+
+
+def _meta_crc(entries: dict) -> str:
+    text = json.dumps(sorted(entries.items()), separators=(",", ":"))
+    return f"{zlib.crc32(text.encode()):08x}"
+
+
+def _with_crc(entries: dict) -> dict:
+    return {**entries, _META_CRC: _meta_crc(entries)}
+
+
+def _decode_metadata(entries: dict, path: str, offset: int) -> dict:
+    """The episode record's values decoded, its CRC checked (files older than the CRC have
+    none and are taken as they are)."""
+    entries = dict(entries)
+    crc = entries.pop(_META_CRC, None)
+    if crc is not None and crc != _meta_crc(entries):
+        raise CorruptLogError(f"{path}: the episode metadata at byte offset {offset} fails its "
+                              "CRC; the file is damaged, so it is not read")
+    try:
+        return {k: json.loads(v) for k, v in entries.items()}
+    except ValueError as err:
+        raise CorruptLogError(f"{path}: the episode metadata at byte offset {offset} is not "
+                              f"JSON ({err})") from None
+
+
 class EpisodeWriter:
     """Writes one episode to ``path`` (``NAME.mcap``) through ``NAME.mcap.part``.
 
@@ -165,7 +196,8 @@ class EpisodeWriter:
         self._writer = Writer(self._file, chunk_size=4 << 20, enable_data_crcs=True)
         self._writer.start(profile="", library="lgssm-ppl")
         self._channels: dict[str, int] = {}
-        self._writer.add_metadata("episode", {str(k): json.dumps(jsonable(v)) for k, v in metadata.items()})
+        self._writer.add_metadata("episode", _with_crc({str(k): json.dumps(jsonable(v))
+                                                        for k, v in metadata.items()}))
         self._writer.flush()
         self._closed = False
 
@@ -375,6 +407,24 @@ def _iter_records(path: str):
                 return (True, None) if closed else (False, offset)
 
 
+def read_metadata(path: str | os.PathLike) -> dict:
+    """The episode metadata record of a log (CRC checked), reading only the start of the file.
+
+    Raises:
+        ValueError: not an MCAP file, or no episode metadata before the first message.
+    """
+    path = os.fspath(path)
+    records = _iter_records(path)
+    for record, offset in records:
+        if isinstance(record, Metadata) and record.name == "episode":
+            records.close()
+            return _decode_metadata(record.metadata, path, offset)
+        if isinstance(record, (Message, Chunk)):
+            break
+    records.close()
+    raise ValueError(f"{path} is not an episode log: it has no 'episode' metadata")
+
+
 def read_episode(path: str | os.PathLike) -> Episode:
     """Read an episode log, validating CRCs; recovers the complete frames of a truncated file.
 
@@ -410,7 +460,7 @@ def read_episode(path: str | os.PathLike) -> Episode:
         elif isinstance(record, Channel):
             channels[record.id] = record
         elif isinstance(record, Metadata) and record.name == "episode" and metadata is None:
-            metadata = {k: json.loads(v) for k, v in record.metadata.items()}
+            metadata = _decode_metadata(record.metadata, path, offset)
         elif isinstance(record, Message):
             channel = channels.get(record.channel_id)
             if channel is None:

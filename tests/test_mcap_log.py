@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from lgssm_ppl.mcap_log import CorruptLogError, EpisodeWriter, TruncatedLogWarning, read_episode
+from lgssm_ppl.mcap_log import (CorruptLogError, EpisodeWriter, TruncatedLogWarning, read_episode,
+                                 read_metadata)
 
 T, H, W = 12, 64, 64
 
@@ -129,3 +130,24 @@ def test_writer_rejects_bad_images(tmp_path):
     with EpisodeWriter(tmp_path / "ep.mcap", {"n_frames": 0}) as w:
         with pytest.raises(ValueError, match="mono8"):
             w.log_image("/camera/image", np.zeros((1, H, W), np.float32), 0.0)
+
+
+def test_metadata_of_an_unfinished_part_is_crc_checked(tmp_path):
+    """The metadata record is outside every chunk: a flipped byte in an unfinished file's
+    metadata is corruption, not a different seed read as truth."""
+    path = tmp_path / "ep.mcap"
+    with pytest.raises(KeyboardInterrupt):
+        with EpisodeWriter(path, {"task": "pendulum", "seed": 1234, "n_frames": 4,
+                                  "image_shape": [1, H, W], "action_dim": 1, "state_names": ["a"]}) as w:
+            w.log_image("/camera/image", np.zeros((H, W), np.uint8), 0)
+            w.log_vector("/state", 0, [0.0], 0)
+            w.flush()
+            raise KeyboardInterrupt
+    part = tmp_path / "ep.mcap.part"
+    assert read_metadata(part)["seed"] == 1234
+    data = bytearray(part.read_bytes())
+    data[data.index(b"1234")] = ord("7")
+    part.write_bytes(bytes(data))
+    for read in (read_metadata, read_episode):
+        with pytest.raises(CorruptLogError, match="metadata at byte offset .* fails its CRC"):
+            read(part)
