@@ -97,10 +97,86 @@ def test_spec_round_trips_and_rejects_bad_input(frames):
     with pytest.raises(ValueError, match="KEY=VALUE with KEY one of"):
         Corruption.parse("kind=drop,duration=3")
     with pytest.raises(ValueError, match="unknown corruption kind"):
-        Corruption.parse("kind=blur")
+        Corruption.parse("kind=fog")
     with pytest.raises(ValueError, match="not a number"):
         Corruption.parse("N_o=two")
     with pytest.raises(ValueError, match="do not fit"):
         Corruption(kind="drop", N_o=5, D=5).apply(frames, np.random.default_rng(0))
     with pytest.raises(ValueError, match="uint8"):
         Corruption().apply(frames / 255.0, np.random.default_rng(0))
+
+
+# ----------------------------------------------------------------------------- camera failures
+
+
+@pytest.fixture
+def scene():
+    """A dark frame with a bright bar, like the pendulum's."""
+    x = np.full((T, 32, 32), 20, dtype=np.uint8)
+    for k in range(T):
+        x[k, 4:28, 2 + k:6 + k] = 220
+    return x
+
+
+def _one(kind, frames, k=3, **kw):
+    plan = Corruption(kind=kind, N_o=None, **kw).plan(T, frames.shape[1:], np.random.default_rng(0))
+    return np.stack([plan.apply(j, frames[j]) for j in range(T)])[k]
+
+
+@pytest.mark.parametrize("kind", ["blur", "defocus", "overexpose", "underexpose", "gain", "salt_pepper",
+                                  "stripes", "occlusion_black", "occlusion_grey", "stale", "swap"])
+def test_each_new_kind_changes_the_frame_reproducibly(kind, scene):
+    rng = lambda: np.random.default_rng(5)  # noqa: E731
+    a, _ = Corruption(kind=kind, N_o=2, D=1, first=8).apply(scene, rng())
+    b, _ = Corruption(kind=kind, N_o=2, D=1, first=8).apply(scene, rng())
+    np.testing.assert_array_equal(a, b)
+    assert a.dtype == np.uint8 and a.shape == scene.shape
+    changed = (a != scene).any((1, 2))
+    assert changed.sum() == 2 and not changed[:8].any()
+    assert Corruption.parse(str(Corruption(kind=kind))) == Corruption(kind=kind)
+
+
+def test_optics_keep_brightness_but_soften_edges(scene):
+    x = scene[3].astype(float)
+    for kind in ("blur", "defocus"):
+        y = _one(kind, scene).astype(float)
+        assert abs(y.mean() - x.mean()) < 2.0
+        assert np.abs(np.diff(y, axis=1)).max() < 0.7 * np.abs(np.diff(x, axis=1)).max()
+
+
+def test_exposure_and_sensor_kinds(scene):
+    x = scene[3].astype(float)
+    over, under = _one("overexpose", scene).astype(float), _one("underexpose", scene).astype(float)
+    np.testing.assert_allclose(under, np.rint(0.3 * x), atol=1)
+    np.testing.assert_allclose(over, np.clip(np.rint(2 * x + 0.3 * 255), 0, 255), atol=1)
+    g = _one("gain", scene).astype(float)
+    assert abs((g - np.clip(2 * x, 0, 255)).std() - 0.08 * 255) < 3
+    sp = _one("salt_pepper", scene, fraction=0.2)
+    hit = sp != scene[3]
+    assert set(np.unique(sp[hit])) <= {0, 255} and 0.15 < hit.mean() < 0.25
+    st = _one("stripes", scene)
+    dead = (st == 0).all(1)
+    assert dead.any() and (st[~dead] == scene[3][~dead]).all()
+
+
+def test_occluders_fill_black_or_grey(scene):
+    for kind, fill in (("occlusion_black", 0), ("occlusion_grey", 128), ("obstruction", 255)):
+        plan = Corruption(kind=kind, N_o=None, min_side=6, max_side=10, max_offset=8).plan(
+            T, (32, 32), np.random.default_rng(1))
+        top, left, h, w = plan.labels[3]["rect"]
+        y = plan.apply(3, scene[3])
+        assert (y[top:top + h, left:left + w] == fill).all()
+        y[top:top + h, left:left + w] = scene[3][top:top + h, left:left + w]
+        np.testing.assert_array_equal(y, scene[3])
+
+
+def test_wrong_frames_are_clean_frames_from_elsewhere(scene):
+    np.testing.assert_array_equal(_one("stale", scene, k=5), scene[4])
+    np.testing.assert_array_equal(_one("stale", scene, k=5, lag=3), scene[2])
+    np.testing.assert_array_equal(_one("swap", scene, k=10, lag=5), scene[5])  # no donor: lag back
+    donor = np.random.default_rng(0).integers(0, 255, (6, 32, 32), dtype=np.uint8)
+    out, labels = Corruption(kind="swap", N_o=1, D=1, first=4).apply(scene, np.random.default_rng(2), donor)
+    k = next(i for i, lab in enumerate(labels) if lab["kind"] == "swap")
+    np.testing.assert_array_equal(out[k], donor[labels[k]["donor"]])
+    # an early frame with no history to draw from is shown unchanged
+    np.testing.assert_array_equal(_one("stale", scene, k=0), scene[0])
