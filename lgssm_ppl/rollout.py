@@ -10,8 +10,12 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import glob
+import itertools
+import json
 import os
 import warnings
+from collections.abc import Sequence
 from typing import Protocol
 
 import numpy as np
@@ -186,11 +190,63 @@ def _init_worker(task_name: str, task_options: dict) -> None:
 
 
 def _collect_one(job: tuple) -> tuple[int, str, dict]:
-    index, seed, n_frames, out_dir, corruption = job
+    index, seed, n_frames, out_dir, corruption, task_options = job
     task = _WORKER["task"]
-    rollout = run_episode(task, ExplorationPolicy(np.random.SeedSequence([seed, 1])), n_frames,
-                          episode_path(out_dir, index), seed, corruption)
+    path = episode_path(out_dir, index)
+    try:
+        rollout = run_episode(task, ExplorationPolicy(np.random.SeedSequence([seed, 1])), n_frames,
+                              path, seed, corruption, metadata={"task_options": task_options})
+    except OSError as err:
+        if err.filename is None:  # a full disk names no file: say which one
+            raise OSError(err.errno, err.strerror, path + ".part") from None
+        raise
     return index, rollout.path, rollout.sim_warnings
+
+
+def _expected_record(task_name: str, n_frames: int, corruption, task_options: dict) -> dict:
+    from lgssm_ppl.mcap_log import jsonable
+
+    record = {"task": task_name, "policy": ExplorationPolicy.name, "n_frames": int(n_frames),
+              "corruption": corruption.to_dict() if corruption else None,
+              "task_options": task_options}
+    return json.loads(json.dumps(jsonable(record)))
+
+
+def _existing_episodes(out_dir: str, expected: dict, seed: int, episodes: int) -> set[int]:
+    """Indices below ``episodes`` whose complete log in ``out_dir`` is this collection's
+    (same task, settings and seed ``seed + i``). A log of another collection is an error:
+    a folder holds one task and one seed range. Leftover ``.part`` files of episodes that
+    are complete, or of episodes that will be collected again, are removed."""
+    from lgssm_ppl.mcap_log import read_metadata
+
+    done = set()
+    for path in sorted(glob.glob(os.path.join(out_dir, "*.mcap"))):
+        meta = read_metadata(path)
+        name = os.path.basename(path)
+        index = _episode_index(name)
+        got = {k: meta.get(k) for k in expected if k != "task_options"}
+        # logs written before task options were recorded count as collected with none
+        got["task_options"] = meta.get("task_options", {})
+        diff = {k: (got.get(k), v) for k, v in expected.items() if got.get(k) != v}
+        if index is not None and meta.get("seed") != seed + index:
+            diff["seed"] = (meta.get("seed"), seed + index)
+        if index is None or diff:
+            what = ("is not named episode_NNNNN.mcap" if index is None else
+                    ", ".join(f"{k} {a!r} (requested {b!r})" for k, (a, b) in diff.items()))
+            raise ValueError(
+                f"{out_dir} already holds another collection: {name} {what}; a folder holds one "
+                f"task and one seed range, so collect into another --out (or remove its episodes)"
+            )
+        if index < episodes:
+            done.add(index)
+    for part in glob.glob(os.path.join(out_dir, "*.mcap.part")):
+        os.remove(part)
+    return done
+
+
+def _episode_index(name: str):
+    stem = name[len("episode_"):-len(".mcap")] if name.startswith("episode_") else ""
+    return int(stem) if stem.isdigit() else None
 
 
 def collect(
@@ -203,14 +259,18 @@ def collect(
     corruption=None,
     task_options: dict | None = None,
     progress: bool = True,
-) -> list[str]:
+) -> Sequence[str]:
     """Collect ``episodes`` exploration episodes into ``out_dir/episode_00000.mcap``, ...
 
     Episode ``i`` uses seed ``seed + i``, so the files do not depend on ``workers``. Workers are
     spawned processes (each with its own renderer), ``workers = 1`` runs in this process.
 
+    A folder holds one collection: complete episodes of the same task, settings and seeds
+    already in ``out_dir`` are kept and skipped (a killed collection resumes), and logs of
+    another task, seed or settings are a ``ValueError``, before anything is written.
+
     Returns:
-        the written paths, in episode order.
+        the episode paths, in episode order (a sequence made on demand).
     """
     from tqdm import tqdm
 
@@ -221,15 +281,19 @@ def collect(
     task_options = task_options or {}
     if n_frames is None:
         n_frames = TASKS.get(task_name).episode_length
+    out_dir = os.fspath(out_dir)
     os.makedirs(out_dir, exist_ok=True)
-    jobs = [(i, seed + i, n_frames, os.fspath(out_dir), corruption) for i in range(episodes)]
-    paths: list[str] = [""] * episodes
-    bar = tqdm(total=episodes, desc=f"collect {task_name}", unit="ep", disable=not progress)
+    expected = _expected_record(task_name, n_frames, corruption, task_options)
+    skip = _existing_episodes(out_dir, expected, seed, episodes)
+    # made lazily: a huge --episodes must not build its whole job list first
+    jobs = ((i, seed + i, n_frames, out_dir, corruption, task_options)
+            for i in range(episodes) if i not in skip)
+    bar = tqdm(total=episodes, initial=len(skip), desc=f"collect {task_name}", unit="ep",
+               disable=not progress)
     bad = {}
 
     def done(result):
         index, path, sim_warnings = result
-        paths[index] = path
         if sim_warnings:
             bad[index] = sim_warnings
         bar.update(1)
@@ -247,15 +311,33 @@ def collect(
 
             ctx = mp.get_context("spawn")
             with ctx.Pool(workers, initializer=_init_worker, initargs=(task_name, task_options)) as pool:
-                for result in pool.imap_unordered(_collect_one, jobs, chunksize=4):
-                    done(result)
+                # the pool would queue every job at once: hand it a bounded window at a time
+                while window := list(itertools.islice(jobs, 64 * workers)):
+                    for result in pool.imap_unordered(_collect_one, window, chunksize=4):
+                        done(result)
     finally:
         bar.close()
     if bad:
         warnings.warn(f"MuJoCo warnings in {len(bad)} episode(s): {dict(list(bad.items())[:5])}",
                       RuntimeWarning, stacklevel=2)
-    return paths
+    return _Paths(out_dir, episodes)
 
+
+class _Paths(Sequence):
+    """The episode paths of a collection, made on demand (``episodes`` may be huge)."""
+
+    def __init__(self, out_dir: str, n: int):
+        self._out_dir, self._n = out_dir, n
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            return [self[j] for j in range(*i.indices(self._n))]
+        if not -self._n <= i < self._n:
+            raise IndexError(f"episode {i} out of range for {self._n} episodes")
+        return episode_path(self._out_dir, i % self._n)
 
 def _parse_options(items: list[str]) -> dict:
     options = {}

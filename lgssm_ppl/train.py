@@ -145,6 +145,10 @@ def _barrier(proc: _Process) -> None:
 
 def _ensure_episodes(config: RunConfig, root: Path, progress: bool) -> None:
     """Collect ``data.episodes`` episodes of ``data.task`` into ``root`` if it holds none."""
+    if root.exists() and not root.is_dir():
+        hint = f" (its folder is {str(root.parent)!r})" if root.suffix in (".mcap", ".part") else ""
+        raise ValueError(f"--data {str(root)!r} is a file, expected a folder of episode logs"
+                         f"{hint}; pass --data FOLDER")
     if episode_files(root):
         return
     from lgssm_ppl import rollout

@@ -118,3 +118,11 @@ def test_recipe_file_faults_are_one_line_errors(tmp_path, capsys, source, expect
     recipe.write_text(source)
     _one_line_error(capsys, ["train", str(recipe), "--out", str(tmp_path / "run")],
                     f"recipe file {recipe}", expected, "failed to load")
+
+
+def test_train_data_naming_one_file_is_refused(tmp_path, capsys):
+    episode = tmp_path / "episode_00000.mcap"
+    episode.write_bytes(b"\x89MCAP0\r\n")
+    _one_line_error(capsys, ["train", "smoke", "--data", str(episode), "--out", str(tmp_path / "run")],
+                    "is a file, expected a folder of episode logs", f"its folder is {str(tmp_path)!r}")
+    assert not (tmp_path / "run" / "episodes").exists()

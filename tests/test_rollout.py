@@ -1,4 +1,6 @@
 """Episodes: the shared runner, and `lgssm collect` end to end with 2 workers."""
+import re
+
 import numpy as np
 import pytest
 
@@ -95,3 +97,53 @@ def test_collect_cli_errors(tmp_path, capsys):
     assert main(["collect", "pendulum", "--episodes", "1", "--out", str(tmp_path),
                  "--corrupt", "kind=smudge"]) == 2
     assert "unknown corruption kind" in capsys.readouterr().err
+
+
+def test_a_collection_folder_holds_one_task_and_seed_range(tmp_path):
+    """Another task, seed or length is refused before anything is written; the same
+    collection resumes, keeping complete episodes and removing leftover .part files."""
+    from lgssm_ppl import rollout
+
+    out = tmp_path / "eps"
+    kw = dict(n_frames=3, task_options={"image_size": 16}, progress=False)
+    rollout.collect("pendulum", 2, out, seed=0, **kw)
+    before = {p.name: p.stat().st_mtime_ns for p in out.glob("*.mcap")}
+    for task, seed, frames, what in (("ur10", 0, 3, "task 'pendulum' (requested 'ur10')"),
+                                     ("pendulum", 5, 3, "seed 0 (requested 5)"),
+                                     ("pendulum", 0, 4, "n_frames 3 (requested 4)")):
+        with pytest.raises(ValueError, match=re.escape(what) + ".*another --out"):
+            rollout.collect(task, 3, out, seed=seed, **{**kw, "n_frames": frames})
+    assert {p.name: p.stat().st_mtime_ns for p in out.glob("*.mcap")} == before
+    # a killed run: episode 1 unfinished, a stale .part beside the complete episode 0
+    (out / "episode_00001.mcap").rename(out / "episode_00001.mcap.part")
+    (out / "episode_00000.mcap.part").write_bytes(b"stale")
+    paths = rollout.collect("pendulum", 3, out, seed=0, **kw)
+    assert len(paths) == 3 and sorted(p.name for p in out.iterdir()) == [
+        "episode_00000.mcap", "episode_00001.mcap", "episode_00002.mcap"]
+    assert (out / "episode_00000.mcap").stat().st_mtime_ns == before["episode_00000.mcap"]
+    assert [read_episode(p).metadata["seed"] for p in paths] == [0, 1, 2]
+
+
+def test_collect_makes_its_jobs_lazily(tmp_path, monkeypatch):
+    from lgssm_ppl import rollout
+
+    class Stop(Exception):
+        pass
+
+    calls = []
+
+    def one(job):
+        calls.append(job[0])
+        if len(calls) == 3:
+            raise Stop
+        return job[0], "", {}
+
+    class Dummy:
+        def close(self):
+            pass
+
+    monkeypatch.setattr(rollout, "_collect_one", one)
+    monkeypatch.setattr(rollout, "_init_worker", lambda *a: rollout._WORKER.update(task=Dummy()))
+    with pytest.raises(Stop):
+        rollout.collect("pendulum", 10**15, tmp_path, n_frames=3, progress=False)
+    assert calls == [0, 1, 2]
