@@ -25,6 +25,10 @@ from lgssm_ppl.dataset import EpisodeDataset, collate, episode_files
 
 __all__ = [
     "CHECKPOINT_NAME",
+    "pretrained_dir",
+    "pretrained_names",
+    "resolve_checkpoint",
+    "is_pretrained",
     "save_checkpoint",
     "read_checkpoint",
     "load_checkpoint",
@@ -140,11 +144,54 @@ def save_checkpoint(path: str | os.PathLike, model: nn.Module, config: RunConfig
     return path
 
 
+def pretrained_dir() -> Path:
+    """The folder of the shipped pretrained models (``recipes/pretrained/`` in the repo)."""
+    import importlib.util
+
+    # lgssm_ppl.recipes is the repo's recipes/ (editable install) or the installed copy
+    spec = importlib.util.find_spec("lgssm_ppl.recipes")
+    return Path(list(spec.submodule_search_locations)[0]) / "pretrained"
+
+
+def pretrained_names() -> list[str]:
+    """Names of the shipped pretrained models (``pendulum``, ``ur10``), for :func:`resolve_checkpoint`."""
+    d = pretrained_dir()
+    return sorted(p.stem for p in d.glob("*.pt")) if d.is_dir() else []
+
+
+def resolve_checkpoint(ref: str | os.PathLike) -> Path:
+    """A checkpoint file from a path, or from the name of a shipped pretrained model
+    (``"pendulum"`` -> ``recipes/pretrained/pendulum.pt``). An existing path always wins."""
+    path = Path(ref)
+    if path.is_file():
+        return path
+    name = os.fspath(ref)
+    if os.sep not in name and "/" not in name and not name.endswith(".pt"):
+        candidate = pretrained_dir() / f"{name}.pt"
+        if candidate.is_file():
+            return candidate
+        known = pretrained_names()
+        raise FileNotFoundError(
+            f"checkpoint {name!r} does not exist: it is no file, and no pretrained model of that name "
+            f"ships ({', '.join(known) if known else 'none installed'}); pass a checkpoint.pt path or one of them")
+    if path.is_dir():
+        hint = f"; did you mean {path / 'checkpoint.pt'}?" if (path / "checkpoint.pt").is_file() else ""
+        raise FileNotFoundError(f"checkpoint {name!r} is a folder, expected a checkpoint file{hint}")
+    raise FileNotFoundError(f"checkpoint {name!r} does not exist")
+
+
+def is_pretrained(path: str | os.PathLike) -> bool:
+    """Whether ``path`` is one of the shipped pretrained models (callers must not write beside it)."""
+    try:
+        return Path(path).resolve().parent == pretrained_dir().resolve()
+    except OSError:
+        return False
+
+
 def read_checkpoint(path: str | os.PathLike, map_location="cpu") -> dict[str, Any]:
-    """The raw checkpoint dict (``weights_only=True``), its format marker and version checked."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint {str(path)!r} does not exist")
+    """The raw checkpoint dict (``weights_only=True``), its format marker and version checked.
+    ``path`` may also name a shipped pretrained model (:func:`resolve_checkpoint`)."""
+    path = resolve_checkpoint(path)
     try:
         state = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as err:  # corrupt, truncated or foreign files

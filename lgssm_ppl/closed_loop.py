@@ -17,7 +17,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from lgssm_ppl._atomic import atomic_write_text
-from lgssm_ppl.checkpoint import file_sha256, load_checkpoint
+from lgssm_ppl.checkpoint import file_sha256, load_checkpoint, resolve_checkpoint
 from lgssm_ppl.control import MPCPolicy, goal_images, mpc_config_for
 from lgssm_ppl.control_settings import (DEFAULT_CLASSES, DEFAULT_COST, DEFAULT_GOAL_FRAMES,
                                         DEFAULT_STEPS)
@@ -31,8 +31,7 @@ __all__ = ["goal_state_for", "run_control", "run_control_experiment"]
 
 def _load(ckpt: str | os.PathLike, task_name: str):
     """``(model, L_train or None, meta)`` from a checkpoint trained on ``task_name``."""
-    if not os.path.isfile(ckpt):
-        raise FileNotFoundError(f"no checkpoint {os.fspath(ckpt)}")
+    ckpt = resolve_checkpoint(ckpt)
     model, meta = load_checkpoint(ckpt)
     trained_on = _checkpoint_task(meta)
     if trained_on is not None and trained_on != task_name:

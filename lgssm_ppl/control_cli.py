@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import os
+from pathlib import Path
 from typing import Sequence
 
 import numpy as np
@@ -86,7 +87,12 @@ def _cli_control(args: argparse.Namespace) -> int:
         if not (np.isfinite(args.u_max) and args.u_max > 0):
             raise ValueError(f"--u-max: expected a positive bound on |u|, got {args.u_max}")
         overrides.update(u_min=-args.u_max, u_max=args.u_max)
-    out = args.out or os.path.dirname(os.path.abspath(args.checkpoint))
+    from lgssm_ppl.checkpoint import is_pretrained, resolve_checkpoint
+
+    args.checkpoint = str(resolve_checkpoint(args.checkpoint))
+    # a shipped model's folder is the package's: its logs go under logs/ instead
+    out = args.out or (os.path.join("logs", f"{Path(args.checkpoint).stem}-control")
+                       if is_pretrained(args.checkpoint) else os.path.dirname(os.path.abspath(args.checkpoint)))
     goal = None if args.goal in (None, "default") else _floats(args.goal, "--goal")
     if args.experiment:
         rows = run_control_experiment(

@@ -243,13 +243,13 @@ def evaluate(checkpoint, data_dir=None, out_dir=None, *, episodes: int | None = 
         "horizon", "skipped_short", "prediction": summary, "auc", "out_dir", "seconds"}``; the same dict is
         ``results/evaluate.json``'s ``data``.
     """
-    from lgssm_ppl.checkpoint import load_checkpoint, measure_calibration
+    from lgssm_ppl.checkpoint import is_pretrained, load_checkpoint, measure_calibration, resolve_checkpoint
     from lgssm_ppl.evaluation.episodes import load_episodes
     from lgssm_ppl.evaluation.prediction import PredictionConfig
     from lgssm_ppl.report import write_report, write_section
 
     t0 = time.perf_counter()
-    ckpt = Path(checkpoint)
+    ckpt = resolve_checkpoint(checkpoint)
     model, meta = load_checkpoint(ckpt)
     run_config = meta["config"]
     trained = meta.get("data") or {}
@@ -294,7 +294,9 @@ def evaluate(checkpoint, data_dir=None, out_dir=None, *, episodes: int | None = 
         calibrated = True
     L_train = float(L_train if L_train is not None else meta["L_train"])
 
-    out = Path(out_dir) if out_dir is not None else ckpt.parent
+    # a shipped model's folder is the package's: its evaluation goes under logs/ instead
+    out = Path(out_dir) if out_dir is not None else (
+        Path("logs") / f"{ckpt.stem}-evaluate" if is_pretrained(ckpt) else ckpt.parent)
     probe_eps = _probe_episodes(probe_data, root, files, chosen, split, trained, run_config, progress) if skill else []
     prediction, ood = run_experiments(model, L_train, eligible, out, pconf, latent=latent, progress=progress)
     skill_results = None

@@ -181,10 +181,11 @@ def replay(paths: Sequence, ckpt, use_alpha: bool = True, progress: bool = True,
     """
     from tqdm import tqdm
 
-    from lgssm_ppl.checkpoint import file_sha256, load_checkpoint
+    from lgssm_ppl.checkpoint import file_sha256, load_checkpoint, resolve_checkpoint
     from lgssm_ppl.evaluation.episodes import load_episodes
     from lgssm_ppl.metrics import roc_auc
 
+    ckpt = resolve_checkpoint(ckpt)
     model, meta = load_checkpoint(ckpt)
     L_train = meta.get("L_train") if L_train is None else float(L_train)
     episodes = load_episodes(paths, progress=progress)
