@@ -20,7 +20,7 @@ def test_a_folder_is_not_a_checkpoint_and_the_hint_names_the_file(tmp_path):
 def test_an_existing_path_wins_over_a_name(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     (tmp_path / "pendulum").write_bytes(b"x")  # a file called like a shipped model
-    assert resolve_checkpoint("pendulum") == tmp_path / "pendulum"
+    assert resolve_checkpoint("pendulum").resolve() == (tmp_path / "pendulum").resolve()
     assert not is_pretrained(tmp_path / "pendulum")
 
 
