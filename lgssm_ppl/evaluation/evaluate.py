@@ -217,7 +217,7 @@ def evaluate(checkpoint, data_dir=None, out_dir=None, *, episodes: int | None = 
              latent: bool = True, split: str = "val", n_init: int = 4, horizon: int = 20,
              corruptions: tuple = ((2, "noise"), (4, "obstruction")), ci: str = "t",
              L_train: float | None = None, probe_data=None, skill: bool = True,
-             progress: bool = True) -> dict:
+             robustness: bool = False, progress: bool = True) -> dict:
     """Run section IV's prediction, latent and OOD experiments on a trained checkpoint.
 
     Args:
@@ -237,6 +237,8 @@ def evaluate(checkpoint, data_dir=None, out_dir=None, *, episodes: int | None = 
             split of the checkpoint's own episode folder, when it is there); never the evaluated
             episodes.
         skill: run the predictive-skill experiment (state error against trivial baselines).
+        robustness: add the per-corruption-kind table of every novelty plugin
+            (:mod:`lgssm_ppl.evaluation.robustness`; minutes; needs ``probe_data``'s episodes).
 
     Returns:
         ``{"checkpoint", "step", "L_train", "calibrated", "data_dir", "split", "episodes",
@@ -310,6 +312,17 @@ def evaluate(checkpoint, data_dir=None, out_dir=None, *, episodes: int | None = 
             print("lgssm evaluate: no training episodes to fit the state probe on, so the skill section "
                   "(state error against trivial baselines) is left out; pass --probe-data DIR with "
                   f"episodes of the {run_config.data.task!r} task that are not evaluated", file=sys.stderr)
+    if robustness:
+        from lgssm_ppl.evaluation import robustness as rb
+
+        cal = model.novelty_calibration
+        if not probe_eps or cal is None or cal.innovation is None:
+            print("lgssm evaluate: the robustness section needs training episodes (--probe-data) and a "
+                  "checkpoint with every novelty score calibrated (`lgssm calibrate CKPT`); left out",
+                  file=sys.stderr)
+        else:
+            rb.record_robustness(rb.robustness(model, probe_eps, eligible, run_config.data.task,
+                                               progress=progress), out)
     result = {
         "checkpoint": str(ckpt),
         "step": meta.get("step"),
@@ -355,7 +368,8 @@ def _run(args: argparse.Namespace) -> int:
     result = evaluate(args.ckpt, args.data, args.out, episodes=args.episodes, seed=args.seed,
                       latent=not args.no_latent, split=args.split, n_init=args.n_init, horizon=args.horizon,
                       corruptions=PredictionConfig.parse_corruptions(args.corruptions), ci=args.ci,
-                      L_train=args.L_train, probe_data=args.probe_data, skill=not args.no_skill)
+                      L_train=args.L_train, probe_data=args.probe_data, skill=not args.no_skill,
+                      robustness=args.robustness)
     print_table(headline_table(result))
     out = Path(result["out_dir"])
     print(f"\nevaluated {result['episodes']} episodes in {result['seconds']:.0f} s; report: {out / 'report.md'}")
@@ -388,6 +402,8 @@ def add_cli(subparsers) -> None:
     p.add_argument("--probe-data", default=None, metavar="DIR",
                    help="episodes to fit the state probe of the skill section on (default: the training "
                         "split of the checkpoint's folder)")
+    p.add_argument("--robustness", action="store_true",
+                   help="also tabulate every novelty plugin on every corruption kind (minutes)")
     p.add_argument("--no-skill", action="store_true",
                    help="skip the skill section (state error of predicted frames against trivial baselines)")
     p.add_argument("--L-train", dest="L_train", type=float, default=None,
