@@ -9,12 +9,16 @@ seen in training.
 The first use of a directory decodes every ``episode_*.mcap`` (CRCs checked) into
 ``DIR/.lgssm_cache/`` (uint8 images in one ``.npy``, read memory-mapped); later uses only
 compare file names, sizes and modification times with the cache's index and rebuild it when
-any differ (under a file lock, so concurrent processes build it once). Unfinished
-``.mcap.part`` files are not training data and are ignored.
+any differ (under a file lock, so concurrent processes build it once). A read-only folder
+keeps its cache under the user cache folder instead (``lgssm_ppl.native.cache_dir()``).
+Unfinished ``.mcap.part`` files are not training data and are ignored. A folder holds one
+collection: episodes of different tasks, settings or seed ranges are a ``ValueError``.
 """
 from __future__ import annotations
 
+import errno
 import glob
+import hashlib
 import json
 import os
 import uuid
@@ -31,7 +35,7 @@ from lgssm_ppl.tasks.base import unit_frames
 __all__ = ["EpisodeDataset", "split_episodes", "episode_files", "stack_windows", "collate"]
 
 _CACHE_DIR = ".lgssm_cache"
-_CACHE_VERSION = 1
+_CACHE_VERSION = 2  # 2: the index records every shared setting (_SHARED)
 _SPLITS = ("train", "val", "all")
 
 
@@ -50,6 +54,39 @@ def split_episodes(n: int, val_fraction: float, seed: int) -> tuple[np.ndarray, 
     return np.sort(perm[n_val:]), np.sort(perm[:n_val])
 
 
+# what every episode of one training folder shares (one collection: lgssm_ppl.rollout.collect)
+_SHARED = ("task", "image_shape", "action_dim", "state_names", "policy", "n_frames", "corruption",
+           "control_period", "task_options")
+
+
+def _check_seed_range(root: str, f: str, seed, first):
+    """``(name, seed - index)`` of the first collected episode; a ``ValueError`` when episode
+    ``f`` (``episode_NNNNN.mcap``) is not of the same seed range (seed ``SEED + index``)."""
+    name = os.path.basename(f)
+    digits = name[len("episode_"):-len(".mcap")]
+    if not (name.startswith("episode_") and digits.isdigit() and isinstance(seed, int)):
+        return first
+    offset = seed - int(digits)
+    if first is None:
+        return name, offset
+    if offset != first[1]:
+        raise ValueError(
+            f"{root} mixes episodes of two collections: {first[0]} is of seed range "
+            f"{first[1]} + i but {name} has seed {seed} (expected {first[1] + int(digits)}); "
+            "keep one collection per folder (lgssm collect into an empty --out)"
+        )
+    return first
+
+
+def _user_cache_dir(root: str) -> str:
+    """The cache of a folder that cannot hold its own (read-only): under the user cache
+    folder, keyed by the folder's real path; the index's file fingerprints key its contents."""
+    from lgssm_ppl.native import cache_dir
+
+    key = hashlib.sha256(os.path.realpath(root).encode()).hexdigest()[:16]
+    return os.path.join(cache_dir(), "episodes", f"{os.path.basename(os.path.realpath(root))}-{key}")
+
+
 def _fingerprint(files: list[str]) -> list[list]:
     return [[os.path.basename(f), os.path.getsize(f), os.stat(f).st_mtime_ns] for f in files]
 
@@ -58,17 +95,22 @@ def _build_cache(root: str, files: list[str], cache_dir: str) -> dict:
     """Decode every file into ``cache_dir``; returns the index (written last, atomically)."""
     from tqdm import tqdm
 
-    episodes, reference = [], None
+    episodes, reference, seeds = [], None, None
     for f in tqdm(files, desc=f"decode {root}", unit="ep", disable=len(files) < 64):
         ep = read_episode(f)
-        key = {k: ep.metadata.get(k) for k in ("task", "image_shape", "action_dim", "state_names")}
+        key = {k: ep.metadata.get(k) for k in _SHARED}
+        key["task_options"] = key["task_options"] or {}  # logs from before options were recorded
         if reference is None:
             reference = (f, key)
         elif key != reference[1]:
+            diff = ", ".join(f"{k} {reference[1][k]!r} vs {key[k]!r}" for k in key
+                             if key[k] != reference[1][k])
             raise ValueError(
-                f"{root} mixes episodes of different tasks or shapes: {reference[0]} has "
-                f"{reference[1]} but {f} has {key}; keep one task per directory"
+                f"{root} mixes episodes of different tasks or settings: {os.path.basename(reference[0])} "
+                f"and {os.path.basename(f)} differ in {diff}; keep one collection per folder "
+                "(lgssm collect into an empty --out)"
             )
+        seeds = _check_seed_range(root, f, ep.metadata.get("seed"), seeds)
         episodes.append((ep.images, ep.actions, ep.states))
     lengths = [len(im) for im, _, _ in episodes]
     token = uuid.uuid4().hex
@@ -124,15 +166,14 @@ class EpisodeDataset(Dataset):
         if not files:
             raise FileNotFoundError(f"{root} holds no .mcap episode files; write some with `lgssm collect`")
         cache_dir = os.path.join(root, _CACHE_DIR)
-        index = self._load_index(cache_dir)
-        if index is None or index["files"] != _fingerprint(files):
-            # Several processes (the ranks of one torchrun job, two jobs on one directory) may
-            # find the cache stale at once: the first to take the lock builds it, the others
-            # then find it fresh.
-            with file_lock(os.path.join(cache_dir, ".lock")):
-                index = self._load_index(cache_dir)
-                if index is None or index["files"] != _fingerprint(files):
-                    index = _build_cache(root, files, cache_dir)
+        try:
+            index = self._fresh_index(root, files, cache_dir)
+        except OSError as err:
+            if err.errno not in (errno.EROFS, errno.EACCES, errno.EPERM):
+                raise
+            # a read-only dataset is still trainable: its cache goes to the user cache folder
+            cache_dir = _user_cache_dir(root)
+            index = self._fresh_index(root, files, cache_dir)
         token = index["token"]
         self.images, self.actions, self.states = (
             np.load(os.path.join(cache_dir, f"{name}-{token}.npy"), mmap_mode="r")
@@ -157,6 +198,20 @@ class EpisodeDataset(Dataset):
             dtype=np.int64,
         ).reshape(-1, 2)
         self._offsets = offsets
+
+    @classmethod
+    def _fresh_index(cls, root: str, files: list[str], cache_dir: str) -> dict:
+        """The index of ``cache_dir``, (re)built first if it does not match ``files``."""
+        index = cls._load_index(cache_dir)
+        if index is None or index["files"] != _fingerprint(files):
+            # Several processes (the ranks of one torchrun job, two jobs on one directory) may
+            # find the cache stale at once: the first to take the lock builds it, the others
+            # then find it fresh.
+            with file_lock(os.path.join(cache_dir, ".lock")):
+                index = cls._load_index(cache_dir)
+                if index is None or index["files"] != _fingerprint(files):
+                    index = _build_cache(root, files, cache_dir)
+        return index
 
     @staticmethod
     def _load_index(cache_dir: str) -> dict | None:

@@ -12,10 +12,10 @@ from lgssm_ppl.mcap_log import EpisodeWriter, read_episode
 H = W = 16
 
 
-def write(path, T, seed, task="pendulum", Du=1):
+def write(path, T, seed, task="pendulum", Du=1, meta=None):
     rng = np.random.default_rng(seed)
     with EpisodeWriter(path, {"task": task, "n_frames": T, "image_shape": [1, H, W],
-                              "action_dim": Du, "state_names": ["a", "b"]}) as w:
+                              "action_dim": Du, "state_names": ["a", "b"], **(meta or {})}) as w:
         for k in range(T):
             w.log_image("/camera/image", rng.integers(0, 256, (H, W), dtype=np.uint8), k)
             w.log_vector("/state", k, rng.normal(size=2), k)
@@ -128,3 +128,38 @@ def test_concurrent_processes_build_one_consistent_cache(root, tmp_path):
     import hashlib
 
     assert digests == {hashlib.sha256(np.ascontiguousarray(expected).tobytes()).hexdigest()}
+
+
+def test_a_folder_of_two_collections_is_refused(tmp_path):
+    for i in range(3):
+        write(tmp_path / f"episode_{i:05d}.mcap", T=6, seed=i, meta={"seed": i})
+    assert len(EpisodeDataset(tmp_path, window=6, split="all")) == 3
+    # re-collected with another seed and killed midway: a mix of two seed ranges
+    write(tmp_path / "episode_00001.mcap", T=6, seed=1, meta={"seed": 101})
+    with pytest.raises(ValueError, match=r"mixes episodes of two collections: episode_00000.mcap "
+                                         r"is of seed range 0 \+ i but episode_00001.mcap has seed 101"):
+        EpisodeDataset(tmp_path, window=6, split="all")
+    write(tmp_path / "episode_00001.mcap", T=6, seed=1, meta={"seed": 1, "corruption": {"kind": "drop"}})
+    with pytest.raises(ValueError, match=r"different tasks or settings: .* differ in corruption"):
+        EpisodeDataset(tmp_path, window=6, split="all")
+
+
+def test_a_read_only_folder_keeps_its_cache_in_the_user_cache(root, tmp_path, monkeypatch):
+    """Where the folder cannot be written (EROFS, EACCES), the cache moves to the user cache."""
+    import errno
+
+    monkeypatch.setenv("LGSSM_CACHE_DIR", str(tmp_path / "user-cache"))
+    real = dataset_module.file_lock
+
+    def lock(path):
+        if str(path).startswith(str(root / ".lgssm_cache")):
+            raise OSError(errno.EROFS, "Read-only file system", str(path))
+        return real(path)
+
+    monkeypatch.setattr(dataset_module, "file_lock", lock)
+    ds = EpisodeDataset(root, window=12, split="all")
+    assert len(ds) == 10 and not (root / ".lgssm_cache").exists()
+    caches = list((tmp_path / "user-cache" / "episodes").iterdir())
+    assert len(caches) == 1 and (caches[0] / "index.json").is_file()
+    np.testing.assert_array_equal(ds[2]["x"][:, 0].numpy() * 255,
+                                  read_episode(root / "episode_00002.mcap").images)
