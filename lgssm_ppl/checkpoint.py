@@ -8,6 +8,7 @@ open checkpoints here, never through the training loop.
 from __future__ import annotations
 
 import hashlib
+import io
 import os
 import platform
 import random
@@ -48,6 +49,9 @@ __all__ = [
 ]
 
 CHECKPOINT_NAME = "checkpoint.pt"
+# entries every reader needs, and those a resumed run needs as well
+_REQUIRED = ("model", "config")
+_RESUME = ("optimizer", "rng", "step", "data")
 _FORMAT = "lgssm-ppl checkpoint"
 _FORMAT_VERSION = 1
 
@@ -140,7 +144,8 @@ def save_checkpoint(path: str | os.PathLike, model: nn.Module, config: RunConfig
         **meta,
     }
     path = Path(path)
-    atomic_write(path, lambda f: torch.save(state, f))
+    data = _serialised(state)
+    atomic_write(path, lambda f: f.write(data))
     return path
 
 
@@ -203,7 +208,28 @@ def read_checkpoint(path: str | os.PathLike, map_location="cpu") -> dict[str, An
             f"{path} has checkpoint format version {state.get('format_version')}, this lgssm-ppl "
             f"reads version {_FORMAT_VERSION}"
         )
+    bad = [k for k in _REQUIRED if not isinstance(state.get(k), dict)]
+    if bad:
+        raise ValueError(f"{path} is an incomplete lgssm-ppl checkpoint: it lacks "
+                         f"{', '.join(repr(k) for k in bad)}; it was not written by lgssm train "
+                         "(save_checkpoint) or is damaged, so retrain or pass another checkpoint")
     return state
+
+
+def require_resumable(state: Mapping[str, Any], path) -> None:
+    """A ``ValueError`` unless ``state`` holds what a resumed run needs."""
+    missing = [k for k in _RESUME if state.get(k) is None]
+    if missing:
+        raise ValueError(f"--resume: {path} lacks {', '.join(repr(k) for k in missing)}, which a "
+                         "resumed run needs; start a new run with another --out")
+
+
+def _serialised(state: Mapping[str, Any]) -> bytes:
+    """``torch.save`` into memory: a full disk is then an ``OSError`` of the file's write,
+    not torch's ``RuntimeError`` from inside its zip writer."""
+    buffer = io.BytesIO()
+    torch.save(state, buffer)
+    return buffer.getvalue()
 
 
 def load_model_state(model: nn.Module, state: Mapping[str, torch.Tensor], path) -> None:
@@ -300,10 +326,22 @@ def measure_L_train(model: nn.Module, dataset, batch_size: int = 32, device="cpu
 
 def calibration_set(config: RunConfig, root: Path):
     """The training split of ``root`` in non-overlapping windows, as :func:`measure_L_train` wants it."""
-    d = config.data
+    d, m = config.data, config.model
     # Non-overlapping windows of the same training episodes: each frame counted once.
-    return EpisodeDataset(root, window=d.window, stride=d.window, split="train",
-                          val_fraction=d.val_fraction, seed=d.split_seed)
+    dataset = EpisodeDataset(root, window=d.window, stride=d.window, split="train",
+                             val_fraction=d.val_fraction, seed=d.split_seed)
+    # a checkpoint is calibrated on data of its own task and shapes, never another's
+    expected = {"task": d.task, "image_shape": [m.channels, m.image_size, m.image_size],
+                "action_dim": m.u_dim}
+    diff = {k: (dataset.metadata.get(k), v) for k, v in expected.items()
+            if k in dataset.metadata and dataset.metadata[k] != v}
+    if diff:
+        raise ValueError(
+            f"the episodes in {str(root)!r} do not fit the checkpoint's config: "
+            + ", ".join(f"{k} {a!r} (checkpoint: {b!r})" for k, (a, b) in diff.items())
+            + f"; pass --data a folder of {d.task!r} episodes like those it was trained on"
+        )
+    return dataset
 
 
 def measure_calibration(model: nn.Module, meta: Mapping[str, Any],
@@ -377,5 +415,6 @@ def calibrate(checkpoint: str | os.PathLike, data_dir: str | os.PathLike | None 
     state["L_train"] = L_train
     state["novelty_calibration"] = measure_novelty(model, meta["config"], root, device=device,
                                                    progress=progress).to_dict()
-    atomic_write(path, lambda f: torch.save(state, f))
+    data = _serialised(state)
+    atomic_write(path, lambda f: f.write(data))
     return L_train

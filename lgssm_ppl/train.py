@@ -35,11 +35,12 @@ import torch
 import torch.distributed as torch_dist
 from torch import nn
 
-from lgssm_ppl._atomic import atomic_write
+from lgssm_ppl._atomic import LockedError, atomic_write, file_lock, remove_stale_temps
 # the checkpoint names are re-exported here, their home before lgssm_ppl.checkpoint
 from lgssm_ppl.checkpoint import (CHECKPOINT_NAME, calibrate, calibration_set, data_fingerprint,
                                   load_checkpoint, load_model_state, measure_L_train,
-                                  read_checkpoint, save_checkpoint, set_rng_state)
+                                  read_checkpoint, require_resumable, save_checkpoint,
+                                  set_rng_state)
 from lgssm_ppl.config import RESUMABLE_KEYS, RunConfig, diff_configs
 from lgssm_ppl.dataset import collate, episode_files, stack_windows
 
@@ -58,6 +59,7 @@ __all__ = [
 
 CURVES_NAME = "metrics.jsonl"
 PLOT_NAME = "curves.png"
+_LOCK_NAME = ".lock"
 _PLOT_INTERVAL_S = 60.0
 
 
@@ -363,6 +365,21 @@ def _param_spread(model: nn.Module, proc: _Process) -> float:
     return float((hi - lo).max())
 
 
+@contextlib.contextmanager
+def _own_run_directory(out: Path) -> Iterator[None]:
+    """Hold ``out``'s lock for the run (one ``lgssm train`` per run directory; a second is a
+    ``ValueError``), and remove the temp files a killed run's checkpoint writes left there."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with file_lock(out / _LOCK_NAME, blocking=False):
+            for name in (CHECKPOINT_NAME, "checkpoint_step*.pt", CURVES_NAME, PLOT_NAME):
+                remove_stale_temps(out, name)
+            yield
+    except LockedError:
+        raise ValueError(f"{out} is in use by another lgssm train run (it holds "
+                         f"{out / _LOCK_NAME}); wait for it to end, or choose another --out") from None
+
+
 def train_model(config: RunConfig, data_dir: str | os.PathLike | None = None,
           out_dir: str | os.PathLike | None = None, *, resume: bool = False, device: str = "cpu",
           progress: bool = True) -> dict[str, Any]:
@@ -384,10 +401,24 @@ def train_model(config: RunConfig, data_dir: str | os.PathLike | None = None,
         device: ``"cpu"`` or ``"cuda"``.
         progress: show the tqdm bar (rank 0 only).
 
+    The run directory belongs to one run at a time (a lock, held by rank 0): a second
+    ``train_model`` into it is a ``ValueError``. Resuming a run that has reached
+    ``train.max_steps`` changes nothing and returns its summary with ``finished`` true.
+
     Returns:
         summary dict: ``checkpoint`` (path), ``step``, ``epoch``, ``L_train``, ``val`` (last
-        validation record), ``seconds``, ``seconds_per_step`` (this invocation), ``world_size``.
+        validation record), ``seconds``, ``seconds_per_step`` (this invocation), ``world_size``,
+        ``finished`` (true when a resumed run had nothing left to do).
     """
+    out = Path(out_dir) if out_dir is not None else Path("logs") / config.name
+    # torchrun's rank is known before its process group is joined
+    owner = _own_run_directory(out) if int(os.environ.get("RANK", "0")) == 0 else contextlib.nullcontext()
+    with owner:
+        return _train(config, data_dir, out, resume=resume, device=device, progress=progress)
+
+
+def _train(config: RunConfig, data_dir, out: Path, *, resume: bool, device: str,
+           progress: bool) -> dict[str, Any]:
     from tqdm.auto import tqdm
 
     from lgssm_ppl.model import LatentDynamicsModel
@@ -400,7 +431,6 @@ def train_model(config: RunConfig, data_dir: str | os.PathLike | None = None,
     pyro.clear_param_store()
     proc = _setup_process(device)
     t = config.train
-    out = Path(out_dir) if out_dir is not None else Path("logs") / config.name
     root = Path(data_dir) if data_dir is not None else out / "episodes"
     ckpt_path = out / CHECKPOINT_NAME
     curves_path = out / CURVES_NAME
@@ -428,7 +458,19 @@ def train_model(config: RunConfig, data_dir: str | os.PathLike | None = None,
         if not ckpt_path.is_file():
             raise FileNotFoundError(f"--resume: no checkpoint at {ckpt_path}")
         saved = read_checkpoint(ckpt_path, map_location=proc.device)
+        require_resumable(saved, ckpt_path)
         _check_compatible(saved["config"], config, ckpt_path)
+        if int(saved["step"]) >= t.max_steps:
+            # nothing left to do: the finished checkpoint stays as it is
+            if proc.main:
+                print(f"lgssm train: {ckpt_path} already finished at step {int(saved['step'])} "
+                      f"(train.max_steps={t.max_steps}); nothing to do. Raise train.max_steps "
+                      "to train on", file=sys.stderr)
+            return {"checkpoint": str(ckpt_path), "step": int(saved["step"]),
+                    "epoch": saved.get("epoch"), "L_train": saved.get("L_train"),
+                    "val": (saved.get("metrics") or {}).get("val"), "seconds": 0.0,
+                    "seconds_per_step": math.nan, "world_size": proc.world_size,
+                    "stopped_early": False, "rank": proc.rank, "finished": True}
         load_model_state(model, saved["model"], ckpt_path)
         optimizer.load_state_dict(saved["optimizer"])
         set_rng_state({**saved["rng"], "torch": saved["rng"]["torch"].cpu()})
@@ -463,7 +505,8 @@ def train_model(config: RunConfig, data_dir: str | os.PathLike | None = None,
 
     bar = tqdm(total=t.max_steps, initial=step, desc=f"train {config.name}", unit="step",
                disable=not (progress and proc.main), dynamic_ncols=True)
-    last_val, start_step, stopped_early = None, step, False
+    last_val = (saved.get("metrics") or {}).get("val") if saved is not None else None
+    start_step, stopped_early = step, False
     last_ckpt_step = step if resume else -1
 
     last_plot = [-math.inf]
@@ -566,4 +609,5 @@ def train_model(config: RunConfig, data_dir: str | os.PathLike | None = None,
         "L_train": L_train, "val": last_val, "seconds": seconds,
         "seconds_per_step": seconds / done if done else math.nan,
         "world_size": proc.world_size, "stopped_early": stopped_early, "rank": proc.rank,
+        "finished": False,
     }

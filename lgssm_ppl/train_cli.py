@@ -31,7 +31,10 @@ def _run_train(args: argparse.Namespace) -> int:
     finally:
         if torch_dist.is_initialized():
             torch_dist.destroy_process_group()
-    if summary["rank"] == 0:
+    if summary["rank"] == 0 and summary.get("finished"):
+        print(f"{config.name} already finished at step {summary['step']}; "
+              f"{summary['checkpoint']} is unchanged")
+    elif summary["rank"] == 0:
         val = summary["val"] or {}
         L_train = summary["L_train"]
         print(

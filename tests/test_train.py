@@ -205,3 +205,76 @@ def test_time_budget_stops_with_a_checkpoint(straight, tmp_path):
 def test_cuda_without_gpu_is_a_clear_error(straight, tmp_path):
     with pytest.raises(ValueError, match="no CUDA GPU"):
         train_model(CONFIG, straight["data"], tmp_path / "gpu", device="cuda", progress=False)
+
+
+def test_a_run_directory_has_one_owner_and_a_finished_run_stays_finished(straight, tmp_path, capsys):
+    """A second run into a held run directory is refused; --resume of a finished run writes
+    nothing and says so; temp files of a killed checkpoint write are removed."""
+    from lgssm_ppl._atomic import file_lock
+
+    out = tmp_path / "run"
+    out.mkdir()
+    shutil.copy(straight["out"] / "checkpoint.pt", out / "checkpoint.pt")
+    before = (out / "checkpoint.pt").read_bytes()
+    (out / ".checkpoint.pt.k1ll3d.tmp").write_bytes(b"half a checkpoint")
+    with file_lock(out / ".lock", blocking=False):
+        with pytest.raises(ValueError, match="in use by another lgssm train run"):
+            train_model(CONFIG, straight["data"], out, resume=True, progress=False)
+    assert (out / ".checkpoint.pt.k1ll3d.tmp").exists()  # not the refused run's to remove
+    args = ["train", "smoke", "train.keep_checkpoints=true", "--data", str(straight["data"]),
+            "--out", str(out), "--resume", "--no-progress"]
+    assert cli_main(args) == 0
+    captured = capsys.readouterr()
+    assert "already finished at step 30" in captured.out and "nothing to do" in captured.err
+    assert (out / "checkpoint.pt").read_bytes() == before
+    assert sorted(p.name for p in out.iterdir()) == [".lock", "checkpoint.pt"]
+
+
+def test_incomplete_checkpoints_and_full_disks_are_clear_errors(straight, tmp_path, monkeypatch, capsys):
+    bare = tmp_path / "bare.pt"
+    torch.save({"format": "lgssm-ppl checkpoint", "format_version": 1}, bare)
+    with pytest.raises(ValueError, match="incomplete lgssm-ppl checkpoint: it lacks 'model', 'config'"):
+        load_checkpoint(bare)
+    assert cli_main(["calibrate", str(bare), "--no-progress"]) == 2
+    assert "incomplete lgssm-ppl checkpoint" in capsys.readouterr().err
+    from lgssm_ppl.checkpoint import require_resumable
+
+    state = read_checkpoint(straight["out"] / "checkpoint.pt")
+    with pytest.raises(ValueError, match="--resume: .* lacks 'optimizer'"):
+        require_resumable({**state, "optimizer": None}, "x.pt")
+    # a full disk during a checkpoint write: an OSError naming the file, the old file kept
+    path = tmp_path / "checkpoint.pt"
+    shutil.copy(straight["out"] / "checkpoint.pt", path)
+    model, _ = load_checkpoint(path)
+    import errno
+
+    def full(fd):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(os, "fsync", full)
+    with pytest.raises(OSError) as info:
+        save_checkpoint(path, model, CONFIG)
+    assert info.value.errno == errno.ENOSPC and info.value.filename == str(path)
+    assert path.read_bytes() == (straight["out"] / "checkpoint.pt").read_bytes()
+    assert [p.name for p in tmp_path.iterdir() if p.name.endswith(".tmp")] == []
+
+
+def test_calibrate_refuses_episodes_of_another_task(straight, tmp_path, capsys):
+    from lgssm_ppl.mcap_log import EpisodeWriter
+
+    path = tmp_path / "checkpoint.pt"
+    shutil.copy(straight["out"] / "checkpoint.pt", path)
+    before = path.read_bytes()
+    T = CONFIG.data.frames
+    for i in range(8):
+        with EpisodeWriter(tmp_path / "ur10" / f"episode_{i:05d}.mcap",
+                           {"task": "ur10", "seed": i, "n_frames": T, "image_shape": [1, 64, 64],
+                            "action_dim": 1, "state_names": ["q"]}) as w:
+            for k in range(T):
+                w.log_image("/camera/image", np.zeros((64, 64), np.uint8), k)
+                w.log_vector("/state", k, [0.0], k)
+                if k < T - 1:
+                    w.log_vector("/action", k, [0.0], k + 0.5)
+    assert cli_main(["calibrate", str(path), "--data", str(tmp_path / "ur10"), "--no-progress"]) == 2
+    assert "task 'ur10' (checkpoint: 'pendulum')" in capsys.readouterr().err
+    assert path.read_bytes() == before
