@@ -79,7 +79,7 @@ class ModelConfig:
     R_init: float = 1.0
     learn_R: bool = False
     init_cov: float = 20.0
-    novelty: str = "paper"  # NOVELTY plugin: "paper" (eq. 13), "released"
+    novelty: str = "combined"  # NOVELTY plugin of filter_images: "combined" (measured best, bench/novelty.py), "innovation", "scale", "recon", "paper" (eq. 13), "released"
     recon_weight: float = 1.0
     kl_weight: float = 1.0
     # bf16 autocast for the conv nets during training (module.train()): "auto" (measured per
