@@ -490,8 +490,10 @@ def filter(params: LGSSMParams, a: Tensor, u: Optional[Tensor] = None,
     dimensions at any batch size, larger ones in small batches), else the parallel path for
     long sequences of few, small states (from shorter T when autograd records the call) and
     the sequential one otherwise, by cost models measured with ``bench/kalman.py --sweep``.
-    All are exact and equally robust in float32 (Joseph-form covariances); they differ by
-    rounding only.
+    All are exact, with Joseph-form covariances; they differ by rounding only. The fused
+    and parallel paths compute in float64 whatever the inputs' dtype (in float32 the scan's
+    combined elements lost the means of a diffuse prior, ``init_cov = 1e4 I``, over T = 1000
+    steps); the sequential path computes in the inputs' dtype.
     """
     if method not in METHODS:
         raise ValueError(f"method: got {method!r}, expected one of {', '.join(map(repr, METHODS))}")

@@ -112,7 +112,22 @@ def forward_parallel(p, batch: torch.Size, a: Tensor, u: Optional[Tensor],
                       alpha: Optional[Tensor]) -> Run:
     """The filtered moments of validated :class:`~lgssm_ppl.kalman.LGSSMParams` ``p`` broadcast to
     ``batch``, by :func:`_prefix_scan` of all T elements at once, then the predictions and
-    log-likelihood terms of all steps at once."""
+    log-likelihood terms of all steps at once.
+
+    Below float64 the scan runs in float64 and its results are cast back: in float32 the
+    combined elements lose the information form's precision when a diffuse prior
+    (``init_cov = 1e4 I``) meets long sequences (mean errors of the order of the means at
+    T = 1000), where the sequential filter errs by 1e-2 and this one, so, by 1e-6."""
+    if a.dtype == torch.float64:
+        return _forward_parallel(p, batch, a, u, alpha)
+    up = (lambda x: None if x is None else x.double())
+    run = _forward_parallel(p._replace(**{k: up(v) for k, v in p._asdict().items()}), batch,
+                            a.double(), up(u), up(alpha))
+    return Run(run.batch, *(x.to(a.dtype) for x in run[1:]))
+
+
+def _forward_parallel(p, batch: torch.Size, a: Tensor, u: Optional[Tensor],
+                      alpha: Optional[Tensor]) -> Run:
     T, Dz, Da = a.shape[-2], p.init_mean.shape[-1], a.shape[-1]
     A, C, R = flat(p.A, batch, 3), flat(p.C, batch, 3), flat(p.R, batch, 3)
     N = A.shape[0]

@@ -741,3 +741,27 @@ def test_degenerate_calls_are_clear_errors_or_work():
         kalman.smooth(params(3), f)
     empty = kalman.smooth(params(2), kalman.filter(params(2), a[:0], u[:0]))
     assert empty.means.shape == (0, 5, 2)
+
+
+@pytest.mark.parametrize("init_cov", [1e4, 20.0], ids=str)
+def test_parallel_float32_random_walk_diffuse_prior_long_sequence(init_cov):
+    """A random walk (A = I) from a diffuse prior over T = 1000 steps, the path
+    method="auto" takes under autograd for long sequences: float32 within 1e-4 of float64
+    (it erred 9.0 against means of up to 9.65 with init_cov = 1e4 I when the scan ran in
+    float32)."""
+    g = torch.Generator().manual_seed(5)
+    Dz, T, B = 3, 1000, 4
+    eye = torch.eye(Dz, dtype=F64)
+    C = torch.randn(2, Dz, generator=g, dtype=F64)
+    p = LGSSMParams(A=eye, B=None, C=C, Q=0.01 * eye, R=0.1 * torch.eye(2, dtype=F64),
+                    init_mean=torch.zeros(Dz, dtype=F64), init_cov=init_cov * eye)
+    z = torch.cumsum(0.1 * torch.randn(B, T, Dz, generator=g, dtype=F64), 1)
+    a = z @ C.T + 0.3 * torch.randn(B, T, 2, generator=g, dtype=F64)
+    ref = kalman.filter(p, a, method="sequential")
+    p32 = LGSSMParams(*(None if x is None else x.float().requires_grad_() for x in p))
+    assert kalman.torch_path("auto", B, T, Dz, grad=True) == "parallel"
+    f = kalman.filter(p32, a.float(), method="auto")
+    assert f.means.dtype == torch.float32 and f.means.requires_grad
+    torch.testing.assert_close(f.means.double(), ref.means, rtol=0, atol=1e-4)
+    torch.testing.assert_close(f.covs.double(), ref.covs, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(f.log_marginal.double(), ref.log_marginal, rtol=1e-6, atol=1e-3)
