@@ -345,6 +345,9 @@ def _validate(model: nn.Module, loss: ELBOLoss, val_set, config: RunConfig, devi
 
 
 def _check_compatible(saved: Mapping[str, Any], config: RunConfig, path, allowed=RESUMABLE_KEYS) -> None:
+    # the saved dict through today's converter, so an old checkpoint's spellings (a bool
+    # conv_bf16) compare equal to their current form
+    saved = RunConfig.from_dict(saved).to_dict()
     diff = {k: v for k, v in diff_configs(saved, config.to_dict()).items() if k not in allowed}
     if diff:
         lines = ", ".join(f"{k}: checkpoint {a!r} vs requested {b!r}" for k, a, b in
