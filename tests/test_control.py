@@ -134,9 +134,10 @@ def test_bounds_wider_than_task_rejected(task):
 def test_policy_runs_bf16_trained_nets_in_fp32(task):
     """A model configured for bf16 training is put in eval mode by the policy, so its goal
     latent is that of an fp32 model with the same weights, to the bit."""
-    model = _model()
-    assert model.config.conv_bf16 and model.training
-    twin = LatentDynamicsModel(dataclasses.replace(model.config, conv_bf16=False))
+    torch.manual_seed(0)
+    model = LatentDynamicsModel(dataclasses.replace(SMOKE.model, conv_bf16="true"))
+    assert model.config.conv_bf16 == "true" and model.training
+    twin = LatentDynamicsModel(dataclasses.replace(model.config, conv_bf16="false"))
     twin.load_state_dict(model.state_dict())
     z_goal = _policy(task, model).z_goal
     assert not model.training
