@@ -34,6 +34,7 @@ from lgssm_ppl.control_settings import COSTS, DEFAULT_COST, DEFAULT_GOAL_FRAMES,
 from lgssm_ppl.dynamics import DynamicsState, FilterState, filter_step
 from lgssm_ppl.mcap_log import ALPHA_TOPIC, LATENT_TOPIC, PLAN_TOPIC
 from lgssm_ppl.mpc import LatentMPC, MPCConfig, MPCSolveError, OffsetEstimator
+from lgssm_ppl.novelty import FrameStatistics, NoveltyCalibration, as_novelty
 
 __all__ = ["FilterState", "filter_step", "MPCPolicy", "goal_images", "mpc_config_for"]
 
@@ -112,6 +113,17 @@ class MPCPolicy:
                              "calibrate the checkpoint or run without alpha")
         self.model = model.eval()
         self.L_train = None if L_train is None else float(L_train)
+        # the model's NOVELTY plugin: a per-frame score, and for gated plugins (innovation,
+        # combined) a gate inside the filter step against the frame's one-step prediction
+        self._novelty = as_novelty(model.novelty)
+        cal = getattr(model, "novelty_calibration", None)
+        if cal is None or (self.L_train is not None and cal.L_train != self.L_train):
+            cal = NoveltyCalibration(L_train=self.L_train) if cal is None else \
+                dataclasses.replace(cal, L_train=self.L_train)
+        self._calibration = cal
+        if use_alpha and self.L_train is not None and self._novelty.gate:
+            cal.need("innovation", "innovation_first")  # a clear error now, not at frame 2
+        self._gate = None
         self.use_alpha = bool(use_alpha)
         self.history = int(history)
         self.cost = cost
@@ -147,13 +159,15 @@ class MPCPolicy:
         """``x (T, C, H, W)`` -> ``a (T, Da)``, the weights used ``(T,)`` and, when ``L_train``
         is known, the reconstruction errors and novelty scores ``(T,)`` (eq. 13)."""
         # x passed _images' checks: the encoder itself, without model.encode's second check
-        a, _ = self.model.encoder(x)
+        a, scale = self.model.encoder(x)
         L = score = None
         if self.L_train is not None:
             # L_k = ||x_k - x_hat_k(a_k)||_F^2 (eq. 13) as model.reconstruction_error computes it,
             # reusing a_k rather than running the encoder a second time
             L = (x - self.model.decode(a)).square().sum((-3, -2, -1))
-            score = self.model.novelty(L, self.L_train)
+            score = self._novelty.frame_alpha(FrameStatistics(L, scale.log()), self._calibration)
+            if score is None:  # a gate-only plugin: every frame starts at 1, the filter gates it
+                score = torch.ones(x.shape[0], dtype=a.dtype)
         weight = score if self.use_alpha else torch.ones(x.shape[0], dtype=a.dtype)
         return a, weight, L, score
 
@@ -230,8 +244,18 @@ class MPCPolicy:
         a, weight, L, score = self._measure(x)
         t1 = time.perf_counter()
         # a batch of one frame: (1, Da), (1,)
+        if k == 0:
+            self._gate = self._novelty.alpha_fn(self._calibration) if self.use_alpha else None
+        used = []
+
+        def gate(*args):  # the gated weight, recorded for the /alpha topic
+            used.append(self._gate(*args))
+            return used[-1]
+
         self._state = filter_step(self.model.dynamics, None if k == 0 else self._state, a,
-                                  self._u_prev, weight)
+                                  self._u_prev, weight, alpha_fn=gate if self._gate else None)
+        if used:
+            weight = used[0].reshape(weight.shape)
         if self.offset is not None and self._state.pred_mean is not None:
             self.offset.update((self._state.mean - self._state.pred_mean)[0].double().numpy(),
                                float(weight[0]))

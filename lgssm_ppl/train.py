@@ -38,6 +38,7 @@ from torch import nn
 from lgssm_ppl._atomic import LockedError, atomic_write, file_lock, remove_stale_temps
 # the checkpoint names are re-exported here, their home before lgssm_ppl.checkpoint
 from lgssm_ppl.checkpoint import (CHECKPOINT_NAME, calibrate, calibration_set, data_fingerprint,
+                                  measure_novelty,
                                   load_checkpoint, load_model_state, measure_L_train,
                                   read_checkpoint, require_resumable, save_checkpoint,
                                   set_rng_state)
@@ -514,7 +515,7 @@ def _train(config: RunConfig, data_dir, out: Path, *, resume: bool, device: str,
 
     last_plot = [-math.inf]
 
-    def checkpoint(L_train=None, final=False):
+    def checkpoint(L_train=None, final=False, novelty=None):
         spread = _param_spread(model, proc)
         if spread != 0.0:
             raise RuntimeError(f"parameters differ between ranks by up to {spread:g}; DDP lost sync")
@@ -522,6 +523,8 @@ def _train(config: RunConfig, data_dir, out: Path, *, resume: bool, device: str,
             meta = dict(step=step, epoch=step // steps_per_epoch, L_train=L_train, data=data_info,
                         metrics={"val": last_val}, steps_per_epoch=steps_per_epoch,
                         distributed={"world_size": proc.world_size, "param_spread": spread})
+            if novelty is not None:  # every novelty score's training quantiles (lgssm calibrate's)
+                meta["novelty_calibration"] = novelty.to_dict()
             save_checkpoint(ckpt_path, model, config, optimizer=optimizer, **meta)
             if t.keep_checkpoints:
                 save_checkpoint(out / f"checkpoint_step{step:06d}.pt", model, config, optimizer=optimizer, **meta)
@@ -600,11 +603,14 @@ def _train(config: RunConfig, data_dir, out: Path, *, resume: bool, device: str,
             break
     bar.close()
 
-    L_train = None
+    L_train = novelty = None
     if t.calibrate and proc.main and not stopped_early:
         L_train = measure_L_train(model, calibration_set(config, root), batch_size=micro,
                                   device=proc.device, progress=progress)
-    checkpoint(L_train, final=True)
+        # the novelty plugins' calibration too, so a trained model filters with α at once
+        novelty = measure_novelty(model, config, root, batch_size=micro, device=proc.device,
+                                  progress=progress)
+    checkpoint(L_train, final=True, novelty=novelty)
     seconds = time.perf_counter() - t0
     done = step - start_step
     return {

@@ -16,7 +16,7 @@ from lgssm_ppl.cli import main
 from lgssm_ppl.closed_loop import run_control_experiment
 from lgssm_ppl.control import MPCPolicy, goal_images, mpc_config_for
 from lgssm_ppl.dynamics import filter_step
-from lgssm_ppl.mcap_log import read_episode
+from lgssm_ppl.mcap_log import ALPHA_TOPIC, read_episode
 from lgssm_ppl.metrics import cost_spec, tracking_cost
 from lgssm_ppl.model import LatentDynamicsModel
 from lgssm_ppl.mpc import LatentMPC
@@ -29,9 +29,11 @@ from lgssm_ppl.tasks.corruptions import Corruption
 L_TRAIN = 40.0
 
 
-def _model(dynamics="gru_filtered", seed=0):
+def _model(dynamics="gru_filtered", seed=0, novelty="paper"):
+    # these tests check the paper's eq.-13 weights against model.alpha; the gated default
+    # plugin has its own test below
     torch.manual_seed(seed)
-    return LatentDynamicsModel(dataclasses.replace(SMOKE.model, dynamics=dynamics))
+    return LatentDynamicsModel(dataclasses.replace(SMOKE.model, dynamics=dynamics, novelty=novelty))
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +46,8 @@ def task():
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
     path = tmp_path_factory.mktemp("ckpt") / "checkpoint.pt"
-    save_checkpoint(path, _model(), SMOKE, step=0, epoch=0, L_train=L_TRAIN)
+    paper = dataclasses.replace(SMOKE, model=dataclasses.replace(SMOKE.model, novelty="paper"))
+    save_checkpoint(path, _model(), paper, step=0, epoch=0, L_train=L_TRAIN)
     return path
 
 
@@ -135,7 +138,7 @@ def test_policy_runs_bf16_trained_nets_in_fp32(task):
     """A model configured for bf16 training is put in eval mode by the policy, so its goal
     latent is that of an fp32 model with the same weights, to the bit."""
     torch.manual_seed(0)
-    model = LatentDynamicsModel(dataclasses.replace(SMOKE.model, conv_bf16="true"))
+    model = LatentDynamicsModel(dataclasses.replace(SMOKE.model, conv_bf16="true", novelty="paper"))
     assert model.config.conv_bf16 == "true" and model.training
     twin = LatentDynamicsModel(dataclasses.replace(model.config, conv_bf16="false"))
     twin.load_state_dict(model.state_dict())
@@ -510,3 +513,26 @@ def test_offset_free_policy_logs_the_offset_it_plans_with(checkpoint, tmp_path, 
     assert offsets[0].shape == (SMOKE.model.z_dim,)
     assert np.allclose(offsets[0], 0.0) and np.abs(offsets[-1]).max() > 0  # learns from frame 1
     assert all(np.allclose(p["offset"], 0.0) for p in without)
+
+
+def test_gated_novelty_in_the_loop_matches_filter_images(task, tmp_path):
+    """With the default gated plugin (``combined``: per-frame scores and the innovation gate),
+    the α the controller logs frame by frame equals :meth:`filter_images` on the same frames and
+    controls: the online filter judges each frame against the same one-step prediction."""
+    from lgssm_ppl.novelty import NoveltyCalibration
+
+    model = _model(novelty="combined")
+    Da = model.config.a_dim
+    model.novelty_calibration = NoveltyCalibration(
+        L_train=L_TRAIN, quantile=0.99, recon=L_TRAIN, scale=4.0, scale_mean=[0.0] * Da,
+        scale_precision=np.eye(Da).tolist(), innovation=0.05, innovation_first=0.05, frames=1)
+    policy = _policy(task, model)
+    rollout = run_episode(task, policy, 6, tmp_path / "gated.mcap", 3, None, start_state=np.array([2.5, 0.0]))
+    ep = read_episode(rollout.path)
+    logged = np.array([p["alpha"] for p in _payloads(ep, ALPHA_TOPIC)])
+    x = torch.as_tensor(ep.images[None, : len(logged), None].astype(np.float32) / 255.0)
+    u = torch.as_tensor(ep.actions[None, : len(logged) - 1].astype(np.float32))
+    with torch.no_grad():
+        _, alpha = model.filter_images(x, u)
+    np.testing.assert_allclose(logged, alpha[0].numpy(), rtol=1e-4, atol=1e-6)
+    assert (logged < 1).any(), "a tight gate must down-weight some frame, or the test checks nothing"
