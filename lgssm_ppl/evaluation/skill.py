@@ -29,7 +29,7 @@ import numpy as np
 
 __all__ = ["PROBE_STATES", "TOLERANCES", "StateProbe", "SkillConfig", "SkillResult",
            "BASELINES", "TRIVIAL", "SKILL_CONDITIONS", "run_skill", "blow_ups", "skill_score",
-           "fit_probe", "skill_experiment", "skill_rows", "skill_headline_rows", "record_skill"]
+           "fit_probe", "pipeline_novelty", "skill_experiment", "skill_rows", "skill_headline_rows", "record_skill"]
 
 # Which entries of the logged /state a single frame shows (velocities need two frames), and
 # whether each is an angle to wrap.
@@ -279,11 +279,23 @@ def fit_probe(train_episodes: Sequence, task: str, max_frames: int = 40_000):
     return StateProbe(frames, states, task, max_frames), frames.mean(0, dtype=np.float64) / 255.0
 
 
+def pipeline_novelty(model) -> str | None:
+    """The model's NOVELTY plugin name when its calibration covers every score the plugins
+    read (a checkpoint calibrated by this version), else None (eq. 13 from ``L̄_train``)."""
+    cal = getattr(model, "novelty_calibration", None)
+    full = cal is not None and None not in (cal.recon, cal.scale, cal.innovation, cal.innovation_first)
+    return model.config.novelty if full else None
+
+
 def skill_experiment(model, L_train: float, train_episodes: Sequence, episodes: Sequence, task: str,
                      corruptions=((2, "noise"), (4, "obstruction")), options: dict | None = None,
                      config: SkillConfig = SkillConfig()) -> dict:
     """:func:`run_skill` from clean initial frames (no α), and from initial frames with
     ``corruptions`` (frame numbers from 1, as :class:`PredictionConfig`) with and without α.
+
+    α is the model's own robust pipeline (:meth:`filter_images` with its configured NOVELTY
+    plugin) where the model carries that plugin's calibration; a model calibrated with
+    ``L̄_train`` alone (an older checkpoint) gets eq. 13 from ``L_train``.
 
     Returns:
         condition (:data:`SKILL_CONDITIONS`) -> :class:`SkillResult`; the baselines of each
@@ -297,7 +309,7 @@ def skill_experiment(model, L_train: float, train_episodes: Sequence, episodes: 
     return {
         "clean": run_skill(model, episodes, probe, mean_frame, config),
         "corrupted, with α": run_skill(model, episodes, probe, mean_frame, config, corrupt,
-                                       L_train, use_alpha=True),
+                                       L_train, use_alpha=True, novelty=pipeline_novelty(model)),
         "corrupted, without α": run_skill(model, episodes, probe, mean_frame, config, corrupt),
     }
 
