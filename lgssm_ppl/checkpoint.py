@@ -30,6 +30,7 @@ __all__ = [
     "pretrained_names",
     "resolve_checkpoint",
     "is_pretrained",
+    "export_checkpoint",
     "save_checkpoint",
     "read_checkpoint",
     "load_checkpoint",
@@ -183,6 +184,25 @@ def resolve_checkpoint(ref: str | os.PathLike) -> Path:
         hint = f"; did you mean {path / 'checkpoint.pt'}?" if (path / "checkpoint.pt").is_file() else ""
         raise FileNotFoundError(f"checkpoint {name!r} is a folder, expected a checkpoint file{hint}")
     raise FileNotFoundError(f"checkpoint {name!r} does not exist")
+
+
+def export_checkpoint(src: str | os.PathLike, dst: str | os.PathLike, **extra: Any) -> Path:
+    """Write ``src`` as a model to ship: weights, config, ``L̄_train`` and the novelty
+    calibration, step, versions and data fingerprint, plus ``extra`` entries (e.g. the
+    ``skill`` metrics); no optimiser state or RNG (it cannot be resumed, only used). Atomic.
+
+    Raises:
+        ValueError: ``src`` has no calibration (run ``lgssm calibrate`` first).
+    """
+    state = read_checkpoint(src)
+    if state.get("L_train") is None or not state.get("novelty_calibration"):
+        raise ValueError(f"{src} has no α calibration; run `lgssm calibrate {src}` before exporting it")
+    keep = {k: v for k, v in state.items() if k not in ("optimizer", "rng")}
+    keep.update(optimizer=None, rng=None, exported_from=str(src), exported_at=time.time(), **extra)
+    data = _serialised(keep)
+    path = Path(dst)
+    atomic_write(path, lambda f: f.write(data))
+    return path
 
 
 def is_pretrained(path: str | os.PathLike) -> bool:

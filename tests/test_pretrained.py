@@ -1,4 +1,6 @@
 """Checkpoints by path or by the name of a shipped pretrained model."""
+from pathlib import Path
+
 import pytest
 
 from lgssm_ppl.checkpoint import is_pretrained, pretrained_dir, pretrained_names, resolve_checkpoint
@@ -28,3 +30,33 @@ def test_shipped_models_resolve_by_name_and_are_marked_pretrained():
     for name in pretrained_names():
         path = resolve_checkpoint(name)
         assert path == pretrained_dir() / f"{name}.pt" and is_pretrained(path)
+
+
+def test_export_drops_the_optimiser_and_keeps_what_a_user_needs(tiny_run, tmp_path):
+    import torch
+
+    from lgssm_ppl.checkpoint import export_checkpoint, load_checkpoint
+
+    src = tiny_run(tmp_path / "run")
+    dst = export_checkpoint(src, tmp_path / "shipped.pt", skill={"note": "measured"})
+    raw = torch.load(dst, weights_only=True)
+    assert raw["optimizer"] is None and raw["rng"] is None and raw["skill"] == {"note": "measured"}
+    (m_src, meta_src), (m_dst, meta_dst) = load_checkpoint(src), load_checkpoint(dst)
+    for (k, a), (_, b) in zip(m_src.state_dict().items(), m_dst.state_dict().items()):
+        assert torch.equal(a, b), k
+    assert meta_dst["L_train"] == meta_src["L_train"]
+    assert m_dst.novelty_calibration == m_src.novelty_calibration
+    assert dst.stat().st_size < Path(src).stat().st_size  # the Adam moments are gone
+
+
+def test_export_refuses_an_uncalibrated_checkpoint(tiny_run, tmp_path):
+    import torch
+
+    from lgssm_ppl.checkpoint import export_checkpoint
+
+    src = tiny_run(tmp_path / "run")
+    state = torch.load(src, weights_only=True)
+    state["L_train"] = None
+    torch.save(state, tmp_path / "raw.pt")
+    with pytest.raises(ValueError, match="lgssm calibrate"):
+        export_checkpoint(tmp_path / "raw.pt", tmp_path / "x.pt")
