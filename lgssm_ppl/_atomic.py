@@ -79,8 +79,8 @@ class LockedError(OSError):
 
 @contextlib.contextmanager
 def file_lock(path, blocking: bool = True) -> Iterator[None]:
-    """Hold an exclusive lock on ``path`` (created if missing) for the ``with`` block:
-    ``flock`` on POSIX, ``msvcrt.locking`` on Windows.
+    """Hold an exclusive lock on ``path`` (a file, created if missing, or on POSIX an existing
+    folder) for the ``with`` block: ``flock`` on POSIX, ``msvcrt.locking`` on Windows.
 
     Processes on one machine (e.g. the ranks of a ``torchrun`` job) serialise on it; the lock
     is released when the block exits or the process dies. With ``blocking=False`` a lock held
@@ -88,7 +88,8 @@ def file_lock(path, blocking: bool = True) -> Iterator[None]:
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    # a folder is locked through its own descriptor (POSIX), leaving no lock file in it
+    fd = os.open(path, os.O_RDONLY) if path.is_dir() else os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
     try:
         try:
             import fcntl

@@ -375,13 +375,19 @@ def _own_run_directory(out: Path) -> Iterator[None]:
     ``ValueError``), and remove the temp files a killed run's checkpoint writes left there."""
     try:
         out.mkdir(parents=True, exist_ok=True)
-        with file_lock(out / _LOCK_NAME, blocking=False):
+        with file_lock(_lock_path(out), blocking=False):
             for name in (CHECKPOINT_NAME, "checkpoint_step*.pt", CURVES_NAME, PLOT_NAME):
                 remove_stale_temps(out, name)
             yield
     except LockedError:
-        raise ValueError(f"{out} is in use by another lgssm train run (it holds "
-                         f"{out / _LOCK_NAME}); wait for it to end, or choose another --out") from None
+        raise ValueError(f"{out} is in use by another lgssm train run (it holds the folder's "
+                         "lock); wait for it to end, or choose another --out") from None
+
+
+def _lock_path(out: Path) -> Path:
+    """What a run directory's lock is taken on: the folder itself on POSIX (no lock file in
+    it), a ``.lock`` file in it elsewhere."""
+    return out if os.name == "posix" else out / _LOCK_NAME
 
 
 def train_model(config: RunConfig, data_dir: str | os.PathLike | None = None,

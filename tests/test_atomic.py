@@ -95,3 +95,12 @@ def test_stale_temps_are_removed_and_a_held_lock_refuses(tmp_path):
         with pytest.raises(LockedError):
             with file_lock(tmp_path / ".lock", blocking=False):
                 pass
+
+
+@pytest.mark.skipif(os.name != "posix", reason="folders are locked through their descriptor on POSIX")
+def test_a_folder_lock_leaves_no_file(tmp_path):
+    with file_lock(tmp_path, blocking=False):
+        with pytest.raises(LockedError):
+            with file_lock(tmp_path, blocking=False):
+                pass
+    assert list(tmp_path.iterdir()) == []

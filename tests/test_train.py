@@ -217,7 +217,7 @@ def test_a_run_directory_has_one_owner_and_a_finished_run_stays_finished(straigh
     shutil.copy(straight["out"] / "checkpoint.pt", out / "checkpoint.pt")
     before = (out / "checkpoint.pt").read_bytes()
     (out / ".checkpoint.pt.k1ll3d.tmp").write_bytes(b"half a checkpoint")
-    with file_lock(out / ".lock", blocking=False):
+    with file_lock(out if os.name == "posix" else out / ".lock", blocking=False):
         with pytest.raises(ValueError, match="in use by another lgssm train run"):
             train_model(CONFIG, straight["data"], out, resume=True, progress=False)
     assert (out / ".checkpoint.pt.k1ll3d.tmp").exists()  # not the refused run's to remove
@@ -227,7 +227,7 @@ def test_a_run_directory_has_one_owner_and_a_finished_run_stays_finished(straigh
     captured = capsys.readouterr()
     assert "already finished at step 30" in captured.out and "nothing to do" in captured.err
     assert (out / "checkpoint.pt").read_bytes() == before
-    assert sorted(p.name for p in out.iterdir()) == [".lock", "checkpoint.pt"]
+    assert sorted(p.name for p in out.iterdir() if p.name != ".lock") == ["checkpoint.pt"]
 
 
 def test_incomplete_checkpoints_and_full_disks_are_clear_errors(straight, tmp_path, monkeypatch, capsys):
