@@ -315,3 +315,12 @@ def measure_novelty_calibration(model, batches, quantile: float = QUANTILE) -> N
         raise ValueError("cannot calibrate the novelty scores on an empty training split")
     return fit_calibration(torch.cat(Ls), torch.cat(scales), torch.cat(first),
                            torch.cat(rest) if rest else torch.cat(first), quantile)
+
+
+def calibrated_plugin(model) -> Optional[str]:
+    """The name of ``model``'s NOVELTY plugin when its calibration covers every score the
+    plugins read (a checkpoint calibrated by this version), else None: such a model's α is
+    eq. 13 from ``L̄_train`` (an older checkpoint)."""
+    cal = getattr(model, "novelty_calibration", None)
+    full = cal is not None and None not in (cal.recon, cal.scale, cal.innovation, cal.innovation_first)
+    return model.config.novelty if full else None

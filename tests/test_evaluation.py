@@ -55,7 +55,7 @@ def test_prediction_config_parsing_and_validation():
     with pytest.raises(ValueError, match="not one of the initial frames"):
         PredictionConfig(corruptions=((5, "noise"),))
     with pytest.raises(ValueError, match="unknown corruption kind"):
-        PredictionConfig(corruptions=((2, "blur"),))
+        PredictionConfig(corruptions=((2, "sepia"),))
 
 
 def test_prediction_experiment_conditions(setup):

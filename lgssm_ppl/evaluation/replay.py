@@ -83,6 +83,7 @@ def replay_episode(model, L_train: float | None, episode, use_alpha: bool = True
     import torch
 
     from lgssm_ppl.evaluation.episodes import frames_tensor
+    from lgssm_ppl.novelty import calibrated_plugin
 
     T = episode.n_frames
     if T < 1:
@@ -105,9 +106,15 @@ def replay_episode(model, L_train: float | None, episode, use_alpha: bool = True
     with torch.no_grad():
         a, _ = model.encode(seen)
         L = model.reconstruction_error(seen)[0].double().numpy()
-        alpha_all = model.alpha(seen, L_train)[0] if L_train else None
-        alpha = alpha_all[None] if use_alpha else None
-        post = model.filter(a, u, alpha)
+        novelty = calibrated_plugin(model)
+        if novelty is not None:
+            # the robust pipeline, as the controller ran it online (gates inside the filter)
+            post_alpha, alpha_all = model.filter_images(seen, u, True, novelty)
+            alpha_all = alpha_all[0]
+            post = post_alpha if use_alpha else model.filter(a, u)
+        else:  # calibrated with L̄_train alone: eq. 13
+            alpha_all = model.alpha(seen, L_train)[0] if L_train else None
+            post = model.filter(a, u, alpha_all[None] if use_alpha else None)
 
         def image_mse(z):  # decode(C_k z_k) vs the clean frames, per frame
             x_hat = model.decode((post.C @ z.unsqueeze(-1)).squeeze(-1))

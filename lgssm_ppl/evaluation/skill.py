@@ -280,11 +280,10 @@ def fit_probe(train_episodes: Sequence, task: str, max_frames: int = 40_000):
 
 
 def pipeline_novelty(model) -> str | None:
-    """The model's NOVELTY plugin name when its calibration covers every score the plugins
-    read (a checkpoint calibrated by this version), else None (eq. 13 from ``L̄_train``)."""
-    cal = getattr(model, "novelty_calibration", None)
-    full = cal is not None and None not in (cal.recon, cal.scale, cal.innovation, cal.innovation_first)
-    return model.config.novelty if full else None
+    """:func:`lgssm_ppl.novelty.calibrated_plugin`: the plugin ``with α`` runs through."""
+    from lgssm_ppl.novelty import calibrated_plugin
+
+    return calibrated_plugin(model)
 
 
 def skill_experiment(model, L_train: float, train_episodes: Sequence, episodes: Sequence, task: str,
