@@ -22,13 +22,18 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 
 def _times(run: Path) -> dict:
-    """step -> training seconds, from the run's metrics.jsonl (train records)."""
-    out = {}
+    """step -> training seconds, from the run's metrics.jsonl; each ``--resume`` restarts its
+    clock, so the times are summed across the invocations."""
+    out, offset, last = {}, 0.0, None
     with open(run / "metrics.jsonl") as f:
         for line in f:
             r = json.loads(line)
             if "time" in r and "step" in r:
-                out[int(r["step"])] = float(r["time"])
+                t = float(r["time"])
+                if last is not None and t < last[1] and int(r["step"]) > last[0]:
+                    offset += last[1]  # a resumed invocation: its clock started again
+                last = (int(r["step"]), t)
+                out[int(r["step"])] = offset + t
     return out
 
 
