@@ -14,7 +14,7 @@ def test_quick_demo_writes_every_promised_file(tmp_path, capsys):
     out = tmp_path / "demo-test"
     assert main(["demo", "--quick", "--out", str(out)]) == 0
     printed = capsys.readouterr().out
-    assert str(out / "report.md") in printed and "| ROC AUC of α, clean vs noise |" in printed
+    assert str(out / "report.md") in printed and "| ROC AUC of eq.-13 α (per frame), clean vs noise |" in printed
     missing = [f for f in demo.DEMO_FILES if not (out / f).is_file()]
     assert not missing, f"demo did not write {missing}"
     for folder, n in (("episodes", demo.QUICK.train_episodes), ("validation", demo.QUICK.val_episodes),

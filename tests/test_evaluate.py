@@ -41,7 +41,7 @@ def test_evaluate_writes_every_promised_file_on_the_validation_split(run, capsys
     assert main(["evaluate", str(run["ckpt"]), "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     for row in ("20-step prediction MSE, corrupted, with α", "ratio without α / with α (corrupted)",
-                "ROC AUC of α, clean vs obstruction", "angle error at step 5/10/20, baseline last frame: mean"):
+                "ROC AUC of eq.-13 α (per frame), clean vs obstruction", "angle error at step 5/10/20, baseline last frame: mean"):
         assert f"| {row} |" in printed
     assert str(out / "report.md") in printed
     missing = [f for f in ev.EVALUATE_FILES if not (out / f).is_file()]

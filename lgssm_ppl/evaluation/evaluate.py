@@ -134,7 +134,9 @@ def headline_rows(summary: dict, auc: dict, horizon: int = 20, skill: dict | Non
             for k, s in ((k, summary[k]) for k in ("corrupted, with α", "corrupted, without α", "clean, without α"))]
     rows += [["ratio without α / with α (corrupted)", summary["ratio without/with α"], ""],
              ["ratio with α / clean", summary["ratio with α/clean"], ""]]
-    rows += [[f"ROC AUC of α, clean vs {k}", v, ""] for k, v in auc.items()]
+    # ood.py scores single frames with eq. 13; the default plugin's gate needs the filter
+    # (lgssm evaluate --robustness has every plugin)
+    rows += [[f"ROC AUC of eq.-13 α (per frame), clean vs {k}", v, ""] for k, v in auc.items()]
     return rows
 
 

@@ -134,12 +134,19 @@ def initialised_prediction(model, L_train: float, x_init, u_init, u_future, use_
     """
     import torch
 
-    a, _ = model.encode(x_init)
-    alpha = model.alpha(x_init, L_train) if use_alpha else None
-    post = model.filter(a, u_init, alpha)
+    from lgssm_ppl.novelty import calibrated_plugin
+
+    novelty = calibrated_plugin(model)
+    if use_alpha and novelty is not None:
+        # the model's own robust pipeline (its NOVELTY plugin, gates inside the filter)
+        post, alpha = model.filter_images(x_init, u_init, True, novelty)
+    else:  # eq. 13 from L̄_train (a checkpoint calibrated with it alone), or no α
+        a, _ = model.encode(x_init)
+        alpha = model.alpha(x_init, L_train) if use_alpha else None
+        post = model.filter(a, u_init, alpha)
     recon = model.decode((post.C @ post.means.unsqueeze(-1)).squeeze(-1))
     pred = model.predict(post, u_future)
-    return (torch.ones_like(a[..., 0]) if alpha is None else alpha), recon, pred
+    return (torch.ones_like(post.means[..., 0]) if alpha is None else alpha), recon, pred
 
 
 def run_prediction_experiment(model, L_train: float, episodes: Sequence, config: PredictionConfig = PredictionConfig(),
