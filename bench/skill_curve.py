@@ -39,12 +39,13 @@ def _times(run: Path) -> dict:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("checkpoints", nargs="+")
+    p.add_argument("checkpoints", nargs="*")
     p.add_argument("--run", required=True, help="run folder with metrics.jsonl")
     p.add_argument("--train-data", required=True, help="training episodes (fit the state probe)")
     p.add_argument("--val-data", required=True, help="held-out episodes")
     p.add_argument("--out", default="skill_curve.png")
     p.add_argument("--json", default=None, help="also write the table as JSON")
+    p.add_argument("--replot", default=None, metavar="JSON", help="draw a table --json wrote; evaluate nothing")
     args = p.parse_args(argv)
 
     import numpy as np
@@ -54,6 +55,9 @@ def main(argv=None) -> int:
     from lgssm_ppl.evaluation.episodes import load_episodes
     from lgssm_ppl.evaluation.skill import SkillConfig, fit_probe, run_skill
 
+    if args.replot:
+        rows = json.loads(Path(args.replot).read_text())
+        return _plot(rows, args.out, len(rows) and rows[0].get("episodes", 0))
     torch.set_num_threads(1)
     train = load_episodes([args.train_data], progress=False)
     val = load_episodes([args.val_data], progress=False)
@@ -70,7 +74,7 @@ def main(argv=None) -> int:
                      **{f"{name}@{k}": s[name]["mean"][k - 1] for name in ("model", "last frame", "mean frame",
                                                                            "reconstruction") for k in (10, 20)},
                      "within": s["model"]["within_all"], "blow_ups": s["model"]["blow_ups"],
-                     "skill@10": s["skill"][9], "skill@20": s["skill"][19]})
+                     "skill@10": s["skill"][9], "skill@20": s["skill"][19], "episodes": len(val)})
         r = rows[-1]
         print(f"step {step:6d}  {t / 60:6.1f} min  angle error @10 {r['model@10']:.3f}  @20 {r['model@20']:.3f}  "
               f"within {r['within']:.0%}  skill@10 {r['skill@10']:.2f}  @20 {r['skill@20']:.2f}  "
@@ -79,11 +83,16 @@ def main(argv=None) -> int:
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1))
 
+    return _plot(rows, args.out, len(val))
+
+
+def _plot(rows, out, episodes) -> int:
+    import numpy as np
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6.4, 3.8))
+    fig, ax = plt.subplots(figsize=(6.4, 4.6))
     minutes = np.array([r["train_s"] for r in rows]) / 60.0
     for k, style in ((10, "-"), (20, "--")):
         ax.plot(minutes, [r[f"model@{k}"] for r in rows], "o" + style, color="C0", label=f"model, step {k}")
@@ -95,11 +104,11 @@ def main(argv=None) -> int:
     ax.set_ylabel("mean state error of predicted frames (rad)")
     ax.set_ylim(bottom=0)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, ncol=2)
-    ax.set_title(f"Skill per CPU time ({len(val)} held-out episodes, clean initial frames)", fontsize=9)
+    ax.legend(fontsize=7, ncol=2, loc="upper center", bbox_to_anchor=(0.5, -0.18))
+    ax.set_title(f"Skill per CPU time ({episodes} held-out episodes, clean initial frames)", fontsize=9)
     fig.tight_layout()
-    fig.savefig(args.out, dpi=120)
-    print(f"wrote {args.out}")
+    fig.savefig(out, dpi=120)
+    print(f"wrote {out}")
     return 0
 
 
