@@ -60,3 +60,35 @@ def test_export_refuses_an_uncalibrated_checkpoint(tiny_run, tmp_path):
     torch.save(state, tmp_path / "raw.pt")
     with pytest.raises(ValueError, match="lgssm calibrate"):
         export_checkpoint(tmp_path / "raw.pt", tmp_path / "x.pt")
+
+
+def test_the_shipped_pendulum_model_predicts_the_angle(tmp_path):
+    """The shipped model, loaded by name with weights_only, predicts fresh episodes (seeds it
+    never saw) far better than holding the last frame: a broken or stale artifact fails."""
+    import numpy as np
+
+    from lgssm_ppl import load_checkpoint
+    from lgssm_ppl.evaluation.episodes import load_episodes
+    from lgssm_ppl.evaluation.skill import SkillConfig, StateProbe, run_skill
+    from lgssm_ppl.rollout import collect
+    from lgssm_ppl.tasks.pendulum import PendulumTask
+
+    model, meta = load_checkpoint("pendulum")
+    assert meta["step"] >= 20_000 and meta["L_train"] > 0 and model.novelty_calibration.innovation
+    size = model.config.image_size
+    task = PendulumTask(image_size=size)
+    try:  # the probe's bank: one frame per degree, rendered directly
+        angles = np.linspace(-np.pi, np.pi, 360, endpoint=False)
+        frames = []
+        for a in angles:
+            task.reset(state=np.array([a, 0.0]))
+            frames.append(task.render())
+    finally:
+        task.close()
+    probe = StateProbe(np.stack(frames), np.stack([angles, np.zeros_like(angles)], 1), "pendulum")
+    collect("pendulum", 12, tmp_path, seed=7_000_000, n_frames=24, task_options={"image_size": size},
+            progress=False)
+    eps = load_episodes([tmp_path], progress=False)
+    s = run_skill(model, eps, probe, np.stack(frames).mean(0) / 255.0,
+                  SkillConfig(n_init=4, horizon=20, n_boot=200)).summary()
+    assert s["model"]["median"][9] < 0.3 and s["model"]["mean"][9] < 0.5 * s["last frame"]["mean"][9]
