@@ -34,10 +34,16 @@ def format_table(rows: Sequence[dict]) -> str:
         closest = f"{r['closest_error']:.4f} ({r['closest_step']})"
         lines.append(f"{r['episode']:>7}  {r['cost']:>13.4f}  {r['hold_cost']:>13.4f}  "
                      f"{r['final_error']:>13.4f}  {closest:>15}  {r['converged']:>9.2f}  "
-                     f"{r['step_ms']:>7.2f}  {os.path.basename(r['path'])}")
+                     f"{r['step_ms']:>7.2f}  {os.path.basename(r['path'])}"
+                     + ("  (infeasible start: no torque can balance it)"
+                        if r.get("start_recoverable") is False else ""))
     median = lambda key: np.median([r[key] for r in rows])  # noqa: E731
     lines.append(f"{'median':>7}  {median('cost'):>13.4f}  {median('hold_cost'):>13.4f}  "
                  f"{median('final_error'):>13.4f}  {median('closest_error'):>15.4f}")
+    judged = [r["start_recoverable"] for r in rows if r.get("start_recoverable") is not None]
+    if judged:
+        lines.append(f"{len(judged) - sum(judged)} of {len(judged)} starts cannot be balanced by any "
+                     "controller (outside the recoverable set, linearised at upright)")
     return "\n".join(lines)
 
 

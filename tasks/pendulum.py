@@ -131,6 +131,67 @@ class PendulumTask(Task):
         """Upright and at rest (the swing-up goal)."""
         return np.zeros(2)
 
+    # ------------------------------------------------------------------ balance
+
+    def balance_linearisation(self) -> dict:
+        """The hinge's dynamics linearised at upright, measured on the simulator itself:
+        ``theta_dd = omega2 * theta - damping * theta_d + gain * u`` (``omega2`` from gravity,
+        ``gain`` from the actuator, ``damping`` from the joint), and its unstable mode
+        ``s = theta + (lam / omega2) * theta_d``, which obeys ``s_d = lam * s + (lam / omega2)
+        * gain * u`` with ``lam > 0`` the unstable eigenvalue.
+
+        A bounded torque ``|u| <= u_max`` holds the mode only while ``|s| < gain * u_max /
+        omega2`` (``s_max``): beyond it no controller can balance without swinging round.
+        dm-control's pendulum gives ``omega2 ~ 19.6``, ``gain ~ 4``, ``s_max ~ 0.2 rad``.
+        """
+        if getattr(self, "_balance", None) is None:
+            eps = 1e-4
+
+            def qacc(q, qd, u):
+                mujoco.mj_resetData(self._model, self._data)
+                self._data.qpos[self._q], self._data.qvel[self._qd] = q, qd
+                self._data.ctrl[:] = u
+                mujoco.mj_forward(self._model, self._data)
+                return float(self._data.qacc[self._qd])
+
+            saved = self.state()
+            try:
+                base = qacc(0.0, 0.0, 0.0)
+                omega2 = (qacc(eps, 0.0, 0.0) - base) / eps
+                damping = -(qacc(0.0, eps, 0.0) - base) / eps
+                gain = qacc(0.0, 0.0, 1.0) - base
+            finally:
+                self.reset(state=saved)
+            lam = float(0.5 * (-damping + np.sqrt(damping ** 2 + 4.0 * omega2)))
+            u_max = float(min(-self._low[0], self._high[0]))
+            self._balance = {"omega2": omega2, "damping": damping, "gain": gain, "lam": lam,
+                             "u_max": u_max, "s_max": gain * u_max / omega2}
+        return dict(self._balance)
+
+    def unstable_mode(self, state) -> float:
+        """``s = wrap(theta) + (lam / omega2) * theta_d`` of :meth:`balance_linearisation`."""
+        lin = self.balance_linearisation()
+        state = np.asarray(state, dtype=np.float64)
+        return float(_wrap(state[0]) + lin["lam"] / lin["omega2"] * state[1])
+
+    def recoverable(self, state, margin: float = 1.0) -> bool:
+        """Whether a controller with the full torque can still balance ``(angle, velocity)``
+        without swinging round: ``|s| < margin * s_max`` (linearised at upright, so only near
+        it: a start more than ~0.3 rad off upright is not judged by this)."""
+        return abs(self.unstable_mode(state)) < margin * self.balance_linearisation()["s_max"]
+
+    def balance_start(self, rng: np.random.Generator, fraction: float = 0.8,
+                      max_angle: float = 0.2) -> np.ndarray:
+        """A start near upright that a balancing controller can recover: angle uniform in
+        ``±max_angle``, unstable mode ``s`` uniform in ``±fraction * s_max``, the velocity that
+        gives that ``s``."""
+        if not 0.0 < fraction < 1.0:
+            raise ValueError(f"fraction must be in (0, 1): the share of s_max a start may use, got {fraction}")
+        lin = self.balance_linearisation()
+        angle = rng.uniform(-max_angle, max_angle)
+        s = rng.uniform(-fraction, fraction) * lin["s_max"]
+        return np.array([angle, (s - angle) * lin["omega2"] / lin["lam"]])
+
     def warnings(self) -> dict[str, int]:
         """MuJoCo warnings raised since the last reset, by name (empty when none)."""
         return {mujoco.mjtWarning(i).name: int(w.number)

@@ -536,3 +536,20 @@ def test_gated_novelty_in_the_loop_matches_filter_images(task, tmp_path):
         _, alpha = model.filter_images(x, u)
     np.testing.assert_allclose(logged, alpha[0].numpy(), rtol=1e-4, atol=1e-6)
     assert (logged < 1).any(), "a tight gate must down-weight some frame, or the test checks nothing"
+
+
+def test_control_rows_say_whether_the_start_could_be_balanced(checkpoint, task, tmp_path, capsys):
+    """An upright goal from a start outside the recoverable set is reported as infeasible, judged
+    on the logged first state; the printed table says so."""
+    from lgssm_ppl.closed_loop import run_control
+    from lgssm_ppl.control_cli import format_table
+
+    rows = run_control(checkpoint, "pendulum", tmp_path, episodes=2, steps=2, seed=3, history=1,
+                       mpc_overrides={"horizon": 3}, progress=False)
+    for r in rows:
+        first = read_episode(r["path"]).states[0]
+        assert r["start_recoverable"] is task.recoverable(first)
+    table = format_table(rows)
+    n_bad = sum(not r["start_recoverable"] for r in rows)
+    assert f"{n_bad} of 2 starts cannot be balanced" in table
+    assert table.count("infeasible start") == n_bad

@@ -113,3 +113,41 @@ def test_bad_state_and_options():
             t.reset(state=np.zeros(3))
     finally:
         t.close()
+
+
+def _balance(task, start, steps=100):
+    """True-state feedback on the unstable mode, saturated at the torque limit; the angles."""
+    lin = task.balance_linearisation()
+    task.reset(state=start)
+    angles = []
+    for _ in range(steps):
+        s = task.unstable_mode(task.state())
+        task.step(np.clip([-3.0 * s / lin["s_max"]], -lin["u_max"], lin["u_max"]))
+        angles.append(task.state()[0])
+    return np.abs(angles)
+
+
+def test_recoverable_starts_balance_and_the_others_fall_in_the_real_simulator():
+    """The recoverable set measured from the simulator's linearisation is the real one: every
+    start drawn from it is balanced by saturated feedback on the true state, and a start just
+    outside it falls even under full torque the right way."""
+    task = TASKS.create("pendulum", image_size=16)
+    try:
+        lin = task.balance_linearisation()
+        assert lin["omega2"] == pytest.approx(19.6, rel=0.02) and lin["gain"] == pytest.approx(4.0, rel=0.02)
+        assert lin["s_max"] == pytest.approx(0.2, rel=0.05)
+        rng = np.random.default_rng(0)
+        for _ in range(10):
+            start = task.balance_start(rng)
+            assert task.recoverable(start)
+            assert _balance(task, start)[-10:].max() < 0.02, start
+        for sign in (1, -1):
+            outside = np.array([0.0, sign * 1.3 * lin["s_max"] * lin["omega2"] / lin["lam"]])
+            assert not task.recoverable(outside)
+            assert _balance(task, outside).max() > 1.0, outside
+        # at rest 0.3 rad off upright: not recoverable (the issue's example)
+        assert not task.recoverable(np.array([0.3, 0.0]))
+        with pytest.raises(ValueError, match="fraction must be in"):
+            task.balance_start(rng, fraction=1.5)
+    finally:
+        task.close()

@@ -56,6 +56,10 @@ def episode_summary(rollout, task, goal: np.ndarray, plans: Sequence[dict]) -> d
         "converged": float(np.mean(converged)) if converged else float("nan"),
         "step_ms": float(np.median([p["timing_ms"]["step"] for p in plans])) if plans else
         float("nan"),
+        # balancing upright from a start no bounded torque can recover is infeasible, not a
+        # controller's failure (tasks that can tell: the pendulum; None elsewhere)
+        "start_recoverable": (bool(task.recoverable(states[0]))
+                              if hasattr(task, "recoverable") and np.allclose(goal, 0.0) else None),
     }
 
 
