@@ -19,7 +19,7 @@ __all__ = ["ConfidenceInterval", "roc_auc", "mean_ci", "PERIODIC_STATES", "cost_
 
 # Ground-truth entries that are angles of an unlimited hinge, reported wrapped to [-pi, pi): a
 # tracking error across the wrap is the short way round, not 2 pi minus it.
-PERIODIC_STATES = {"pendulum": ("angle",)}
+PERIODIC_STATES = {"pendulum": ("angle",), "pendulum_balance": ("angle",)}
 
 
 class ConfidenceInterval(NamedTuple):

@@ -17,7 +17,7 @@ import numpy as np
 from lgssm_ppl.plugins import TASKS
 from lgssm_ppl.tasks.base import GrayRenderer, Task, check_action, gaussian_exploration
 
-__all__ = ["PendulumTask"]
+__all__ = ["PendulumTask", "PendulumBalanceTask"]
 
 # 3 physics steps of 0.02 s: 32 frames span 1.9 s, a bit more than one small-swing period
 # (2π·sqrt(l/g) = 1.4 s), so an episode shows the whole oscillation.
@@ -55,6 +55,8 @@ class PendulumTask(Task):
     """
 
     name = "pendulum"
+    # tasks whose frames and physics are the same: a model trained on one serves the other
+    observation_task = "pendulum"
     action_dim = 1
     state_names = ("angle", "angular_velocity")
     control_period = _SUBSTEPS * 0.02
@@ -196,3 +198,36 @@ class PendulumTask(Task):
         """MuJoCo warnings raised since the last reset, by name (empty when none)."""
         return {mujoco.mjtWarning(i).name: int(w.number)
                 for i, w in enumerate(self._data.warning) if w.number}
+
+
+@TASKS.register("pendulum_balance")
+class PendulumBalanceTask(PendulumTask):
+    """Balance upright: dm-control's pendulum unchanged, each episode starting near upright
+    inside the recoverable set (:meth:`PendulumTask.balance_start`), so every start can be
+    balanced; frames, physics and controls are the ``pendulum`` task's, so a pendulum model
+    serves both.
+
+    Args:
+        image_size, exploration_std: as :class:`PendulumTask`.
+        start_fraction: the share of ``s_max`` a start's unstable mode may use (0.8).
+        max_angle: the largest start angle off upright, in rad (0.2).
+    """
+
+    name = "pendulum_balance"
+    episode_length = 100
+
+    def __init__(self, image_size: int = 64, exploration_std: float | None = None,
+                 start_fraction: float = 0.8, max_angle: float = 0.2, **options):
+        if not 0.0 < start_fraction < 1.0:
+            raise ValueError(f"start_fraction must be in (0, 1), got {start_fraction}")
+        if not 0.0 < max_angle <= 0.3:
+            raise ValueError(f"max_angle must be in (0, 0.3] rad (the linearisation holds near "
+                             f"upright), got {max_angle}")
+        self._start_fraction, self._max_angle = float(start_fraction), float(max_angle)
+        super().__init__(image_size, exploration_std, **options)
+
+    def reset(self, seed: int | None = None, state: np.ndarray | None = None) -> None:
+        if state is None and getattr(self, "_start_fraction", None) is not None:
+            state = self.balance_start(np.random.default_rng(seed), self._start_fraction,
+                                       self._max_angle)
+        super().reset(seed=seed, state=state)

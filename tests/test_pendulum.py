@@ -151,3 +151,22 @@ def test_recoverable_starts_balance_and_the_others_fall_in_the_real_simulator():
             task.balance_start(rng, fraction=1.5)
     finally:
         task.close()
+
+
+def test_the_balance_task_starts_every_episode_inside_the_recoverable_set():
+    task = TASKS.create("pendulum_balance", image_size=16)
+    try:
+        assert task.observation_task == TASKS.get("pendulum").observation_task == "pendulum"
+        for seed in range(20):
+            task.reset(seed=seed)
+            assert task.recoverable(task.state()) and abs(task.state()[0]) <= 0.2
+        task.reset(seed=3)
+        first = task.state()
+        task.reset(seed=3)
+        np.testing.assert_array_equal(first, task.state())  # a seed is a start
+        task.reset(state=np.array([1.0, 0.0]))  # an explicit state is taken as given
+        assert task.state()[0] == pytest.approx(1.0)
+    finally:
+        task.close()
+    with pytest.raises(ValueError, match="start_fraction"):
+        TASKS.create("pendulum_balance", image_size=16, start_fraction=1.2)

@@ -35,10 +35,11 @@ __all__ = ["PROBE_STATES", "TOLERANCES", "StateProbe", "SkillConfig", "SkillResu
 # whether each is an angle to wrap.
 PROBE_STATES = {
     "pendulum": ((0,), (True,)),
+    "pendulum_balance": ((0,), (True,)),
     "ur10": ((0, 1), (False, False)),
 }
 # The issue's tolerances: a predicted frame is "within" when its state error is at most this.
-TOLERANCES = {"pendulum": 0.2, "ur10": 0.05}
+TOLERANCES = {"pendulum": 0.2, "pendulum_balance": 0.2, "ur10": 0.05}
 BASELINES = ("black", "mean frame", "last frame", "reconstruction")
 # A predicted frame is a blow-up when its pixel MSE is this many times the all-black frame's
 # (a frame that has left the data: near-white, or full of ghost poles).
@@ -351,7 +352,7 @@ def record_skill(results: dict, run_dir, order: int = 12) -> dict:
     cs = clean.summary()
     for b in BASELINES:
         curves[b] = (np.array(cs[b]["mean"]), np.array(cs[b]["mean_low"]), np.array(cs[b]["mean_high"]))
-    task = "angle" if clean.task == "pendulum" else "mean joint"
+    task = "angle" if clean.task.startswith("pendulum") else "mean joint"
     plots.plot_mse_curves(steps, curves, run_dir / "figures" / "skill.png",
                           title=f"State error of predicted frames over {clean.state_error['model'].shape[0]} episodes",
                           ylabel=f"{task} error read by the state probe (rad)", level=c.level)
@@ -382,7 +383,7 @@ def skill_headline_rows(summaries: dict, steps: Sequence[int] = (5, 10, 20)) -> 
     predictions with and without α on the state."""
     results = summaries
     clean = summaries["clean"]
-    unit = "angle" if clean["task"] == "pendulum" else "joint"
+    unit = "angle" if clean["task"].startswith("pendulum") else "joint"
     H = len(clean["model"]["mean"])
     st = [k for k in steps if k <= H]
     fmt = lambda s, key: " / ".join(f"{s[key][k - 1]:.3f}" for k in st)  # noqa: E731
