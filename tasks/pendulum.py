@@ -52,6 +52,9 @@ class PendulumTask(Task):
     Args:
         image_size: image side in pixels (64 in the paper).
         exploration_std: std of the exploration torque in N m (default: the torque half-range).
+        upright_share: share of random starts drawn near upright inside the recoverable set
+            (:meth:`balance_start`) instead of uniformly; e.g. ``lgssm collect pendulum
+            --option upright_share=0.5`` for data that covers balancing.
     """
 
     name = "pendulum"
@@ -62,7 +65,12 @@ class PendulumTask(Task):
     control_period = _SUBSTEPS * 0.02
     episode_length = 32
 
-    def __init__(self, image_size: int = 64, exploration_std: float | None = None, **options):
+    def __init__(self, image_size: int = 64, exploration_std: float | None = None,
+                 upright_share: float = 0.0, **options):
+        if not 0.0 <= upright_share <= 1.0:
+            raise ValueError(f"upright_share must be in [0, 1] (the share of random starts drawn "
+                             f"near upright, inside the recoverable set), got {upright_share}")
+        self._upright_share = float(upright_share)
         super().__init__(image_size, **options)
         from dm_control import suite
 
@@ -101,8 +109,14 @@ class PendulumTask(Task):
     def reset(self, seed: int | None = None, state: np.ndarray | None = None) -> None:
         if state is None:
             rng = np.random.default_rng(seed)
-            state = np.array([rng.uniform(-np.pi, np.pi),
-                              rng.uniform(-_MAX_INITIAL_SPEED, _MAX_INITIAL_SPEED)])
+            # a share of the starts near upright and slow, which random starts rarely visit (a
+            # balancing model needs them); no draw at all with the default 0, so seeds keep
+            # their starts
+            if self._upright_share > 0 and rng.uniform() < self._upright_share:
+                state = self.balance_start(rng)
+            else:
+                state = np.array([rng.uniform(-np.pi, np.pi),
+                                  rng.uniform(-_MAX_INITIAL_SPEED, _MAX_INITIAL_SPEED)])
         state = np.asarray(state, dtype=np.float64)
         if state.shape != (2,) or not np.all(np.isfinite(state)):
             raise ValueError(

@@ -170,3 +170,23 @@ def test_the_balance_task_starts_every_episode_inside_the_recoverable_set():
         task.close()
     with pytest.raises(ValueError, match="start_fraction"):
         TASKS.create("pendulum_balance", image_size=16, start_fraction=1.2)
+
+
+def test_upright_share_starts_that_share_of_episodes_near_upright_and_keeps_old_seeds():
+    plain = TASKS.create("pendulum", image_size=16)
+    mixed = TASKS.create("pendulum", image_size=16, upright_share=0.5)
+    try:
+        near = []
+        for seed in range(200):
+            mixed.reset(seed=seed)
+            near.append(mixed.recoverable(mixed.state()) and abs(mixed.state()[0]) <= 0.2)
+        assert 0.4 < np.mean(near) < 0.6
+        # the default draws exactly as before this option existed
+        plain.reset(seed=5)
+        rng = np.random.default_rng(5)
+        np.testing.assert_allclose(plain.state(), [rng.uniform(-np.pi, np.pi), rng.uniform(-3.0, 3.0)])
+    finally:
+        plain.close()
+        mixed.close()
+    with pytest.raises(ValueError, match="upright_share"):
+        TASKS.create("pendulum", image_size=16, upright_share=2.0)
