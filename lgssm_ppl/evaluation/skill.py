@@ -29,7 +29,7 @@ import numpy as np
 
 __all__ = ["PROBE_STATES", "TOLERANCES", "StateProbe", "SkillConfig", "SkillResult",
            "BASELINES", "TRIVIAL", "SKILL_CONDITIONS", "run_skill", "blow_ups", "skill_score",
-           "fit_probe", "pipeline_novelty", "skill_experiment", "skill_rows", "skill_headline_rows", "record_skill"]
+           "fit_probe", "skill_experiment", "skill_rows", "skill_headline_rows", "record_skill"]
 
 # Which entries of the logged /state a single frame shows (velocities need two frames), and
 # whether each is an angle to wrap.
@@ -260,9 +260,11 @@ def run_skill(model, episodes: Sequence, probe: StateProbe, mean_frame: np.ndarr
         "reconstruction": np.concatenate(recon_frames),
     }
     state_error, mse = {}, {}
+    constant = {"black", "mean frame"}  # one frame for every step: read its state once
     for name, f in frames.items():
         mse[name] = ((f - truth) ** 2).mean((-2, -1)).astype(np.float64)
-        state_error[name] = probe.error(probe(f), truth_states)
+        est = probe(f[:1, :1]) if name in constant else probe(f)
+        state_error[name] = probe.error(np.broadcast_to(est, (*truth.shape[:2], est.shape[-1])), truth_states)
     bu = {name: int(blow_ups(m, mse["black"]).sum()) for name, m in mse.items()}
     return SkillResult(c, state_error, mse, TOLERANCES[probe.task], bu, probe.task)
 
@@ -280,13 +282,6 @@ def fit_probe(train_episodes: Sequence, task: str, max_frames: int = 40_000):
     return StateProbe(frames, states, task, max_frames), frames.mean(0, dtype=np.float64) / 255.0
 
 
-def pipeline_novelty(model) -> str | None:
-    """:func:`lgssm_ppl.novelty.calibrated_plugin`: the plugin ``with α`` runs through."""
-    from lgssm_ppl.novelty import calibrated_plugin
-
-    return calibrated_plugin(model)
-
-
 def skill_experiment(model, L_train: float, train_episodes: Sequence, episodes: Sequence, task: str,
                      corruptions=((2, "noise"), (4, "obstruction")), options: dict | None = None,
                      config: SkillConfig = SkillConfig()) -> dict:
@@ -302,6 +297,7 @@ def skill_experiment(model, L_train: float, train_episodes: Sequence, episodes: 
         are scored on the same episodes.
     """
     from lgssm_ppl.evaluation.episodes import corrupt_frames
+    from lgssm_ppl.novelty import calibrated_plugin
 
     probe, mean_frame = fit_probe(train_episodes, task)
     which = {f - 1: k for f, k in corruptions}
@@ -309,7 +305,7 @@ def skill_experiment(model, L_train: float, train_episodes: Sequence, episodes: 
     return {
         "clean": run_skill(model, episodes, probe, mean_frame, config),
         "corrupted, with α": run_skill(model, episodes, probe, mean_frame, config, corrupt,
-                                       L_train, use_alpha=True, novelty=pipeline_novelty(model)),
+                                       L_train, use_alpha=True, novelty=calibrated_plugin(model)),
         "corrupted, without α": run_skill(model, episodes, probe, mean_frame, config, corrupt),
     }
 
