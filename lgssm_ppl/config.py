@@ -68,6 +68,7 @@ class ModelConfig:
     decoder: str = "conv"
     encoder_channels: tuple = (32, 64, 128, 256)
     decoder_channels: tuple = (128, 64, 32)
+    mlp_hidden: int = 64  # hidden width of the "mlp" encoder and decoder
     dynamics: str = "gru_filtered"  # DYNAMICS plugin: "gru_filtered", "gru_measurement", "constant"
     guide: str = "diag_normal"  # GUIDES plugin: "diag_normal", "delta"
     likelihood: str = "gaussian"  # LIKELIHOODS plugin: "gaussian", "laplace", "bernoulli"
@@ -92,7 +93,8 @@ class ModelConfig:
         from lgssm_ppl.precision import normalize_setting
 
         object.__setattr__(self, "conv_bf16", normalize_setting(self.conv_bf16))
-        for name in ("image_size", "channels", "z_dim", "a_dim", "num_bases", "rnn_hidden"):
+        for name in ("image_size", "channels", "z_dim", "a_dim", "num_bases", "rnn_hidden",
+                     "mlp_hidden"):
             _check(getattr(self, name) >= 1,
                    f"model.{name} must be a positive size (>= 1), got {getattr(self, name)}")
         _check(self.u_dim >= 0, f"model.u_dim must be >= 0, got {self.u_dim}")

@@ -309,13 +309,19 @@ def _pick(table: dict, kind: str, name: str):
 
 def build_encoder(name: str, config) -> nn.Module:
     """The encoder ``name`` ("conv" or "mlp") sized by a :class:`~lgssm_ppl.config.ModelConfig`."""
-    return _pick(ENCODERS, "encoder", name)(
-        config.a_dim, image_size=config.image_size, in_channels=config.channels,
-        channels=config.encoder_channels, bf16=config.conv_bf16)
+    cls = _pick(ENCODERS, "encoder", name)
+    if cls is MLPEncoder:
+        return cls(config.a_dim, image_size=config.image_size, in_channels=config.channels,
+                   hidden=config.mlp_hidden)
+    return cls(config.a_dim, image_size=config.image_size, in_channels=config.channels,
+               channels=config.encoder_channels, bf16=config.conv_bf16)
 
 
 def build_decoder(name: str, config) -> nn.Module:
     """The decoder ``name`` ("conv" or "mlp") sized by a :class:`~lgssm_ppl.config.ModelConfig`."""
-    return _pick(DECODERS, "decoder", name)(
-        config.a_dim, image_size=config.image_size, out_channels=config.channels,
-        channels=config.decoder_channels, bf16=config.conv_bf16)
+    cls = _pick(DECODERS, "decoder", name)
+    if cls is MLPDecoder:
+        return cls(config.a_dim, image_size=config.image_size, out_channels=config.channels,
+                   hidden=config.mlp_hidden)
+    return cls(config.a_dim, image_size=config.image_size, out_channels=config.channels,
+               channels=config.decoder_channels, bf16=config.conv_bf16)
