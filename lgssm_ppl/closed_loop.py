@@ -25,6 +25,7 @@ from lgssm_ppl.evaluation.control import control_costs, episode_summary, record_
 from lgssm_ppl.evaluation.episodes import load_episodes
 from lgssm_ppl.mcap_log import PLAN_TOPIC
 from lgssm_ppl.metrics import cost_spec
+from lgssm_ppl.plugins import observation_task
 
 __all__ = ["goal_state_for", "run_control", "run_control_experiment"]
 
@@ -34,22 +35,11 @@ def _load(ckpt: str | os.PathLike, task_name: str):
     ckpt = resolve_checkpoint(ckpt)
     model, meta = load_checkpoint(ckpt)
     trained_on = _checkpoint_task(meta)
-    if trained_on is not None and _observed_as(trained_on) != _observed_as(task_name):
+    if trained_on is not None and observation_task(trained_on) != observation_task(task_name):
         raise ValueError(f"checkpoint {os.fspath(ckpt)} was trained on task {trained_on!r}, not "
                          f"{task_name!r}; pass --task {trained_on} or another checkpoint")
     L_train = meta.get("L_train")
     return model, (None if L_train is None else float(L_train)), meta
-
-
-def _observed_as(task_name: str) -> str:
-    """The task whose frames and physics ``task_name`` shares (``pendulum_balance`` ->
-    ``pendulum``): a model trained on one serves the other."""
-    from lgssm_ppl.plugins import TASKS
-
-    try:
-        return getattr(TASKS.get(task_name), "observation_task", task_name)
-    except Exception:  # an unknown name: compared as it is; the task lookup reports it later
-        return task_name
 
 
 def _checkpoint_task(meta: dict) -> Optional[str]:

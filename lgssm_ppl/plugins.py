@@ -25,6 +25,7 @@ __all__ = [
     "NOVELTY",
     "TASKS",
     "REGISTRIES",
+    "observation_task",
 ]
 
 
@@ -132,3 +133,13 @@ REGISTRIES = {
     "novelty": NOVELTY,
     "task": TASKS,
 }
+
+
+def observation_task(task_name: str) -> str:
+    """The task whose frames and physics ``task_name`` shares (``pendulum_balance`` ->
+    ``pendulum``): a model trained on one serves the other. An unknown name is returned as it
+    is (the task lookup reports it where the task is built)."""
+    try:
+        return getattr(TASKS.get(task_name), "observation_task", task_name)
+    except Exception:
+        return task_name

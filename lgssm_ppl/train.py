@@ -42,7 +42,7 @@ from lgssm_ppl.checkpoint import (CHECKPOINT_NAME, calibrate, calibration_set, d
                                   load_checkpoint, load_model_state, measure_L_train,
                                   read_checkpoint, require_resumable, save_checkpoint,
                                   set_rng_state)
-from lgssm_ppl.config import RESUMABLE_KEYS, RunConfig, diff_configs
+from lgssm_ppl.config import RESUMABLE_KEYS, ModelConfig, RunConfig, diff_configs
 from lgssm_ppl.dataset import collate, episode_files, stack_windows
 
 __all__ = [
@@ -392,7 +392,7 @@ def _lock_path(out: Path) -> Path:
 
 def train_model(config: RunConfig, data_dir: str | os.PathLike | None = None,
           out_dir: str | os.PathLike | None = None, *, resume: bool = False, device: str = "cpu",
-          progress: bool = True) -> dict[str, Any]:
+          progress: bool = True, init_from: str | os.PathLike | None = None) -> dict[str, Any]:
     """Train ``config`` with Pyro SVI; collect the episodes first if ``data_dir`` has none.
 
     Runs unchanged under ``torchrun --nproc_per_node N`` (DistributedDataParallel; gloo on CPU,
@@ -410,6 +410,10 @@ def train_model(config: RunConfig, data_dir: str | os.PathLike | None = None,
             an error (nothing is overwritten by accident).
         device: ``"cpu"`` or ``"cuda"``.
         progress: show the tqdm bar (rank 0 only).
+        init_from: fine-tune: start from the weights of this checkpoint (a path, or a shipped
+            pretrained name such as ``"pendulum"``) instead of a fresh initialisation. Its model
+            config must equal ``config.model`` (a ``ValueError`` names what differs); the
+            optimiser, the step count and the schedules start afresh. Not with ``resume``.
 
     The run directory belongs to one run at a time (a lock, held by rank 0): a second
     ``train_model`` into it is a ``ValueError``. Resuming a run that has reached
@@ -424,11 +428,30 @@ def train_model(config: RunConfig, data_dir: str | os.PathLike | None = None,
     # torchrun's rank is known before its process group is joined
     owner = _own_run_directory(out) if int(os.environ.get("RANK", "0")) == 0 else contextlib.nullcontext()
     with owner:
-        return _train(config, data_dir, out, resume=resume, device=device, progress=progress)
+        return _train(config, data_dir, out, resume=resume, device=device, progress=progress,
+                      init_from=init_from)
+
+
+def _init_weights(model: nn.Module, config: RunConfig, ref, device) -> None:
+    """Load the weights of checkpoint ``ref`` into ``model`` (fine-tuning, ``--init``)."""
+    from lgssm_ppl.checkpoint import resolve_checkpoint
+
+    path = resolve_checkpoint(ref)
+    saved = read_checkpoint(path, map_location=device)
+    mine = config.model.to_dict()
+    theirs = ModelConfig.from_dict(saved["config"]["model"]).to_dict()
+    # conv_bf16 is how the nets run, not what they are
+    diff = {k: (theirs.get(k), v) for k, v in mine.items()
+            if k != "conv_bf16" and theirs.get(k) != v}
+    if diff:
+        lines = ", ".join(f"model.{k}: checkpoint {a!r} vs recipe {b!r}" for k, (a, b) in diff.items())
+        raise ValueError(f"--init {path}: its model differs from the recipe's ({lines}); use a "
+                         "recipe with the checkpoint's model settings")
+    load_model_state(model, saved["model"], path)
 
 
 def _train(config: RunConfig, data_dir, out: Path, *, resume: bool, device: str,
-           progress: bool) -> dict[str, Any]:
+           progress: bool, init_from=None) -> dict[str, Any]:
     from tqdm.auto import tqdm
 
     from lgssm_ppl.model import LatentDynamicsModel
@@ -462,6 +485,11 @@ def _train(config: RunConfig, data_dir, out: Path, *, resume: bool, device: str,
         from lgssm_ppl.precision import describe
 
         print(f"lgssm train: {describe(conv)}", file=sys.stderr)
+    if init_from is not None:
+        if resume:
+            raise ValueError("--init starts a new run from a checkpoint's weights and --resume "
+                             "continues a run: pass one of them")
+        _init_weights(model, config, init_from, proc.device)
     optimizer = torch.optim.Adam(model.parameters(), lr=t.lr)
     step, saved = 0, None
     if resume:
@@ -497,7 +525,8 @@ def _train(config: RunConfig, data_dir, out: Path, *, resume: bool, device: str,
         elif curves_path.exists():
             curves_path.unlink()  # a run that died before its first checkpoint left nothing to keep
         _append_record(curves_path, {"split": "meta", "step": step, "config": config.to_dict(),
-                                     "world_size": proc.world_size, "resumed": resume})
+                                     "world_size": proc.world_size, "resumed": resume,
+                                     "init_from": None if init_from is None else str(init_from)})
 
     loss_module = ELBOLoss(model)
     if proc.distributed:

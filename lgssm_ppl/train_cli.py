@@ -27,7 +27,7 @@ def _run_train(args: argparse.Namespace) -> int:
     config = load_recipe(args.recipe, args.overrides)
     try:
         summary = train_model(config, args.data, args.out, resume=args.resume, device=args.device,
-                        progress=not args.no_progress)
+                        progress=not args.no_progress, init_from=args.init)
     finally:
         if torch_dist.is_initialized():
             torch_dist.destroy_process_group()
@@ -73,6 +73,9 @@ def add_cli(subparsers) -> None:
                    "collected first when it holds no episodes")
     p.add_argument("--out", default=None, help="run directory (default logs/<recipe name>)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
+    p.add_argument("--init", default=None, metavar="CKPT",
+                   help="fine-tune: start from the weights of CKPT (a path or a pretrained name, "
+                   "e.g. pendulum) with a fresh optimiser; its model config must be the recipe's")
     p.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_run_train)

@@ -203,10 +203,12 @@ def _probe_episodes(probe_data, root: Path, files: Sequence[Path], chosen: Seque
 
 
 def _check_episodes(episodes: Sequence, run_config, ckpt) -> None:
+    from lgssm_ppl.plugins import observation_task
+
     m = run_config.model
     for ep in episodes:
         task = ep.metadata.get("task")
-        if task != run_config.data.task:
+        if task is None or observation_task(task) != observation_task(run_config.data.task):
             raise ValueError(f"{ep.path} is a {task!r} episode but {ckpt} was trained on "
                              f"{run_config.data.task!r}; pass --data with {run_config.data.task!r} episodes")
         if tuple(ep.images.shape[1:]) != (m.image_size, m.image_size) or ep.actions.shape[-1] != m.u_dim:
