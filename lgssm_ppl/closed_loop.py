@@ -119,8 +119,8 @@ def _run_one(task, recorder: _Recorder, goal: np.ndarray, goal_frames: int, step
 
 def run_control(ckpt: str | os.PathLike, task_name: str, out_dir: str | os.PathLike,
                 episodes: Optional[int] = None, steps: int = DEFAULT_STEPS, seed: int = 0,
-                goal=None, corruption=None, use_alpha: bool = True, history: int = 1,
-                cost: str = DEFAULT_COST,
+                goal=None, corruption=None, use_alpha: bool = True,
+                history: Optional[int] = None, cost: str = DEFAULT_COST,
                 goal_frames: int = DEFAULT_GOAL_FRAMES, mpc_overrides: Optional[dict] = None,
                 task_options: Optional[dict] = None, progress: bool = True,
                 offset_free: float = 0.0) -> list[dict]:
@@ -129,6 +129,9 @@ def run_control(ckpt: str | os.PathLike, task_name: str, out_dir: str | os.PathL
     Episode ``i`` has seed ``seed + i`` (corruption schedule; random start for tasks without
     ``start_configurations()``) and, where the task has them, starts from start configuration
     ``i mod 6`` (section IV-B).
+
+    ``history`` (frames filtered before the first plan) defaults to the task's free lead-in
+    frames plus one (``pendulum_balance``: 4, so the first plan sees motion), else 1.
 
     Returns:
         one row per episode: ``path, start, cost`` (tracking cost), ``final_error``
@@ -139,6 +142,7 @@ def run_control(ckpt: str | os.PathLike, task_name: str, out_dir: str | os.PathL
     from lgssm_ppl.plugins import TASKS
     from lgssm_ppl.rollout import episode_path
 
+    ckpt = resolve_checkpoint(ckpt)  # a path, or a shipped model's name
     model, L_train, _ = _load(ckpt, task_name)
     ckpt_hash = file_sha256(ckpt)
     task = TASKS.create(task_name, image_size=model.config.image_size, **(task_options or {}))
@@ -149,6 +153,8 @@ def run_control(ckpt: str | os.PathLike, task_name: str, out_dir: str | os.PathL
         if episodes < 1 or steps < 1:
             raise ValueError(f"need episodes >= 1 and steps >= 1, got {episodes} and {steps}")
         goal = goal_state_for(task, goal)
+        if history is None:
+            history = int(getattr(task, "lead_in_frames", 0)) + 1
         policy = MPCPolicy(model, L_train, mpc_config_for(task, **(mpc_overrides or {})),
                            use_alpha=use_alpha, history=history, cost=cost,
                            offset_free=offset_free)
@@ -172,7 +178,8 @@ def run_control_experiment(ckpt: str | os.PathLike, task: str = "ur10",
                            occlusion_classes: Sequence[tuple[int, int]] = DEFAULT_CLASSES,
                            repeats: int = 5, out_dir: str | os.PathLike = "logs/control_experiment",
                            seed: int = 0, steps: int = DEFAULT_STEPS, goal=None,
-                           kind: str = "obstruction", history: int = 1, cost: str = DEFAULT_COST,
+                           kind: str = "obstruction", history: Optional[int] = None,
+                           cost: str = DEFAULT_COST,
                            goal_frames: int = DEFAULT_GOAL_FRAMES,
                            mpc_overrides: Optional[dict] = None, progress: bool = True,
                            offset_free: float = 0.0) -> list[dict]:
@@ -202,6 +209,7 @@ def run_control_experiment(ckpt: str | os.PathLike, task: str = "ur10",
 
     if repeats < 1:
         raise ValueError(f"repeats: expected >= 1, got {repeats}")
+    ckpt = resolve_checkpoint(ckpt)
     model, L_train, _ = _load(ckpt, task)
     if L_train is None:
         raise ValueError(f"checkpoint {os.fspath(ckpt)} has no alpha calibration (L_train); the "
@@ -216,6 +224,8 @@ def run_control_experiment(ckpt: str | os.PathLike, task: str = "ur10",
             raise ValueError(f"trials: expected start states (N, {len(env.state_names)}), got "
                              f"{trials.shape}")
         goal = goal_state_for(env, goal)
+        if history is None:  # as run_control
+            history = int(getattr(env, "lead_in_frames", 0)) + 1
         config = mpc_config_for(env, **(mpc_overrides or {}))
         recorders = {flag: _Recorder(MPCPolicy(model, L_train, config, use_alpha=flag,
                                                history=history, cost=cost,

@@ -166,8 +166,9 @@ def add_cli(subparsers) -> None:
                         "in (0, 1], each frame's also by its alpha) to the plan's model, so a "
                         "drift the model predicts at rest is not steered against (default 0: "
                         "off, the paper's controller)")
-    p.add_argument("--history", type=int, default=1,
-                   help="frames filtered before the first plan, T_i (default 1)")
+    p.add_argument("--history", type=int, default=None,
+                   help="frames filtered before the first plan, T_i (default 1; for "
+                        "pendulum_balance its 3 free lead-in frames + 1)")
     p.add_argument("--goal-frames", type=int, default=DEFAULT_GOAL_FRAMES,
                    help=f"goal images filtered for the goal latent, T_g (default "
                         f"{DEFAULT_GOAL_FRAMES})")

@@ -98,6 +98,19 @@ class MPCConfig:
             default: the tolerances above are already accurate, and OSQP 1.x prints a line on
             stdout, whatever ``verbose`` says, whenever it finds no active bound to polish on.
         solver_max_iter: OSQP's own iteration cap for one QP.
+        line_search: re-linearise to convergence on the model's own eq.-14 cost instead of
+            the damped fixed-point iteration: each round's QP solution ``v`` gives a direction
+            ``v - u``; the step ``u + beta (v - u)`` with the largest ``beta`` in 1, 1/2, ...,
+            ``1/2^ls_steps`` that lowers the cost of the model's rollout under it (one
+            ``linearize`` call per trial) is taken. The plan has converged when the step is below
+            ``tol``, the cost falls by less than ``cost_rtol`` (relative), or no trial step lowers
+            it (a stationary plan of the model's cost); ``max_iters`` is only a safety cap.
+        initial_plans: plans the search starts from, the cheapest (by the model's cost) kept:
+            the warm start (the previous plan shifted), then zero control, full control at either
+            bound, and bang-bang switches between the bounds at mid-horizon (up to 6). With
+            ``line_search`` only; 1 is the warm start alone.
+        ls_steps: halvings of ``beta`` tried per round (``line_search``).
+        cost_rtol: relative cost decrease below which a ``line_search`` plan has converged.
     """
 
     horizon: int = 9
@@ -114,15 +127,22 @@ class MPCConfig:
     eps_rel: float = 1e-7
     polish: bool = False
     solver_max_iter: int = 4000
+    line_search: bool = False
+    initial_plans: int = 1
+    ls_steps: int = 5
+    cost_rtol: float = 1e-6
 
     def __post_init__(self):
         for name in ("Q_mpc", "R_mpc", "u_min", "u_max"):
             object.__setattr__(self, name, _freeze(getattr(self, name)))
-        for name in ("horizon", "max_iters", "action_repeat", "solver_max_iter"):
+        for name in ("horizon", "max_iters", "action_repeat", "solver_max_iter", "ls_steps"):
             value = getattr(self, name)
             if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"MPCConfig.{name} must be an integer >= 1, got {value!r}")
-        for name in ("tol", "eps_abs", "eps_rel"):
+        if not isinstance(self.initial_plans, (int, np.integer)) or not 1 <= self.initial_plans <= 6:
+            raise ValueError(f"MPCConfig.initial_plans must be an integer in [1, 6], got "
+                             f"{self.initial_plans!r}")
+        for name in ("tol", "eps_abs", "eps_rel", "cost_rtol"):
             value = getattr(self, name)
             if not np.isfinite(value) or value <= 0:
                 raise ValueError(f"MPCConfig.{name} must be a positive number, got {value!r}")
@@ -163,9 +183,11 @@ class Plan(NamedTuple):
         u: ``(T, Du)`` planned controls; ``u[0]`` is applied (for ``action_repeat`` env steps).
         z: ``(T+1, Dz)`` predicted latents at plan-step resolution, ``z[0] = z0``.
         cost: eq. 14 at ``u`` under the last linearisation.
-        converged: ``max |Δu| < tol`` was reached.
-        iterations: number of QP solves (= calls of ``linearize``).
-        reason: ``"converged"`` or ``"max_iters"``.
+        converged: the plan settled (``reason`` other than ``"max_iters"``).
+        iterations: number of QP solves.
+        reason: ``"converged"`` (``max |Δu| < tol``, or with ``line_search`` a relative cost
+            decrease below ``cost_rtol``), ``"stationary"`` (``line_search``: no trial step
+            lowered the model's cost) or ``"max_iters"``.
         delta_u: ``max |Δu|`` after each solve (against the plan it was linearised around).
         statuses: solver status of each solve.
         solve_times_s: wall time of each solve.
@@ -647,6 +669,8 @@ class LatentMPC:
         else:
             u = np.zeros((T, m))
         u = np.clip(u, self.lo, self.hi)
+        if cfg.line_search:
+            return self._plan_line_search(z0, z_goal, linearize, u, offset, t0)
         deltas, statuses, times, iters = [], [], [], []
         lin_time = 0.0
         converged = False
@@ -685,4 +709,76 @@ class LatentMPC:
             reason="converged" if converged else "max_iters", delta_u=tuple(deltas),
             statuses=tuple(statuses), solve_times_s=tuple(times), solver_iters=tuple(iters),
             linearize_time_s=lin_time, total_time_s=time.perf_counter() - t0,
+        )
+
+    def _initial_plans(self, u_warm: np.ndarray) -> list[np.ndarray]:
+        """The candidates of ``config.initial_plans``: warm start, zero, either bound, and the
+        two bang-bang switches at mid-horizon (bounds clipped to finite values)."""
+        T = self.config.horizon
+        lo = np.where(np.isfinite(self.lo), self.lo, -1.0)
+        hi = np.where(np.isfinite(self.hi), self.hi, 1.0)
+        half = np.arange(T)[:, None] < (T + 1) // 2
+        plans = [u_warm, np.zeros_like(u_warm), np.broadcast_to(hi, u_warm.shape),
+                 np.broadcast_to(lo, u_warm.shape), np.where(half, hi, lo), np.where(half, lo, hi)]
+        return [np.clip(p, self.lo, self.hi).astype(np.float64)
+                for p in plans[:self.config.initial_plans]]
+
+    def _plan_line_search(self, z0, z_goal, linearize: Linearize, u_warm, offset, t0) -> Plan:
+        """:meth:`plan` with ``config.line_search`` (see :class:`MPCConfig`)."""
+        cfg = self.config
+        T, r = cfg.horizon, cfg.action_repeat
+        lin_time = [0.0]
+
+        def model_cost(u: np.ndarray):
+            # the model's own cost of u: its matrices along u, rolled out (the same mean
+            # trajectory the model predicts), so cost(u) is the nonlinear eq. 14
+            t_lin = time.perf_counter()
+            A, B = linearize(z0.copy(), np.repeat(u, r, axis=0))
+            lin_time[0] += time.perf_counter() - t_lin
+            A, B = _check_dynamics(A, B, T * r, self.n, self.m, "linearize() returned")
+            off = None if offset is None else compose_offset(A, offset, r)
+            if r > 1:
+                A, B = compose_action_repeat(A, B, r)
+            z = _rollout(z0, A, B, u, off)
+            return _cost(z, u, z_goal, self.Q, self.R), z, (A, B, off)
+
+        scored = [(u0, *model_cost(u0)) for u0 in self._initial_plans(u_warm)]
+        u, cost, z, (A, B, off) = min(scored, key=lambda c: c[1])
+        deltas, statuses, times, iters = [], [], [], []
+        reason = "max_iters"
+        for _ in range(cfg.max_iters):
+            t_solve = time.perf_counter()
+            sol = self._solve(_Problem(z0, z_goal, A, B, self.Q, self.R, self.lo, self.hi, off),
+                              u, t_solve)
+            statuses.append(sol.status)
+            times.append(sol.solve_time_s)
+            iters.append(sol.solver_iters)
+            direction = sol.u - u
+            deltas.append(float(np.max(np.abs(direction))))
+            if deltas[-1] < cfg.tol:
+                reason = "converged"
+                break
+            beta, step = 1.0, None
+            for _ in range(cfg.ls_steps + 1):
+                # a convex combination of two points in the box stays in the box
+                trial = u + beta * direction
+                c, zt, lin = model_cost(trial)
+                if c < cost:
+                    step = (trial, c, zt, lin)
+                    break
+                beta *= 0.5
+            if step is None:
+                reason = "stationary"
+                break
+            decrease = cost - step[1]
+            u, cost, z, (A, B, off) = step
+            if decrease <= cfg.cost_rtol * max(abs(cost), 1e-12):
+                reason = "converged"
+                break
+        self._last_u = u
+        return Plan(
+            u=u, z=z, cost=cost, converged=reason != "max_iters", iterations=len(deltas),
+            reason=reason, delta_u=tuple(deltas), statuses=tuple(statuses),
+            solve_times_s=tuple(times), solver_iters=tuple(iters),
+            linearize_time_s=lin_time[0], total_time_s=time.perf_counter() - t0,
         )

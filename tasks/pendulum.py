@@ -225,23 +225,67 @@ class PendulumBalanceTask(PendulumTask):
         image_size, exploration_std: as :class:`PendulumTask`.
         start_fraction: the share of ``s_max`` a start's unstable mode may use (0.8).
         max_angle: the largest start angle off upright, in rad (0.2).
+        lead_in: frames the pendulum swings free (zero torque) before the drawn state is
+            reached (3). A controller sees motion only across frames, as PC3's and PCC's stacked
+            frames show it; without a lead-in it must act at frame 0 without knowing the speed,
+            and one wrong push takes a start at 0.8 ``s_max`` outside the recoverable set. The
+            episode starts at the state that reaches the drawn one after ``lead_in`` free frames
+            (solved on the simulator); ``lgssm control`` then plans first at frame ``lead_in``,
+            and judges the start there.
     """
 
     name = "pendulum_balance"
     episode_length = 100
 
     def __init__(self, image_size: int = 64, exploration_std: float | None = None,
-                 start_fraction: float = 0.8, max_angle: float = 0.2, **options):
+                 start_fraction: float = 0.8, max_angle: float = 0.2, lead_in: int = 3,
+                 **options):
         if not 0.0 < start_fraction < 1.0:
             raise ValueError(f"start_fraction must be in (0, 1), got {start_fraction}")
         if not 0.0 < max_angle <= 0.3:
             raise ValueError(f"max_angle must be in (0, 0.3] rad (the linearisation holds near "
                              f"upright), got {max_angle}")
+        if not (isinstance(lead_in, (int, np.integer)) and not isinstance(lead_in, bool)
+                and 0 <= lead_in <= 10):
+            raise ValueError(f"lead_in must be an integer in [0, 10] (free frames before the drawn "
+                             f"start), got {lead_in!r}")
         self._start_fraction, self._max_angle = float(start_fraction), float(max_angle)
+        self.lead_in_frames = int(lead_in)
         super().__init__(image_size, exploration_std, **options)
 
     def reset(self, seed: int | None = None, state: np.ndarray | None = None) -> None:
+        """A random start (``state=None``): the state that reaches a drawn recoverable state
+        after ``lead_in`` free frames; an explicit ``state`` is used as it is."""
         if state is None and getattr(self, "_start_fraction", None) is not None:
-            state = self.balance_start(np.random.default_rng(seed), self._start_fraction,
-                                       self._max_angle)
+            target = self.balance_start(np.random.default_rng(seed), self._start_fraction,
+                                        self._max_angle)
+            state = self.lead_in_state(target)
         super().reset(seed=seed, state=state)
+
+    def free_frames(self, state, frames: int) -> np.ndarray:
+        """The state after ``frames`` frames at zero torque from ``state`` (the simulator's)."""
+        PendulumTask.reset(self, state=np.asarray(state, dtype=np.float64))
+        for _ in range(frames):
+            self.step(np.zeros(1))
+        return self.state()
+
+    def lead_in_state(self, target, frames: int | None = None) -> np.ndarray:
+        """The state from which ``frames`` (default ``lead_in``) free frames reach ``target``:
+        Newton's method on the simulator's own frame map (converges to ~1e-10 in a few
+        iterations near upright, where the map is nearly linear)."""
+        frames = self.lead_in_frames if frames is None else int(frames)
+        target = np.asarray(target, dtype=np.float64)
+        x = target.copy()
+        if frames == 0:
+            return x
+        eps = 1e-6
+        for _ in range(20):
+            r = self.free_frames(x, frames) - target
+            if np.max(np.abs(r)) < 1e-10:
+                break
+            J = np.column_stack([(self.free_frames(x + eps * e, frames) - target - r) / eps
+                                 for e in np.eye(2)])
+            x = x - np.linalg.solve(J, r)
+        else:
+            raise RuntimeError(f"lead-in state for {target.tolist()} did not converge")
+        return x

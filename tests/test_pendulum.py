@@ -157,9 +157,17 @@ def test_the_balance_task_starts_every_episode_inside_the_recoverable_set():
     task = TASKS.create("pendulum_balance", image_size=16)
     try:
         assert task.observation_task == TASKS.get("pendulum").observation_task == "pendulum"
+        assert task.lead_in_frames == 3
         for seed in range(20):
             task.reset(seed=seed)
+            start = task.state()
+            # the drawn state is reached after the free lead-in frames, by the simulator itself
+            for _ in range(task.lead_in_frames):
+                task.step(np.zeros(1))
             assert task.recoverable(task.state()) and abs(task.state()[0]) <= 0.2
+            assert not np.allclose(start, task.state())
+        np.testing.assert_allclose(task.free_frames(task.lead_in_state([0.1, -0.3], 5), 5),
+                                   [0.1, -0.3], atol=1e-9)
         task.reset(seed=3)
         first = task.state()
         task.reset(seed=3)
@@ -170,6 +178,14 @@ def test_the_balance_task_starts_every_episode_inside_the_recoverable_set():
         task.close()
     with pytest.raises(ValueError, match="start_fraction"):
         TASKS.create("pendulum_balance", image_size=16, start_fraction=1.2)
+    with pytest.raises(ValueError, match="lead_in"):
+        TASKS.create("pendulum_balance", image_size=16, lead_in=-1)
+    none = TASKS.create("pendulum_balance", image_size=16, lead_in=0)
+    try:
+        none.reset(seed=4)
+        assert none.recoverable(none.state()) and abs(none.state()[0]) <= 0.2
+    finally:
+        none.close()
 
 
 def test_upright_share_starts_that_share_of_episodes_near_upright_and_keeps_old_seeds():

@@ -39,6 +39,7 @@ def episode_summary(rollout, task, goal: np.ndarray, plans: Sequence[dict]) -> d
     the goal, and the plans' convergence and median step time (``plans``: its ``/mpc/plan``
     payloads)."""
     dims, periodic = cost_spec(task.name, task.state_names)
+    lead_in = int(getattr(task, "lead_in_frames", 0))
     converged = [p["converged"] for p in plans]
     states = np.asarray(rollout.states)
     # per-frame distances ||q_g - q_k||, as tracking_cost measures them
@@ -58,9 +59,23 @@ def episode_summary(rollout, task, goal: np.ndarray, plans: Sequence[dict]) -> d
         float("nan"),
         # balancing upright from a start no bounded torque can recover is infeasible, not a
         # controller's failure (tasks that can tell: the pendulum; None elsewhere)
-        "start_recoverable": (bool(task.recoverable(states[0]))
+        # judged where control starts: after the task's free lead-in frames, if any
+        "start_recoverable": (bool(task.recoverable(states[min(lead_in, len(states) - 1)]))
                               if hasattr(task, "recoverable") and np.allclose(goal, 0.0) else None),
+        **(_balance_row(states, lead_in) if "angle" in task.state_names and np.allclose(goal, 0.0)
+           else {}),
     }
+
+
+def _balance_row(states: np.ndarray, lead_in: int) -> dict:
+    """Upright balance measures of a pendulum episode (the anchors' and dm-control's): the
+    share of frames with |theta| <= pi/6 (PC3/PCC) and within 8 degrees, dm-control's reward
+    (1 per frame within 8 degrees, summed), and whether the pole fell (|theta| > pi/2 after
+    the lead-in)."""
+    theta = np.abs(np.asarray(states)[:, 0])
+    within8 = theta <= np.radians(8.0)
+    return {"upright_pi6": float((theta <= np.pi / 6).mean()), "upright_8deg": float(within8.mean()),
+            "reward": float(within8.sum()), "fell": bool((theta[lead_in:] > np.pi / 2).any())}
 
 
 def control_costs(episodes: Sequence) -> dict:
