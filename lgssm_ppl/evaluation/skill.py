@@ -381,7 +381,7 @@ def skill_headline_rows(summaries: dict, steps: Sequence[int] = (5, 10, 20)) -> 
     clean = summaries["clean"]
     unit = "angle" if clean["task"].startswith("pendulum") else "joint"
     H = len(clean["model"]["mean"])
-    st = [k for k in steps if k <= H]
+    st = sorted({k for k in steps if k <= H} | {H})  # the last predicted step always (UR10: 9)
     fmt = lambda s, key: " / ".join(f"{s[key][k - 1]:.3f}" for k in st)  # noqa: E731
     ci = lambda s: " / ".join(f"[{s['mean_low'][k - 1]:.3f}, {s['mean_high'][k - 1]:.3f}]" for k in st)  # noqa: E731
     at = "/".join(map(str, st))
