@@ -5,6 +5,7 @@ import importlib
 import json
 import shutil
 
+import numpy as np
 import pytest
 import torch
 
@@ -110,3 +111,22 @@ def test_evaluate_rejects_bad_inputs_in_one_line(run, tmp_path, capsys):
         run["ckpt"], "--data", tmp_path / "few", "--out", tmp_path / "o")
     assert "have the 34 frames the prediction needs" in error(
         run["ckpt"], "--horizon", "30", "--out", tmp_path / "o")
+
+
+def test_episodes_of_a_task_with_the_same_observations_are_accepted():
+    from types import SimpleNamespace
+
+    from lgssm_ppl.config import load_recipe
+    from lgssm_ppl.evaluation.evaluate import _check_episodes
+
+    config = load_recipe("pendulum_cpu")
+
+    def episode(task, size=32):
+        return SimpleNamespace(path=f"{task}.mcap", metadata={"task": task},
+                               images=np.zeros((4, size, size), np.uint8), actions=np.zeros((3, 1)))
+
+    _check_episodes([episode("pendulum"), episode("pendulum_balance")], config, "ckpt")
+    with pytest.raises(ValueError, match="'ur10' episode"):
+        _check_episodes([episode("ur10")], config, "ckpt")
+    with pytest.raises(ValueError, match="expects 32x32"):
+        _check_episodes([episode("pendulum_balance", 16)], config, "ckpt")

@@ -107,3 +107,15 @@ def test_mlp_pair_shapes():
 def test_check_images(x, match):
     with pytest.raises(ValueError, match=match):
         check_images(x, 1, 64)
+
+
+def test_mlp_hidden_sets_the_width_of_the_mlp_nets():
+    from lgssm_ppl.config import ModelConfig
+    from lgssm_ppl.networks import build_decoder, build_encoder
+
+    c = ModelConfig(image_size=16, encoder="mlp", decoder="mlp", mlp_hidden=48)
+    enc, dec = build_encoder("mlp", c), build_decoder("mlp", c)
+    assert enc.net[1].out_features == 48 and dec.net[0].out_features == 48
+    assert build_encoder("mlp", ModelConfig(image_size=16)).net[1].out_features == 64  # default
+    with pytest.raises(ValueError, match="mlp_hidden"):
+        ModelConfig(mlp_hidden=0)

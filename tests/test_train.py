@@ -278,3 +278,23 @@ def test_calibrate_refuses_episodes_of_another_task(straight, tmp_path, capsys):
     assert cli_main(["calibrate", str(path), "--data", str(tmp_path / "ur10"), "--no-progress"]) == 2
     assert "task 'ur10' (checkpoint: 'pendulum')" in capsys.readouterr().err
     assert path.read_bytes() == before
+
+
+def test_init_fine_tunes_from_a_checkpoints_weights(straight, tmp_path):
+    src = straight["out"] / "checkpoint.pt"
+    source = read_checkpoint(src)["model"]
+    # a step of Adam at lr 1e-9 moves each weight by ~1e-9: the run starts from the source's
+    tuned = train_model(CONFIG.override("train.max_steps=1", "train.lr=1e-9"), straight["data"],
+                        tmp_path / "tuned", progress=False, init_from=src)
+    assert tuned["step"] == 1  # a new run: its own step count
+    weights = read_checkpoint(tmp_path / "tuned" / "checkpoint.pt")["model"]
+    fresh = LatentDynamicsModel(CONFIG.model).state_dict()
+    for k, v in source.items():
+        assert (weights[k] - v).abs().max() < 1e-6, k
+    assert max(float((fresh[k] - v).abs().max()) for k, v in source.items()) > 1e-2
+    with pytest.raises(ValueError, match=r"--init .*model\.z_dim: checkpoint 3 vs recipe 4"):
+        train_model(CONFIG.override("model.z_dim=4"), straight["data"], tmp_path / "other",
+                    progress=False, init_from=src)
+    with pytest.raises(ValueError, match="pass one of them"):
+        train_model(CONFIG, straight["data"], tmp_path / "tuned", resume=True, progress=False,
+                    init_from=src)
