@@ -92,3 +92,22 @@ def test_the_shipped_pendulum_model_predicts_the_angle(tmp_path):
     s = run_skill(model, eps, probe, np.stack(frames).mean(0) / 255.0,
                   SkillConfig(n_init=4, horizon=20, n_boot=200)).summary()
     assert s["model"]["median"][9] < 0.3 and s["model"]["mean"][9] < 0.5 * s["last frame"]["mean"][9]
+
+
+def test_control_takes_a_shipped_model_by_name_and_reports_balance(tmp_path):
+    """run_control resolves a pretrained name; pendulum_balance plans first after its free
+    lead-in frames and its rows carry the balance measures."""
+    import numpy as np
+
+    from lgssm_ppl.closed_loop import run_control
+    from lgssm_ppl.mcap_log import read_episode
+
+    rows = run_control("pendulum", "pendulum_balance", tmp_path, episodes=1, steps=6,
+                       progress=False)
+    row = rows[0]
+    assert {"upright_pi6", "upright_8deg", "reward", "fell", "start_recoverable"} <= row.keys()
+    assert row["start_recoverable"] is True and 0.0 <= row["upright_8deg"] <= row["upright_pi6"] <= 1.0
+    ep = read_episode(row["path"])
+    assert ep.metadata["history"] == 4
+    assert row["plans"] == 3  # frames 3..5 plan; 0..2 are the lead-in at zero torque
+    np.testing.assert_array_equal(ep.actions[:3], 0.0)
