@@ -57,6 +57,10 @@ def test_every_kind_and_plugin_side_by_side():
         a_drop = model.filter_images(dropped, uv, novelty="innovation")[1].numpy()
     row = r.rows[1]
     assert row["auc"] == roc_auc(a_clean.ravel(), a_drop[:, [1, 3]].ravel())
+    # a dropped frame is all black: it differs from its clean frame where the dot was
+    changed = (dropped[:, [1, 3]] != clean[:, [1, 3]]).flatten(2).any(-1).numpy()
+    assert row["changed"] == pytest.approx(changed.mean())
+    assert row["auc_changed"] == roc_auc(a_clean.ravel(), a_drop[:, [1, 3]][changed])
     assert row["alpha_clean"] == pytest.approx(float(a_clean.astype(np.float64).mean()), rel=1e-6)
     # without alpha the prediction does not depend on the plugin
     assert r.rows[0]["err_plain"] == r.rows[1]["err_plain"]

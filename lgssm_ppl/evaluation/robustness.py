@@ -46,7 +46,9 @@ class RobustnessResult:
     frames), ``alpha_corrupt`` (mean α of corrupted frames), ``err_alpha``, ``err_plain``,
     ``err_clean`` (mean state error at the last step: with α on corrupted frames, without α on
     corrupted frames, with α on clean frames), ``diff`` and ``diff_ci`` (paired with - without),
-    ``blow_ups`` (with α) and ``blow_ups_plain``; ``clean``: per plugin, the clean run's
+    ``blow_ups`` (with α) and ``blow_ups_plain``, ``changed`` (share of corrupted frames that
+    differ from their clean frame in any pixel; the others are undetectable in principle) and
+    ``auc_changed`` (the AUC over the changed ones); ``clean``: per plugin, the clean run's
     ``alpha_clean``, ``err_alpha`` and ``err_plain``."""
 
     config: RobustnessConfig
@@ -136,12 +138,19 @@ def robustness(model, train_episodes: Sequence, episodes: Sequence, task: str,
         plain, bu_plain = final_step(run_skill(model, episodes, probe, mean_frame, sc, corrupt,
                                                novelty=plugins[0], use_alpha=False))
         at = list(c.corrupt_at)
+        # a corrupted frame equal to its clean one, pixel for pixel (a black occluder on the
+        # black background, dead rows where the pole is not), changes nothing any model could
+        # see: undetectable in principle. The AUC over the frames that did change is kept too.
+        changed = (inputs[:, at] != clean[:, at]).any((-2, -1))
         for p in plugins:
             alpha = _alphas(model, inputs, u, p, c.batch_size)
             err, bu = final_step(run_skill(model, episodes, probe, mean_frame, sc, corrupt,
                                            novelty=p, use_alpha=True))
             rows.append({"kind": kind, "plugin": p,
                          "auc": float(roc_auc(alpha_clean[p].ravel(), alpha[:, at].ravel())),
+                         "changed": float(changed.mean()),
+                         "auc_changed": (float(roc_auc(alpha_clean[p].ravel(), alpha[:, at][changed]))
+                                         if changed.any() else float("nan")),
                          "alpha_clean": clean_rows[p]["alpha_clean"],
                          "alpha_corrupt": float(alpha[:, at].mean()),
                          "err_alpha": float(err.mean()), "err_plain": float(plain.mean()),
@@ -156,17 +165,19 @@ def robustness_rows(result: RobustnessResult) -> list:
     out = []
     for p, r in result.clean.items():
         lo, hi = r["diff_ci"]
-        out.append(["clean", p, "", f"{r['alpha_clean']:.3f}", f"{r['err_alpha']:.3f} / {r['err_plain']:.3f}",
+        out.append(["clean", p, "", "", f"{r['alpha_clean']:.3f}", f"{r['err_alpha']:.3f} / {r['err_plain']:.3f}",
                     f"{r['err_alpha'] - r['err_plain']:+.3f} [{lo:+.3f}, {hi:+.3f}]", f"{r['blow_ups']}"])
     for r in result.rows:
         lo, hi = r["diff_ci"]
-        out.append([r["kind"], r["plugin"], f"{r['auc']:.3f}", f"{r['alpha_clean']:.3f} / {r['alpha_corrupt']:.3f}",
+        out.append([r["kind"], r["plugin"], f"{r['auc']:.3f}",
+                    f"{r['changed']:.0%}: {r['auc_changed']:.3f}",
+                    f"{r['alpha_clean']:.3f} / {r['alpha_corrupt']:.3f}",
                     f"{r['err_alpha']:.3f} / {r['err_plain']:.3f} ({r['err_alpha'] / max(r['err_clean'], 1e-12):.2f}x clean)",
                     f"{r['diff']:+.3f} [{lo:+.3f}, {hi:+.3f}]", f"{r['blow_ups']} / {r['blow_ups_plain']}"])
     return out
 
 
-COLUMNS = ["kind", "plugin", "AUROC", "mean α clean / corrupted", "state err step H: α / no α",
+COLUMNS = ["kind", "plugin", "AUROC", "frames changed: AUROC on them", "mean α clean / corrupted", "state err step H: α / no α",
            "paired α − no α [95% CI]", "blow-ups α / no α"]
 
 
