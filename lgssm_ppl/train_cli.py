@@ -55,8 +55,32 @@ def _run_calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _run_export(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    from lgssm_ppl.checkpoint import export_checkpoint
+
+    extra = {}
+    if args.eval is not None:
+        results = Path(args.eval) / "results"
+        sections = {}
+        for name in ("skill", "evaluate"):
+            f = results / f"{name}.json"
+            if not f.is_file():
+                raise FileNotFoundError(f"--eval {args.eval}: no {f}; run `lgssm evaluate CKPT "
+                                        f"--out {args.eval}` first")
+            sections[name] = json.loads(f.read_text())["data"]
+        extra["metrics_eval"] = {"skill": sections["skill"], **{
+            k: v for k, v in sections["evaluate"].items() if k != "skill"}}
+    path = export_checkpoint(args.checkpoint, args.out, **extra)
+    print(f"exported {args.checkpoint} to {path} ({path.stat().st_size / 1e6:.2f} MB; weights, "
+          "config, calibration" + (", evaluation metrics" if extra else "") + "; no optimiser state)")
+    return 0
+
+
 def add_cli(subparsers) -> None:
-    """Add ``lgssm train`` and ``lgssm calibrate``."""
+    """Add ``lgssm train``, ``lgssm calibrate`` and ``lgssm export``."""
     p = subparsers.add_parser(
         "train",
         help="train a recipe with Pyro SVI (collects the data first if needed)",
@@ -91,3 +115,16 @@ def add_cli(subparsers) -> None:
     c.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
     c.add_argument("--no-progress", action="store_true", help="no progress bar")
     c.set_defaults(func=_run_calibrate)
+
+    e = subparsers.add_parser(
+        "export",
+        help="write a calibrated checkpoint as a model to ship (no optimiser state)",
+        description="Write CKPT's weights, config, L_train and novelty calibration to OUT, without "
+        "optimiser or RNG state (it can be loaded and used, not resumed); --eval adds the metrics "
+        "`lgssm evaluate` wrote into RUN_DIR (results/skill.json, results/evaluate.json).",
+    )
+    e.add_argument("checkpoint", help="calibrated checkpoint .pt file (lgssm calibrate)")
+    e.add_argument("out", help="the .pt file to write (atomically)")
+    e.add_argument("--eval", default=None, metavar="RUN_DIR",
+                   help="folder of an `lgssm evaluate --out RUN_DIR` of this checkpoint")
+    e.set_defaults(func=_run_export)

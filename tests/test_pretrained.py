@@ -111,3 +111,24 @@ def test_control_takes_a_shipped_model_by_name_and_reports_balance(tmp_path):
     assert ep.metadata["history"] == 4
     assert row["plans"] == 3  # frames 3..5 plan; 0..2 are the lead-in at zero torque
     np.testing.assert_array_equal(ep.actions[:3], 0.0)
+
+
+def test_export_command_ships_a_checkpoint_with_its_evaluation(tiny_run, tmp_path, capsys):
+    import json
+
+    import torch
+
+    from lgssm_ppl.cli import main
+
+    src = tiny_run(tmp_path / "run")
+    results = tmp_path / "eval" / "results"
+    results.mkdir(parents=True)
+    (results / "skill.json").write_text(json.dumps({"data": {"clean": {"model": {"mean": [0.1]}}}}))
+    (results / "evaluate.json").write_text(json.dumps({"data": {"auc": {"drop": 0.9}, "skill": "x"}}))
+    assert main(["export", str(src), str(tmp_path / "m.pt"), "--eval", str(tmp_path / "eval")]) == 0
+    assert "no optimiser state" in capsys.readouterr().out
+    raw = torch.load(tmp_path / "m.pt", weights_only=True)
+    assert raw["optimizer"] is None
+    assert raw["metrics_eval"] == {"skill": {"clean": {"model": {"mean": [0.1]}}}, "auc": {"drop": 0.9}}
+    assert main(["export", str(src), str(tmp_path / "n.pt"), "--eval", str(tmp_path)]) == 2
+    assert "run `lgssm evaluate" in capsys.readouterr().err
