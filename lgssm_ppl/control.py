@@ -29,7 +29,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from lgssm_ppl.control_settings import COSTS, DEFAULT_COST, DEFAULT_GOAL_FRAMES, DEFAULT_HORIZON
+from lgssm_ppl.control_settings import (COSTS, DEFAULT_COST, DEFAULT_GOAL_FRAMES, DEFAULT_HORIZON,
+                                        DEFAULT_MAX_ITERS)
 # FilterState and filter_step are re-exported: control.py was their home
 from lgssm_ppl.dynamics import DynamicsState, FilterState, filter_step
 from lgssm_ppl.mcap_log import ALPHA_TOPIC, LATENT_TOPIC, PLAN_TOPIC
@@ -44,9 +45,12 @@ __all__ = ["FilterState", "filter_step", "MPCPolicy", "goal_images", "mpc_config
 
 def mpc_config_for(task, horizon: int = DEFAULT_HORIZON, **overrides) -> MPCConfig:
     """The paper's MPC settings (``Q_mpc = R_mpc = I``, horizon 9) with the task's control
-    bounds; ``overrides`` are :class:`lgssm_ppl.mpc.MPCConfig` fields."""
+    bounds, re-linearised to convergence by a line search on the model's own cost (at most
+    ``DEFAULT_MAX_ITERS`` rounds; ``line_search=False`` is the damped iteration to a cap);
+    ``overrides`` are :class:`lgssm_ppl.mpc.MPCConfig` fields."""
     settings = dict(horizon=horizon, Q_mpc=1.0, R_mpc=1.0, u_min=task.action_low.tolist(),
-                    u_max=task.action_high.tolist())
+                    u_max=task.action_high.tolist(), line_search=True,
+                    max_iters=DEFAULT_MAX_ITERS)
     settings.update(overrides)
     return MPCConfig(**settings)
 

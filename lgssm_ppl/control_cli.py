@@ -12,7 +12,7 @@ from typing import Sequence
 import numpy as np
 
 from lgssm_ppl.control_settings import (COSTS, DEFAULT_CLASSES, DEFAULT_COST, DEFAULT_GOAL_FRAMES,
-                                        DEFAULT_HORIZON, DEFAULT_STEPS)
+                                        DEFAULT_HORIZON, DEFAULT_MAX_ITERS, DEFAULT_STEPS)
 
 __all__ = ["format_table", "format_experiment", "add_cli"]
 
@@ -88,7 +88,8 @@ def _cli_control(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads)
     corruption = Corruption.parse(args.corrupt) if args.corrupt else None
     overrides = {"backend": args.backend, "action_repeat": args.action_repeat,
-                 "max_iters": args.max_iters, "horizon": args.horizon}
+                 "max_iters": args.max_iters, "horizon": args.horizon,
+                 "line_search": not args.damped, "initial_plans": args.initial_plans}
     if args.u_max is not None:
         if not (np.isfinite(args.u_max) and args.u_max > 0):
             raise ValueError(f"--u-max: expected a positive bound on |u|, got {args.u_max}")
@@ -152,8 +153,14 @@ def add_cli(subparsers) -> None:
     p.add_argument("--action-repeat", type=int, default=1,
                    help="environment steps each plan step holds its control (released "
                         "controller: --horizon 3 --action-repeat 3; default 1)")
-    p.add_argument("--max-iters", type=int, default=10,
-                   help="re-linearisation rounds per plan (default 10)")
+    p.add_argument("--max-iters", type=int, default=DEFAULT_MAX_ITERS,
+                   help=f"cap on re-linearisation rounds per plan (default {DEFAULT_MAX_ITERS})")
+    p.add_argument("--damped", action="store_true",
+                   help="re-linearise by the damped fixed-point iteration to the cap (earlier "
+                        "rounds' controller) instead of the line search on the model's cost")
+    p.add_argument("--initial-plans", type=int, default=1, metavar="N",
+                   help="plans the line search starts from, the cheapest kept (1-6: warm start, "
+                        "zero, either bound, bang-bang; default 1)")
     p.add_argument("--cost", choices=COSTS, default=DEFAULT_COST,
                    help="eq. 14 on the measurement a = C_g z at the goal (default: it ignores "
                         "latent directions the images do not determine) or on the latent z "

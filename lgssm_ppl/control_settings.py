@@ -2,7 +2,7 @@
 can show them without importing the controller."""
 
 __all__ = ["COSTS", "DEFAULT_COST", "DEFAULT_STEPS", "DEFAULT_HORIZON", "DEFAULT_GOAL_FRAMES",
-           "DEFAULT_CLASSES"]
+           "DEFAULT_CLASSES", "DEFAULT_MAX_ITERS"]
 
 # MPC cost spaces of MPCPolicy
 COSTS = ("latent", "measurement")
@@ -15,6 +15,9 @@ DEFAULT_COST = "measurement"
 # Section IV-B: 24 control steps of 0.5 s, horizon 9, Q_mpc = R_mpc = I.
 DEFAULT_STEPS = 24
 DEFAULT_HORIZON = 9
+# Safety cap on the line-search re-linearisation (MPCConfig.line_search): on a 5800-step
+# ur10_cpu model every plan converged within it (the damped iteration to 10 rounds: none did).
+DEFAULT_MAX_ITERS = 30
 # Goal window: one rendered goal image repeated, filtered with zero controls (section III-C
 # allows T_g > 1). It must be long enough for the filter to settle: when the arm rests at the
 # goal for the rest of an episode, the filtered latent converges to the stationary mean of

@@ -98,7 +98,7 @@ def test_cli_episode_logs_every_topic(checkpoint, tmp_path, capsys):
         assert [p["step"] for p in _payloads(ep, topic)] == list(range(5)), topic
     plan = _payloads(ep, "/mpc/plan")[0]
     assert np.shape(plan["u"]) == (3, 1) and np.shape(plan["z"]) == (4, SMOKE.model.z_dim)
-    assert plan["reason"] in ("converged", "max_iters") and plan["iterations"] >= 1
+    assert plan["reason"] in ("converged", "stationary", "max_iters") and plan["iterations"] >= 1
     assert plan["timing_ms"]["step"] > 0 and plan["qp_time_s"] > 0
     meta = ep.metadata
     assert meta["checkpoint_sha256"] == hashlib.sha256(checkpoint.read_bytes()).hexdigest()
@@ -295,7 +295,7 @@ def test_solver_failure_is_logged_fallback(task):
     policy.mpc = good
     task.step(u0)
     u1, extra1 = policy.act(1, task.observe(), task.observe())
-    assert extra1["/mpc/plan"]["reason"] in ("converged", "max_iters")
+    assert extra1["/mpc/plan"]["reason"] in ("converged", "stationary", "max_iters")
     policy.mpc = failing
     task.step(u1)
     with pytest.warns(RuntimeWarning, match="MPC solve failed"):
