@@ -1,0 +1,110 @@
+"""Which link of pixel balance fails: the links of the pendulum model measured near upright.
+
+    python bench/balance_links.py CKPT --probe-data EPISODES [--starts 30] [--horizon 6]
+
+From ``pendulum_balance`` starts (the task's free lead-in frames, then the drawn recoverable
+state), the model filters the frames it would see before its first plan, then:
+
+1. **Velocity from the frames.** A least-squares read-out ``z -> (theta, theta_dot)`` of the
+   filtered latent, fitted on half of the starts and scored on the other half, after k frames
+   (the unstable mode ``s = theta + 0.22 theta_dot`` needs theta_dot to ~0.1 rad/s).
+2. **Control authority.** The model predicts ``horizon`` steps at full torque +1 and at -1 from
+   the same filtered state; the angle gap between the two (read by the state probe) against
+   the simulator's own gap from the true state. A model whose gap is too small plans as if
+   it could not hold the pole.
+3. **Prediction error** of those predictions per step, against the simulator.
+
+Prints one table per link. Nothing here trains or writes.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+def main(argv=None) -> int:
+    import numpy as np
+    import torch
+
+    from lgssm_ppl.checkpoint import load_checkpoint
+    from lgssm_ppl.evaluation.episodes import load_episodes
+    from lgssm_ppl.evaluation.skill import fit_probe
+    from lgssm_ppl.plugins import TASKS
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("checkpoint")
+    p.add_argument("--probe-data", required=True, help="pendulum episodes for the state probe")
+    p.add_argument("--probe-episodes", type=int, default=128)
+    p.add_argument("--starts", type=int, default=30)
+    p.add_argument("--horizon", type=int, default=6)
+    p.add_argument("--frames", type=int, default=8, help="frames filtered for the velocity read-out")
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    model, _ = load_checkpoint(args.checkpoint)
+    model.eval()
+    files = sorted(Path(args.probe_data).glob("*.mcap"))
+    files = files[:: max(1, len(files) // args.probe_episodes)]
+    probe, _ = fit_probe(load_episodes(files, progress=False), "pendulum")
+    task = TASKS.create("pendulum_balance", image_size=model.config.image_size)
+    lead, H, K = task.lead_in_frames, args.horizon, args.frames
+    zs, states, gaps_true, gaps_model, errors = [], [], [], [], []
+    try:
+        for seed in range(args.starts):
+            task.reset(seed=seed)
+            frames, st = [task.observe()], [task.state()]
+            for _ in range(max(lead, K - 1)):
+                task.step(np.zeros(1))
+                frames.append(task.observe())
+                st.append(task.state())
+            x = torch.as_tensor(np.stack(frames)[None], dtype=torch.float32)
+            u0 = torch.zeros(1, len(frames) - 1, 1)
+            with torch.inference_mode():
+                post, _ = model.filter_images(x, u0, use_alpha=False)
+            zs.append(post.means[0, :K].double().numpy())
+            states.append(np.stack(st)[:K])
+            # control authority from the first planning frame (after the lead-in)
+            s0 = st[lead]
+            with torch.inference_mode():
+                post_l, _ = model.filter_images(x[:, :lead + 1], u0[:, :lead], use_alpha=False)
+            true, pred = {}, {}
+            for sgn in (1.0, -1.0):
+                task.reset(state=s0)
+                th = []
+                for _ in range(H):
+                    task.step(np.array([sgn]))
+                    th.append(task.state()[0])
+                true[sgn] = np.array(th)
+                with torch.inference_mode():
+                    out = model.predict(post_l, torch.full((1, H, 1), sgn))
+                img = (out.images[0, :, 0].clamp(0, 1).numpy() * 255).round().astype(np.uint8)
+                pred[sgn] = probe(img)[:, 0]
+            gaps_true.append(true[1.0] - true[-1.0])
+            gaps_model.append(pred[1.0] - pred[-1.0])
+            errors.append(np.abs(np.concatenate([[pred[s] - true[s]] for s in (1.0, -1.0)])))
+    finally:
+        task.close()
+    Z, S = np.stack(zs), np.stack(states)
+    n = len(Z) // 2
+    print(f"{args.checkpoint}: {args.starts} pendulum_balance starts (lead-in {lead} free frames)")
+    print("\n| frames filtered | angle error (rad), median | velocity error (rad/s), median | spread of the velocity |")
+    print("|---:|---:|---:|---:|")
+    for k in range(1, K + 1):
+        X = np.c_[Z[:, k - 1], np.ones(len(Z))]
+        W = np.linalg.lstsq(X[:n], S[:n, k - 1], rcond=None)[0]
+        e = np.abs(X[n:] @ W - S[n:, k - 1])
+        print(f"| {k} | {np.median(e[:, 0]):.3f} | {np.median(e[:, 1]):.3f} | {S[n:, k - 1, 1].std():.2f} |")
+    gt, gm, err = np.stack(gaps_true), np.stack(gaps_model), np.stack(errors)
+    print("\n| step | angle gap +1 vs -1 N m, simulator (rad) | the model's | ratio | same sign | prediction error, median (rad) |")
+    print("|---:|---:|---:|---:|---:|---:|")
+    for h in range(H):
+        ratio = np.median(gm[:, h]) / max(np.median(gt[:, h]), 1e-9)
+        print(f"| {h + 1} | {np.median(gt[:, h]):.3f} | {np.median(gm[:, h]):.3f} | {ratio:.2f} | "
+              f"{np.mean(np.sign(gm[:, h]) == np.sign(gt[:, h])):.0%} | {np.median(err[:, :, h]):.3f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
