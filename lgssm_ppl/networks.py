@@ -307,21 +307,19 @@ def _pick(table: dict, kind: str, name: str):
     return table[name]
 
 
+def _build(table: dict, kind: str, name: str, config, io: str, channels) -> nn.Module:
+    cls = _pick(table, kind, name)
+    common = {"image_size": config.image_size, io: config.channels}
+    if cls in (MLPEncoder, MLPDecoder):
+        return cls(config.a_dim, hidden=config.mlp_hidden, **common)
+    return cls(config.a_dim, channels=channels, bf16=config.conv_bf16, **common)
+
+
 def build_encoder(name: str, config) -> nn.Module:
     """The encoder ``name`` ("conv" or "mlp") sized by a :class:`~lgssm_ppl.config.ModelConfig`."""
-    cls = _pick(ENCODERS, "encoder", name)
-    if cls is MLPEncoder:
-        return cls(config.a_dim, image_size=config.image_size, in_channels=config.channels,
-                   hidden=config.mlp_hidden)
-    return cls(config.a_dim, image_size=config.image_size, in_channels=config.channels,
-               channels=config.encoder_channels, bf16=config.conv_bf16)
+    return _build(ENCODERS, "encoder", name, config, "in_channels", config.encoder_channels)
 
 
 def build_decoder(name: str, config) -> nn.Module:
     """The decoder ``name`` ("conv" or "mlp") sized by a :class:`~lgssm_ppl.config.ModelConfig`."""
-    cls = _pick(DECODERS, "decoder", name)
-    if cls is MLPDecoder:
-        return cls(config.a_dim, image_size=config.image_size, out_channels=config.channels,
-                   hidden=config.mlp_hidden)
-    return cls(config.a_dim, image_size=config.image_size, out_channels=config.channels,
-               channels=config.decoder_channels, bf16=config.conv_bf16)
+    return _build(DECODERS, "decoder", name, config, "out_channels", config.decoder_channels)
