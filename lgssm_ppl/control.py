@@ -43,15 +43,18 @@ __all__ = ["FilterState", "filter_step", "MPCPolicy", "goal_images", "mpc_config
 # --------------------------------------------------------------------------- the policy
 
 
-def mpc_config_for(task, horizon: int = DEFAULT_HORIZON, **overrides) -> MPCConfig:
+def mpc_config_for(task, horizon: Optional[int] = None, **overrides) -> MPCConfig:
     """The paper's MPC settings (``Q_mpc = R_mpc = I``, horizon 9) with the task's control
     bounds, re-linearised to convergence by a line search on the model's own cost (at most
-    ``DEFAULT_MAX_ITERS`` rounds; ``line_search=False`` is the damped iteration to a cap);
-    ``overrides`` are :class:`lgssm_ppl.mpc.MPCConfig` fields."""
-    settings = dict(horizon=horizon, Q_mpc=1.0, R_mpc=1.0, u_min=task.action_low.tolist(),
+    ``DEFAULT_MAX_ITERS`` rounds; ``line_search=False`` is the damped iteration to a cap),
+    then the task's ``control_defaults`` (the pendulum's: horizon 15, ``R_mpc = 0.01``, 6
+    initial plans), then ``horizon`` and ``overrides`` (:class:`lgssm_ppl.mpc.MPCConfig`
+    fields; ``None`` values are ignored)."""
+    settings = dict(horizon=DEFAULT_HORIZON, Q_mpc=1.0, R_mpc=1.0, u_min=task.action_low.tolist(),
                     u_max=task.action_high.tolist(), line_search=True,
                     max_iters=DEFAULT_MAX_ITERS)
-    settings.update(overrides)
+    settings.update(getattr(task, "control_defaults", None) or {})
+    settings.update({k: v for k, v in dict(overrides, horizon=horizon).items() if v is not None})
     return MPCConfig(**settings)
 
 

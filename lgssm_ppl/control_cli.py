@@ -89,7 +89,9 @@ def _cli_control(args: argparse.Namespace) -> int:
     corruption = Corruption.parse(args.corrupt) if args.corrupt else None
     overrides = {"backend": args.backend, "action_repeat": args.action_repeat,
                  "max_iters": args.max_iters, "horizon": args.horizon,
-                 "line_search": not args.damped, "initial_plans": args.initial_plans}
+                 "line_search": not args.damped, "initial_plans": args.initial_plans,
+                 "R_mpc": args.r_mpc}
+    overrides = {k: v for k, v in overrides.items() if v is not None}  # None: the task's default
     if args.u_max is not None:
         if not (np.isfinite(args.u_max) and args.u_max > 0):
             raise ValueError(f"--u-max: expected a positive bound on |u|, got {args.u_max}")
@@ -148,8 +150,10 @@ def add_cli(subparsers) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of episode 0 (default 0)")
     p.add_argument("--backend", choices=("osqp", "cvxpy"), default="osqp",
                    help="QP backend (default osqp, direct)")
-    p.add_argument("--horizon", type=int, default=DEFAULT_HORIZON,
-                   help=f"plan steps T (default {DEFAULT_HORIZON})")
+    p.add_argument("--horizon", type=int, default=None,
+                   help=f"plan steps T (default {DEFAULT_HORIZON}; pendulum tasks 15)")
+    p.add_argument("--r-mpc", type=float, default=None, metavar="R",
+                   help="control weight R_mpc of eq. 14 (default 1; pendulum tasks 0.01)")
     p.add_argument("--action-repeat", type=int, default=1,
                    help="environment steps each plan step holds its control (released "
                         "controller: --horizon 3 --action-repeat 3; default 1)")
@@ -158,9 +162,9 @@ def add_cli(subparsers) -> None:
     p.add_argument("--damped", action="store_true",
                    help="re-linearise by the damped fixed-point iteration to the cap (earlier "
                         "rounds' controller) instead of the line search on the model's cost")
-    p.add_argument("--initial-plans", type=int, default=1, metavar="N",
+    p.add_argument("--initial-plans", type=int, default=None, metavar="N",
                    help="plans the line search starts from, the cheapest kept (1-6: warm start, "
-                        "zero, either bound, bang-bang; default 1)")
+                        "zero, either bound, bang-bang; default 1; pendulum tasks 6)")
     p.add_argument("--cost", choices=COSTS, default=DEFAULT_COST,
                    help="eq. 14 on the measurement a = C_g z at the goal (default: it ignores "
                         "latent directions the images do not determine) or on the latent z "

@@ -70,10 +70,14 @@ class Task(abc.ABC):
         state_names: names of the ground-truth entries of :meth:`state`.
         control_period: seconds of simulated time per :meth:`step`.
         episode_length: default number of frames per collected episode.
+        control_defaults: :class:`lgssm_ppl.mpc.MPCConfig` fields this task's latent MPC
+            uses unless the caller overrides them (``lgssm_ppl.control.mpc_config_for``);
+            empty: the paper's settings.
     """
 
     name: str
     image_shape: tuple[int, int, int] = (1, 64, 64)
+    control_defaults: dict = {}
     action_dim: int
     state_names: tuple[str, ...]
     control_period: float

@@ -64,6 +64,14 @@ class PendulumTask(Task):
     state_names = ("angle", "angular_velocity")
     control_period = _SUBSTEPS * 0.02
     episode_length = 32
+    # Latent MPC for a fast unstable system (lam ~ 4.2 1/s, 0.06 s a step): a 15-step plan
+    # (0.9 s, ~4 e-foldings of the unstable mode), a cheap control weight so the plan may use
+    # the full torque, and 6 initial plans of which the cheapest is kept (PC3's and PCC's iLQR
+    # keep the best of 6). Measured on 20 pendulum_balance episodes with a pendulum_cpu model
+    # fine-tuned on upright_share=0.5 data: horizon 6 / 10 / 15 / 20 / 25 kept 21 / 47 / 56 /
+    # 45 / 33 % of steps within pi/6; R_mpc 0.001 / 0.01 / 0.1 at horizon 10: 46 / 47 / 43 %;
+    # one initial plan instead of 6: 38 %.
+    control_defaults = {"horizon": 15, "R_mpc": 0.01, "initial_plans": 6}
 
     def __init__(self, image_size: int = 64, exploration_std: float | None = None,
                  upright_share: float = 0.0, **options):

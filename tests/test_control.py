@@ -553,3 +553,19 @@ def test_control_rows_say_whether_the_start_could_be_balanced(checkpoint, task, 
     n_bad = sum(not r["start_recoverable"] for r in rows)
     assert f"{n_bad} of 2 starts cannot be balanced" in table
     assert table.count("infeasible start") == n_bad
+
+
+def test_a_tasks_control_defaults_sit_between_the_papers_and_the_callers():
+    from lgssm_ppl.plugins import TASKS
+
+    pend, ur10 = TASKS.create("pendulum", image_size=16), TASKS.create("ur10", image_size=16)
+    try:
+        c = mpc_config_for(pend)
+        assert (c.horizon, c.R_mpc, c.initial_plans, c.line_search) == (15, 0.01, 6, True)
+        assert mpc_config_for(pend, horizon=4, initial_plans=None).horizon == 4  # the caller wins
+        assert mpc_config_for(pend, R_mpc=1.0).R_mpc == 1.0
+        c = mpc_config_for(ur10)
+        assert (c.horizon, c.R_mpc, c.initial_plans) == (9, 1.0, 1)  # section IV-B's
+    finally:
+        pend.close()
+        ur10.close()
