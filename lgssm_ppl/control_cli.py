@@ -40,6 +40,15 @@ def format_table(rows: Sequence[dict]) -> str:
     median = lambda key: np.median([r[key] for r in rows])  # noqa: E731
     lines.append(f"{'median':>7}  {median('cost'):>13.4f}  {median('hold_cost'):>13.4f}  "
                  f"{median('final_error'):>13.4f}  {median('closest_error'):>15.4f}")
+    balance = [r for r in rows if "upright_pi6" in r]
+    if balance:
+        mean = lambda key: 100 * np.mean([r[key] for r in balance])  # noqa: E731
+        fell = sum(r["fell"] for r in balance)
+        lines.append(f"upright: {mean('upright_pi6'):.1f} % of frames within pi/6, "
+                     f"{mean('upright_8deg'):.1f} % within 8 deg; dm-control reward (frames within "
+                     f"8 deg) mean {np.mean([r['reward'] for r in balance]):.1f} of "
+                     f"{balance[0]['frames']} frames; "
+                     f"{fell} of {len(balance)} episodes fell (|theta| > pi/2)")
     judged = [r["start_recoverable"] for r in rows if r.get("start_recoverable") is not None]
     if judged:
         lines.append(f"{len(judged) - sum(judged)} of {len(judged)} starts cannot be balanced by any "

@@ -556,6 +556,7 @@ def _train(config: RunConfig, data_dir, out: Path, *, resume: bool, device: str,
             raise RuntimeError(f"parameters differ between ranks by up to {spread:g}; DDP lost sync")
         if proc.main:
             meta = dict(step=step, epoch=step // steps_per_epoch, L_train=L_train, data=data_info,
+                        init_from=None if init_from is None else str(init_from),
                         metrics={"val": last_val}, steps_per_epoch=steps_per_epoch,
                         distributed={"world_size": proc.world_size, "param_spread": spread})
             if novelty is not None:  # every novelty score's training quantiles (lgssm calibrate's)

@@ -74,7 +74,8 @@ def test_the_shipped_pendulum_model_predicts_the_angle(tmp_path):
     from lgssm_ppl.tasks.pendulum import PendulumTask
 
     model, meta = load_checkpoint("pendulum")
-    assert meta["step"] >= 20_000 and meta["L_train"] > 0 and model.novelty_calibration.innovation
+    assert meta.get("steps_total", meta["step"]) >= 20_000 and meta["L_train"] > 0
+    assert model.novelty_calibration.innovation
     size = model.config.image_size
     task = PendulumTask(image_size=size)
     try:  # the probe's bank: one frame per degree, rendered directly

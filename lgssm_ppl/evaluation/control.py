@@ -75,7 +75,8 @@ def _balance_row(states: np.ndarray, lead_in: int) -> dict:
     theta = np.abs(np.asarray(states)[:, 0])
     within8 = theta <= np.radians(8.0)
     return {"upright_pi6": float((theta <= np.pi / 6).mean()), "upright_8deg": float(within8.mean()),
-            "reward": float(within8.sum()), "fell": bool((theta[lead_in:] > np.pi / 2).any())}
+            "reward": float(within8.sum()), "fell": bool((theta[lead_in:] > np.pi / 2).any()),
+            "frames": int(theta.size)}
 
 
 def control_costs(episodes: Sequence) -> dict:
