@@ -133,6 +133,9 @@ def run_control(ckpt: str | os.PathLike, task_name: str, out_dir: str | os.PathL
     ``history`` (frames filtered before the first plan) defaults to the task's free lead-in
     frames plus one (``pendulum_balance``: 4, so the first plan sees motion), else 1.
 
+    Balance episodes (an upright pendulum goal) also get ``OUT/balance.png``, every episode's
+    angle against time.
+
     Returns:
         one row per episode: ``path, start, cost`` (tracking cost), ``final_error``
         (``||q_goal - q_K||``), ``plans``, ``converged`` (fraction), ``step_ms`` (median).
@@ -168,9 +171,21 @@ def run_control(ckpt: str | os.PathLike, task_name: str, out_dir: str | os.PathL
             row = _run_one(task, recorder, goal, goal_frames, steps, episode_path(out, i),
                            seed + i, corruption, start, (os.fspath(ckpt), ckpt_hash), meta)
             rows.append({"episode": i, "start": None if start is None else start.tolist(), **row})
+        if rows and "upright_pi6" in rows[0]:
+            _plot_balance(rows, task, os.path.join(os.fspath(out_dir), "balance.png"))
     finally:
         task.close()
     return rows
+
+
+def _plot_balance(rows: list, task, path: str) -> None:
+    """``OUT/balance.png``: every episode's angle against time (read back from its log)."""
+    from lgssm_ppl.mcap_log import read_episode
+    from lgssm_ppl.plots import plot_balance
+
+    angles = [read_episode(r["path"]).states[:, 0] for r in rows]
+    plot_balance(angles, task.control_period, path, int(getattr(task, "lead_in_frames", 0)),
+                 title=task.name)
 
 
 def run_control_experiment(ckpt: str | os.PathLike, task: str = "ur10",

@@ -26,6 +26,7 @@ __all__ = [
     "plot_alpha_histograms",
     "plot_tracking_costs",
     "plot_training_curves",
+    "plot_balance",
 ]
 
 # The paper's colours: with α red, without α blue (fig. 6).
@@ -355,3 +356,30 @@ def plot_training_curves(records: Sequence[Mapping], path, warmup: int = 0) -> P
         return atomic_write(path, lambda f: fig.savefig(f, dpi=100, format="png"), fsync=False)
     finally:
         plt.close(fig)
+
+
+def plot_balance(angles: Sequence[np.ndarray], period: float, path, lead_in: int = 0,
+                 title: str = "pendulum balance") -> Path:
+    """Angle off upright against time for every balance episode (``angles``: one ``(T,)`` array
+    of wrapped angles per episode), episodes that fell (|theta| > pi/2 after the lead-in) in
+    red, with the pi/6 (PC3's measure) and 8 degree (dm-control's reward) bands."""
+    fig, ax = plt.subplots(figsize=(7, 3.6))
+    fell = 0
+    for th in angles:
+        th = np.asarray(th, dtype=float)
+        down = bool((np.abs(th[lead_in:]) > np.pi / 2).any())
+        th = np.unwrap(th)  # a pole that swings round leaves the axes instead of jumping
+        fell += down
+        t = np.arange(th.size) * period
+        ax.plot(t, th, color="tab:red" if down else "tab:blue", alpha=0.35 if down else 0.8, lw=1)
+    for bound, label, colour in ((np.pi / 6, "±π/6", "0.85"), (np.radians(8), "±8°", "0.7")):
+        ax.axhspan(-bound, bound, color=colour, zorder=0, label=label)
+    if lead_in:
+        ax.axvline(lead_in * period, color="k", ls=":", lw=1, label="first plan")
+    ax.set_ylim(-np.pi, np.pi)
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("angle off upright (rad)")
+    ax.set_title(f"{title}: {len(angles) - fell} of {len(angles)} held (blue), {fell} fell (red)")
+    ax.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    return _save(fig, path)

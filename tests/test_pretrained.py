@@ -112,6 +112,7 @@ def test_control_takes_a_shipped_model_by_name_and_reports_balance(tmp_path):
     assert ep.metadata["history"] == 4
     assert row["plans"] == 3  # frames 3..5 plan; 0..2 are the lead-in at zero torque
     np.testing.assert_array_equal(ep.actions[:3], 0.0)
+    assert (tmp_path / "balance.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def test_export_command_ships_a_checkpoint_with_its_evaluation(tiny_run, tmp_path, capsys):
