@@ -134,3 +134,25 @@ def test_export_command_ships_a_checkpoint_with_its_evaluation(tiny_run, tmp_pat
     assert raw["metrics_eval"] == {"skill": {"clean": {"model": {"mean": [0.1]}}}, "auc": {"drop": 0.9}}
     assert main(["export", str(src), str(tmp_path / "n.pt"), "--eval", str(tmp_path)]) == 2
     assert "run `lgssm evaluate" in capsys.readouterr().err
+
+
+def test_the_shipped_ur10_model_predicts_the_joints(tmp_path):
+    """The shipped UR10 model, loaded by name, predicts the joint angles of fresh episodes over
+    the 9-step MPC horizon far better than holding the last frame."""
+    import numpy as np
+
+    from lgssm_ppl import load_checkpoint
+    from lgssm_ppl.evaluation.episodes import load_episodes
+    from lgssm_ppl.evaluation.skill import SkillConfig, fit_probe, run_skill
+    from lgssm_ppl.rollout import collect
+
+    model, meta = load_checkpoint("ur10")
+    assert meta["L_train"] > 0 and model.novelty_calibration.innovation
+    assert model.config.image_size == 64 and meta.get("optimizer") is None
+    collect("ur10", 24, tmp_path / "probe", seed=8_000_000, progress=False)
+    collect("ur10", 8, tmp_path / "val", seed=8_100_000, progress=False)
+    probe, mean_frame = fit_probe(load_episodes([tmp_path / "probe"], progress=False), "ur10")
+    eps = load_episodes([tmp_path / "val"], progress=False)
+    s = run_skill(model, eps, probe, mean_frame, SkillConfig(n_init=4, horizon=9, n_boot=200)).summary()
+    # a 24-episode probe reads the true frames to ~0.03 rad; the model's error stays near it
+    assert s["model"]["mean"][8] < 0.1 and s["model"]["mean"][8] < 0.4 * s["last frame"]["mean"][8]
