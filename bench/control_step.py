@@ -15,7 +15,10 @@ run as many re-linearisation rounds as that model needs. Each round's linearisat
 plugin's mean rollout, which runs in the C kernel of ``lgssm_ppl/native`` (no gradient is
 recorded); the row ``..., torch loops`` times the same checkpoint with the kernels off
 (``lgssm_ppl.native.disabled()``), in the same process.
-Run: ``python bench/control_step.py [--steps 40] [--repeats 2] [--checkpoint CKPT]``.
+``--task pendulum_balance --checkpoint pendulum`` times the shipped pendulum model balancing
+(the pendulum's control defaults: horizon 15, 6 initial plans; checkpoint rows only). Every row
+also gives the share of plans that converged.
+Run: ``python bench/control_step.py [--steps 40] [--repeats 2] [--checkpoint CKPT] [--task T]``.
 """
 from __future__ import annotations
 
@@ -30,17 +33,24 @@ import torch
 
 def _measure(policy, task, steps: int) -> dict[str, np.ndarray]:
     """Run ``steps`` control steps from the first start configuration; per-step timings (ms)."""
-    task.reset(state=task.start_configurations()[0])
+    if hasattr(task, "start_configurations"):
+        task.reset(state=task.start_configurations()[0])
+    else:
+        task.reset(seed=0)
     policy.reset(task)
     rows = {"step": [], "cpu": [], "measure": [], "filter": [], "plan": [], "lin": [], "qp": [],
-            "iterations": []}
+            "iterations": [], "converged": []}
     for k in range(steps):
         x = task.observe()
         c0, t0 = time.thread_time(), time.perf_counter()
         u, extra = policy.act(k, x, x)
+        if "/mpc/plan" not in extra:  # a lead-in frame: no plan yet
+            task.step(u)
+            continue
         rows["step"].append(1e3 * (time.perf_counter() - t0))
         rows["cpu"].append(1e3 * (time.thread_time() - c0))
         plan = extra["/mpc/plan"]
+        rows["converged"].append(float(plan["converged"]))
         for key in ("measure", "filter", "plan"):
             rows[key].append(plan["timing_ms"][key])
         rows["lin"].append(1e3 * plan["linearize_time_s"])
@@ -56,7 +66,8 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=40, help="control steps per run")
     parser.add_argument("--repeats", type=int, default=2, help="runs per configuration")
     parser.add_argument("--checkpoint", default=None,
-                        help="also time a trained UR10 checkpoint (with alpha)")
+                        help="also time a trained checkpoint of --task (with alpha)")
+    parser.add_argument("--task", default="ur10", help="ur10 (default) or pendulum_balance")
     args = parser.parse_args()
     torch.set_num_threads(1)
 
@@ -65,16 +76,22 @@ def main() -> None:
     from lgssm_ppl.plugins import TASKS
     from lgssm_ppl.recipes.ur10 import CONFIG
 
-    task = TASKS.create("ur10")
     configs = [("alpha, conv_bf16=True", True, True), ("alpha, conv_bf16=False", True, False),
                ("no alpha", False, False)]
+    horizon = 9
+    if args.task != "ur10":
+        if not args.checkpoint:
+            raise SystemExit(f"--task {args.task}: pass --checkpoint (the random-init rows are the UR10 shape)")
+        configs, horizon = [], None  # the task's own control defaults
     if args.checkpoint:
         configs += [("checkpoint, alpha", True, None), ("checkpoint, torch loops", True, "torch")]
-    print(f"UR10 shape Dz={CONFIG.model.z_dim} Da={CONFIG.model.a_dim} Du={CONFIG.model.u_dim}, "
-          f"T=9, osqp backend, {args.steps - 3} timed steps x {args.repeats} runs, 1 thread")
+    task = None
+    print(f"{args.task}: random-init rows of the UR10 shape Dz={CONFIG.model.z_dim} Da={CONFIG.model.a_dim} "
+          f"Du={CONFIG.model.u_dim}, T=9; osqp backend, {args.steps - 3} timed steps x {args.repeats} runs, "
+          "1 thread")
     # On a shared machine wall time includes waiting for a core; the thread's CPU time does not.
     header = (f"{'configuration':<24} {'step ms':>8} {'p90':>6} {'cpu ms':>7} {'measure':>8} "
-              f"{'filter':>7} {'plan':>6} {'lin':>5} {'qp':>5} {'iters':>6}")
+              f"{'filter':>7} {'plan':>6} {'lin':>5} {'qp':>5} {'iters':>6} {'conv.':>6}")
     print(header)
     try:
         for label, use_alpha, bf16 in configs:
@@ -88,10 +105,14 @@ def main() -> None:
                 if L_train is None:
                     raise SystemExit(f"{args.checkpoint}: run lgssm calibrate on it first")
             else:
-                model = LatentDynamicsModel(dataclasses.replace(CONFIG.model, conv_bf16=bf16))
+                # an untrained model has no novelty calibration: eq. 13's alpha needs L_train only
+                model = LatentDynamicsModel(dataclasses.replace(CONFIG.model, conv_bf16=bf16,
+                                                                novelty="paper"))
             # without alpha and without L_train the decoder is not run at all
+            task = TASKS.create(args.task, image_size=model.config.image_size)
             policy = MPCPolicy(model, L_train if use_alpha else None,
-                               mpc_config_for(task, horizon=9), use_alpha=use_alpha)
+                               mpc_config_for(task, horizon=horizon), use_alpha=use_alpha,
+                               history=int(getattr(task, "lead_in_frames", 0)) + 1)
             policy.set_goal(goal_images(task, task.goal_state(), 3))
             from lgssm_ppl import native
 
@@ -102,9 +123,12 @@ def main() -> None:
                   f"{np.median(t['cpu']):>7.2f} {np.median(t['measure']):>8.2f} "
                   f"{np.median(t['filter']):>7.2f} {np.median(t['plan']):>6.2f} "
                   f"{np.median(t['lin']):>5.2f} {np.median(t['qp']):>5.2f} "
-                  f"{np.median(t['iterations']):>6.1f}")
+                  f"{np.median(t['iterations']):>6.1f} {np.mean(t['converged']):>6.0%}")
+            task.close()
+            task = None
     finally:
-        task.close()
+        if task is not None:
+            task.close()
 
 
 if __name__ == "__main__":
