@@ -141,8 +141,13 @@ def replay_episode(model, L_train: float | None, episode, use_alpha: bool = True
         "alpha_logged_maxdiff": None,
         "latent_logged_maxdiff": None,
     }
-    # the controller logs its novelty score (the α it would use) whether or not it used it
-    logged_alpha = _logged_series(episode, ALPHA_TOPIC, T, 1, ("score", "alpha"))
+    # The controller logs the weight it used ("alpha") and its per-frame novelty score
+    # ("score", logged whether or not α was used). A controller that used α is compared on the
+    # weight: with a gated plugin (innovation, combined) the filter's gate lowers it below the
+    # score, as filter_images does here. One that ran without α is compared on the score.
+    used = any(p.get("used") for _, p in episode.topics.get(ALPHA_TOPIC) or [])
+    logged_alpha = _logged_series(episode, ALPHA_TOPIC, T, 1,
+                                  ("alpha", "score") if used else ("score", "alpha"))
     if logged_alpha is not None and alpha_all is not None:
         have = ~np.isnan(logged_alpha[:, 0])
         if have.any():
