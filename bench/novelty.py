@@ -7,6 +7,7 @@ bootstrap CI, and blow-ups (:mod:`lgssm_ppl.evaluation.robustness`). A checkpoin
 novelty calibration is calibrated in memory on ``--train-data`` first (the file is not written).
 
     python bench/novelty.py CKPT --train-data TRAIN_EPISODES --val-data HELD_OUT [--kinds a,b]
+    python bench/novelty.py ur10 --train-data UR10_TRAIN --val-data UR10_VAL --horizon 6   # 15-frame episodes
 """
 from __future__ import annotations
 
@@ -36,6 +37,10 @@ def main(argv=None) -> int:
     p.add_argument("--probe-episodes", type=int, default=200, help="training episodes for the probe")
     p.add_argument("--n-boot", type=int, default=1000)
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--n-init", type=int, default=8, help="frames filtered (default 8)")
+    p.add_argument("--horizon", type=int, default=20, help="steps predicted (default 20; UR10: 6)")
+    p.add_argument("--corrupt-at", default="5,7",
+                   help="0-based initial frames corrupted (default 5,7: frames 6 and 8)")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     t0 = time.time()
@@ -46,7 +51,9 @@ def main(argv=None) -> int:
     val = load_episodes([args.val_data], progress=False)
     result = robustness(model, train, val, meta["config"].data.task,
                         plugins=args.plugins.split(","), kinds=args.kinds.split(","),
-                        config=RobustnessConfig(n_boot=args.n_boot))
+                        config=RobustnessConfig(n_init=args.n_init, horizon=args.horizon,
+                                                corrupt_at=tuple(int(k) for k in args.corrupt_at.split(",")),
+                                                n_boot=args.n_boot))
     c = result.config
     print(f"{args.checkpoint}: {len(val)} held-out episodes, frames {[k + 1 for k in c.corrupt_at]} of "
           f"{c.n_init} corrupted, step-{c.horizon} state error (rad); {time.time() - t0:.0f} s")
