@@ -657,7 +657,7 @@ class LatentMPC:
         """
         t0 = time.perf_counter()
         cfg = self.config
-        T, m, r = cfg.horizon, self.m, cfg.action_repeat
+        T, m = cfg.horizon, self.m
         z0 = _as_array(z0, (self.n,), "z0", "the initial latent (Dz,)")
         z_goal = _as_array(z_goal, (self.n,), "z_goal", "the goal latent (Dz,)")
         if offset is not None:
@@ -676,14 +676,9 @@ class LatentMPC:
         converged = False
         beta = 1.0
         for _ in range(cfg.max_iters):
-            t_lin = time.perf_counter()
-            A, B = linearize(z0.copy(), np.repeat(u, r, axis=0))
-            lin_time += time.perf_counter() - t_lin
+            A, B, off, seconds = self._matrices(z0, u, linearize, offset)
+            lin_time += seconds
             t_solve = time.perf_counter()
-            A, B = _check_dynamics(A, B, T * r, self.n, m, "linearize() returned")
-            off = None if offset is None else compose_offset(A, offset, r)
-            if r > 1:
-                A, B = compose_action_repeat(A, B, r)
             prob = _Problem(z0, z_goal, A, B, self.Q, self.R, self.lo, self.hi, off)
             sol = self._solve(prob, u, t_solve)
             delta = float(np.max(np.abs(sol.u - u)))
@@ -711,6 +706,19 @@ class LatentMPC:
             linearize_time_s=lin_time, total_time_s=time.perf_counter() - t0,
         )
 
+    def _matrices(self, z0, u, linearize: Linearize, offset):
+        """The plan-step ``A, B`` (and offsets) of ``linearize`` along the plan ``u``, checked
+        and composed over the action repeat, and the seconds ``linearize`` took."""
+        T, r = self.config.horizon, self.config.action_repeat
+        t = time.perf_counter()
+        A, B = linearize(z0.copy(), np.repeat(u, r, axis=0))
+        seconds = time.perf_counter() - t
+        A, B = _check_dynamics(A, B, T * r, self.n, self.m, "linearize() returned")
+        off = None if offset is None else compose_offset(A, offset, r)
+        if r > 1:
+            A, B = compose_action_repeat(A, B, r)
+        return A, B, off, seconds
+
     def _initial_plans(self, u_warm: np.ndarray) -> list[np.ndarray]:
         """The candidates of ``config.initial_plans``: warm start, zero, either bound, and the
         two bang-bang switches at mid-horizon (bounds clipped to finite values)."""
@@ -726,19 +734,13 @@ class LatentMPC:
     def _plan_line_search(self, z0, z_goal, linearize: Linearize, u_warm, offset, t0) -> Plan:
         """:meth:`plan` with ``config.line_search`` (see :class:`MPCConfig`)."""
         cfg = self.config
-        T, r = cfg.horizon, cfg.action_repeat
         lin_time = [0.0]
 
         def model_cost(u: np.ndarray):
             # the model's own cost of u: its matrices along u, rolled out (the same mean
             # trajectory the model predicts), so cost(u) is the nonlinear eq. 14
-            t_lin = time.perf_counter()
-            A, B = linearize(z0.copy(), np.repeat(u, r, axis=0))
-            lin_time[0] += time.perf_counter() - t_lin
-            A, B = _check_dynamics(A, B, T * r, self.n, self.m, "linearize() returned")
-            off = None if offset is None else compose_offset(A, offset, r)
-            if r > 1:
-                A, B = compose_action_repeat(A, B, r)
+            A, B, off, seconds = self._matrices(z0, u, linearize, offset)
+            lin_time[0] += seconds
             z = _rollout(z0, A, B, u, off)
             return _cost(z, u, z_goal, self.Q, self.R), z, (A, B, off)
 
