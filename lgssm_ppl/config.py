@@ -186,7 +186,12 @@ class TrainConfig:
             it is spent, and ``--resume`` continues it.
         batch_size: global batch, in windows.
         micro_batch_size: windows per forward pass; 0 means ``batch_size / world_size``.
-        lr: Adam learning rate.
+        lr: Adam learning rate (the peak, with a schedule).
+        lr_schedule: ``"constant"`` keeps ``lr`` throughout; ``"cosine"`` decays it from ``lr``
+            at step 0 to ``lr_final`` at ``max_steps`` along half a cosine, so a long
+            fine-tune settles instead of hovering at the noise floor of a large step. It
+            depends on the step alone, so ``--resume`` continues the same curve.
+        lr_final: learning rate at ``max_steps`` with ``lr_schedule="cosine"``.
         clip_norm: gradient-norm bound, applied to each network separately
             (encoder, decoder, dynamics, everything else).
         dynamics_warmup_steps: steps during which the dynamics network (the mixing network that
@@ -210,6 +215,8 @@ class TrainConfig:
     batch_size: int = 64
     micro_batch_size: int = 0
     lr: float = 3e-4
+    lr_schedule: str = "constant"
+    lr_final: float = 0.0
     clip_norm: float = 0.5
     dynamics_warmup_steps: int = 0
     kl_anneal_steps: int = 0
@@ -230,6 +237,10 @@ class TrainConfig:
         _check(_finite(self.max_time_s) and self.max_time_s >= 0,
                f"train.max_time_s must be finite and >= 0 (0: no limit), got {self.max_time_s}")
         _check(_positive(self.lr), f"train.lr must be finite and > 0, got {self.lr}")
+        _check(self.lr_schedule in ("constant", "cosine"),
+               f"train.lr_schedule must be 'constant' or 'cosine', got {self.lr_schedule!r}")
+        _check(_finite(self.lr_final) and 0.0 <= self.lr_final <= self.lr,
+               f"train.lr_final must be in [0, train.lr={self.lr}], got {self.lr_final}")
         _check(_positive(self.clip_norm),
                f"train.clip_norm must be finite and > 0, got {self.clip_norm}")
         _check(
@@ -241,6 +252,13 @@ class TrainConfig:
             f"train.batch_size={self.batch_size} must be a multiple of "
             f"train.micro_batch_size={self.micro_batch_size}",
         )
+
+    def lr_at(self, step: int) -> float:
+        """Learning rate of optimiser step ``step`` (0-based)."""
+        if self.lr_schedule == "constant":
+            return self.lr
+        frac = min(1.0, step / self.max_steps)
+        return self.lr_final + (self.lr - self.lr_final) * 0.5 * (1.0 + math.cos(math.pi * frac))
 
     def kl_scale(self, step: int) -> float:
         """KL weight at optimiser step ``step`` (0-based)."""

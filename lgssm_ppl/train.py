@@ -578,6 +578,8 @@ def _train(config: RunConfig, data_dir, out: Path, *, resume: bool, device: str,
         batches = iter(loader)
         for _ in range(step % steps_per_epoch, steps_per_epoch):
             kl_scale = t.kl_scale(step)
+            for group in optimizer.param_groups:
+                group["lr"] = t.lr_at(step)
             optimizer.zero_grad(set_to_none=True)
             local = torch.zeros((), dtype=torch.float64, device=proc.device)
             for j in range(parts_per_rank):
@@ -612,7 +614,7 @@ def _train(config: RunConfig, data_dir, out: Path, *, resume: bool, device: str,
                 torch.manual_seed(_derived_seed(t.seed, "terms", step))
                 terms = _terms(model, x, u, kl_scale)
                 record = {"split": "train", "step": step, "epoch": epoch, "loss": float(local),
-                          **terms, "kl_scale": kl_scale, **norms,
+                          **terms, "kl_scale": kl_scale, "lr": t.lr_at(step - 1), **norms,
                           "time": time.perf_counter() - t0}
                 _append_record(curves_path, record)
                 bar.set_postfix(loss=f"{float(local):.1f}", recon=f"{terms['recon']:.1f}",

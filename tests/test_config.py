@@ -131,6 +131,20 @@ def test_kl_schedule():
     assert TrainConfig().kl_scale(0) == 1.0
 
 
+def test_cosine_lr_schedule():
+    t = TrainConfig(max_steps=100, lr=1e-3, lr_schedule="cosine", lr_final=1e-4)
+    values = [t.lr_at(s) for s in range(101)]
+    assert values[0] == pytest.approx(1e-3) and values[100] == pytest.approx(1e-4)
+    assert values[50] == pytest.approx(5.5e-4)  # half-way down the half cosine
+    assert all(a > b for a, b in zip(values, values[1:]))
+    assert values[25] - values[50] > values[0] - values[25]  # slow start, steep middle
+    assert TrainConfig(lr=2e-3).lr_at(77) == 2e-3
+    with pytest.raises(ValueError, match="lr_schedule must be 'constant' or 'cosine'"):
+        TrainConfig(lr_schedule="step")
+    with pytest.raises(ValueError, match="lr_final must be in"):
+        TrainConfig(lr=1e-3, lr_final=1e-2)
+
+
 def test_defaults_build():
     c = RunConfig()
     assert c.model == ModelConfig() and c.data == DataConfig() and c.train == TrainConfig()

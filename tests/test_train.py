@@ -292,6 +292,16 @@ def test_init_fine_tunes_from_a_checkpoints_weights(straight, tmp_path):
     for k, v in source.items():
         assert (weights[k] - v).abs().max() < 1e-6, k
     assert max(float((fresh[k] - v).abs().max()) for k, v in source.items()) > 1e-2
+    # a cosine schedule: every step's learning rate is logged and the optimiser follows it
+    cos = train_model(CONFIG.override("train.max_steps=4", "train.lr_schedule=cosine",
+                                      "train.lr=1e-3", "train.lr_final=1e-4", "train.log_every=1"),
+                      straight["data"], tmp_path / "cosine", progress=False, init_from=src)
+    assert cos["step"] == 4
+    logged = [r["lr"] for r in read_curves(tmp_path / "cosine") if r["split"] == "train"]
+    assert logged == pytest.approx([1e-3, 1e-4 + 9e-4 * 0.5 * (1 + np.cos(np.pi / 4)), 5.5e-4,
+                                    1e-4 + 9e-4 * 0.5 * (1 + np.cos(3 * np.pi / 4))])
+    saved = read_checkpoint(tmp_path / "cosine" / "checkpoint.pt")
+    assert saved["optimizer"]["param_groups"][0]["lr"] == pytest.approx(logged[-1])
     with pytest.raises(ValueError, match=r"--init .*model\.z_dim: checkpoint 3 vs recipe 4"):
         train_model(CONFIG.override("model.z_dim=4"), straight["data"], tmp_path / "other",
                     progress=False, init_from=src)
