@@ -197,14 +197,16 @@ def run_control_experiment(ckpt: str | os.PathLike, task: str = "ur10",
                            cost: str = DEFAULT_COST,
                            goal_frames: int = DEFAULT_GOAL_FRAMES,
                            mpc_overrides: Optional[dict] = None, progress: bool = True,
-                           offset_free: float = 0.0) -> list[dict]:
+                           offset_free: float = 0.0, n_trials: int = 10) -> list[dict]:
     """The ablation of section IV-B: every trial x occlusion class x repeat, with and without
     alpha, under the same seed (so the same corruption schedule and rectangles).
 
     Args:
         ckpt: checkpoint path (with its alpha calibration ``L_train``).
         task: task name.
-        trials: start states ``(N, Ds)``; default the task's ``start_configurations()``.
+        trials: start states ``(N, Ds)``; default the task's ``start_configurations()`` (the
+            UR10's six), or ``n_trials`` of its ``trial_starts(n, seed)`` (``pendulum_balance``:
+            recoverable starts, the lead-in before them included).
         occlusion_classes: ``(N_o, D)`` pairs: ``N_o`` occurrences of ``D`` consecutive frames.
         repeats: runs per trial and class (each a different seed).
         out_dir: MCAPs go to ``out_dir/control/trial{t}_No{N_o}_D{D}_rep{r}_{with|without}.mcap``,
@@ -234,7 +236,17 @@ def run_control_experiment(ckpt: str | os.PathLike, task: str = "ur10",
     out = os.path.join(os.fspath(out_dir), "control")
     rows = []
     try:
-        trials = np.asarray(env.start_configurations() if trials is None else trials, float)
+        if trials is None:
+            if hasattr(env, "start_configurations"):
+                trials = env.start_configurations()
+            elif hasattr(env, "trial_starts"):
+                trials = env.trial_starts(n_trials, seed)
+            else:
+                raise ValueError(
+                    f"task {task!r} has neither start_configurations() nor trial_starts(n, seed): "
+                    "pass trials (start states), or run the experiment on a task with them "
+                    "(ur10; pendulum_balance for the pendulum)")
+        trials = np.asarray(trials, float)
         if trials.ndim != 2 or trials.shape[1] != len(env.state_names):
             raise ValueError(f"trials: expected start states (N, {len(env.state_names)}), got "
                              f"{trials.shape}")

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 from pathlib import Path
 from typing import Sequence
 
@@ -71,6 +72,19 @@ def format_experiment(rows: Sequence[dict]) -> str:
         lines.append(f"{N_o:>3} {D:>3} {len(with_):>5}  {np.median(with_):>11.4f}  "
                      f"{np.median(without):>14.4f}  {np.mean(with_):>9.4f}  "
                      f"{np.mean(without):>12.4f}  {wins:>14.2f}  {hold:>13.4f}")
+    if rows and "fell" in rows[0]:  # balance: falls and time upright, with against without
+        lines.append("")
+        lines.append(f"{'N_o':>3} {'D':>3}  {'falls with':>10}  {'falls without':>13}  "
+                     f"{'within pi/6 with':>16}  {'without':>7}  {'within 8 deg with':>17}  "
+                     f"{'without':>7}")
+        for N_o, D in dict.fromkeys((r["N_o"], r["D"]) for r in rows):
+            sel = {flag: [r for r in rows if (r["N_o"], r["D"]) == (N_o, D)
+                          and r["use_alpha"] is flag] for flag in (True, False)}
+            falls = {f: sum(bool(r["fell"]) for r in v) for f, v in sel.items()}
+            pct = lambda f, k: 100 * np.mean([r[k] for r in sel[f]])  # noqa: E731
+            lines.append(f"{N_o:>3} {D:>3}  {falls[True]:>10}  {falls[False]:>13}  "
+                         f"{pct(True, 'upright_pi6'):>15.1f}%  {pct(False, 'upright_pi6'):>6.1f}%  "
+                         f"{pct(True, 'upright_8deg'):>16.1f}%  {pct(False, 'upright_8deg'):>6.1f}%")
     return "\n".join(lines)
 
 
@@ -113,12 +127,19 @@ def _cli_control(args: argparse.Namespace) -> int:
                        if is_pretrained(args.checkpoint) else os.path.dirname(os.path.abspath(args.checkpoint)))
     goal = None if args.goal in (None, "default") else _floats(args.goal, "--goal")
     if args.experiment:
+        if args.task == "pendulum":
+            # the pendulum's experiment is balance: the plain task's starts are uniform in angle,
+            # mostly outside the set any controller can recover
+            print("lgssm control: --task pendulum --experiment runs balance (task "
+                  "pendulum_balance: recoverable starts); swing-up is not built yet",
+                  file=sys.stderr)
+            args.task = "pendulum_balance"
         rows = run_control_experiment(
             args.checkpoint, args.task, occlusion_classes=_classes(args.classes),
             repeats=args.repeats, out_dir=out, seed=args.seed, steps=args.steps, goal=goal,
             kind=corruption.kind if corruption else "obstruction", history=args.history,
             cost=args.cost, goal_frames=args.goal_frames, mpc_overrides=overrides,
-            offset_free=args.offset_free)
+            offset_free=args.offset_free, n_trials=args.trials)
         print(format_experiment(rows))
         return 0
     rows = run_control(
@@ -199,6 +220,9 @@ def add_cli(subparsers) -> None:
     classes = ",".join(f"{n}x{d}" for n, d in DEFAULT_CLASSES)
     p.add_argument("--classes", default=classes, metavar="N_OxD,...",
                    help=f"occlusion classes for --experiment (default {classes})")
+    p.add_argument("--trials", type=int, default=10,
+                   help="random starts for --experiment on a task without fixed start "
+                        "configurations (pendulum_balance; default 10)")
     p.add_argument("--repeats", type=int, default=5,
                    help="runs per trial and class for --experiment (default 5)")
     p.add_argument("--threads", type=int, default=1,

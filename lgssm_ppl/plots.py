@@ -291,7 +291,19 @@ def plot_tracking_costs(costs: Mapping[tuple, Sequence[float]], path,
     Args:
         costs: ``(trial, occlusion_class, with_alpha: bool)`` -> costs of the repeats.
         path: output PNG.
+
+    One panel per trial for up to six (the UR10's start configurations, as fig. 6); more trials
+    (random starts, e.g. ``pendulum_balance``) are pooled into one panel. The cost axis is
+    logarithmic where the costs span more than two decades (a fall costs ~100x a balanced run).
     """
+    if len({k[0] for k in costs}) > 6:
+        n = len({k[0] for k in costs})
+        pooled: dict = {}
+        for (_, cls, flag), vs in costs.items():
+            pooled.setdefault((f"all {n} trials", cls, flag), []).extend(vs)
+        costs = pooled
+    values = np.array([v for vs in costs.values() for v in vs], float)
+    log_axis = values.size > 0 and values.min() > 0 and values.max() / values.min() > 100
     trials = sorted({k[0] for k in costs}, key=str)
     classes = sorted({k[1] for k in costs}, key=str)
     cols = min(3, len(trials))
@@ -311,9 +323,11 @@ def plot_tracking_costs(costs: Mapping[tuple, Sequence[float]], path,
         ax.set_xticks(range(len(classes)))
         ax.set_xticklabels([str(c) for c in classes], fontsize=7, rotation=20)
         ax.set_xlim(-0.6, len(classes) - 0.4)
-        ax.set_title(f"trial {trial}", fontsize=9)
+        ax.set_title(trial if isinstance(trial, str) else f"trial {trial}", fontsize=9)
         ax.set_xlabel("occlusion class")
-        ax.set_ylabel("tracking cost")
+        ax.set_ylabel("tracking cost" + (" (log scale)" if log_axis else ""))
+        if log_axis:
+            ax.set_yscale("log")
         ax.grid(alpha=0.3, axis="y")
     for ax in axes.ravel()[len(trials):]:
         ax.set_visible(False)

@@ -270,6 +270,17 @@ class PendulumBalanceTask(PendulumTask):
             state = self.lead_in_state(target)
         super().reset(seed=seed, state=state)
 
+    def trial_starts(self, n: int, seed: int = 0) -> np.ndarray:
+        """``n`` episode starts ``(n, 2)`` for a paired experiment (``lgssm control --experiment``):
+        start ``i`` is the state whose ``lead_in`` free frames reach the recoverable state drawn
+        from seed ``(seed, i)``, so the same trials come back for the same seed, whatever ``n``."""
+        if not (isinstance(n, (int, np.integer)) and n >= 1):
+            raise ValueError(f"n: expected a number of trials >= 1, got {n!r}")
+        return np.stack([
+            self.lead_in_state(self.balance_start(np.random.default_rng([int(seed), i]),
+                                                  self._start_fraction, self._max_angle))
+            for i in range(int(n))])
+
     def free_frames(self, state, frames: int) -> np.ndarray:
         """The state after ``frames`` frames at zero torque from ``state`` (the simulator's)."""
         PendulumTask.reset(self, state=np.asarray(state, dtype=np.float64))

@@ -454,6 +454,36 @@ def test_closed_loop_reaches_goal_ur10(tmp_path, cost):
         task.close()
 
 
+def test_pendulum_experiment_runs_balance_trials_with_and_without_alpha(checkpoint, tmp_path,
+                                                                        capsys):
+    threads = torch.get_num_threads()
+    try:
+        assert main(["control", str(checkpoint), "--task", "pendulum", "--experiment",
+                     "--trials", "2", "--repeats", "1", "--classes", "1x1", "--steps", "3",
+                     "--horizon", "3", "--initial-plans", "1", "--out", str(tmp_path)]) == 0
+    finally:
+        torch.set_num_threads(threads)
+    out, err = capsys.readouterr()
+    assert "runs balance (task pendulum_balance" in err
+    rows = json.loads((tmp_path / "control" / "experiment.json").read_text())["rows"]
+    assert len(rows) == 4 and {r["trial"] for r in rows} == {0, 1}
+    balance = TASKS.create("pendulum_balance", image_size=SMOKE.model.image_size)
+    try:
+        starts = balance.trial_starts(2, seed=0)
+    finally:
+        balance.close()
+    for r in rows:  # each trial starts from its drawn lead-in state, with and without alpha
+        ep = read_episode(r["path"])
+        np.testing.assert_allclose(ep.states[0], starts[r["trial"]], atol=1e-9)
+        assert ep.metadata["use_alpha"] is r["use_alpha"]
+    falls = out.splitlines()[out.splitlines().index("") + 2].split()
+    assert falls[:2] == ["1", "1"]
+    assert [int(v) for v in falls[2:4]] == [sum(r["fell"] for r in rows if r["use_alpha"] is f)
+                                            for f in (True, False)]
+    with pytest.raises(ValueError, match="neither start_configurations"):
+        run_control_experiment(checkpoint, "pendulum", out_dir=tmp_path, progress=False)
+
+
 def test_cli_experiment_table(checkpoint, tmp_path, capsys):
     threads = torch.get_num_threads()
     try:

@@ -188,6 +188,22 @@ def test_the_balance_task_starts_every_episode_inside_the_recoverable_set():
         none.close()
 
 
+def test_balance_trial_starts_are_recoverable_after_the_lead_in_and_fixed_by_the_seed():
+    task = TASKS.create("pendulum_balance", image_size=16)
+    try:
+        starts = task.trial_starts(6, seed=2)
+        assert starts.shape == (6, 2)
+        np.testing.assert_array_equal(task.trial_starts(3, seed=2), starts[:3])  # n-independent
+        assert not np.allclose(task.trial_starts(3, seed=5), starts[:3])
+        for start in starts:
+            reached = task.free_frames(start, task.lead_in_frames)
+            assert task.recoverable(reached) and abs(reached[0]) <= 0.2
+        with pytest.raises(ValueError, match="number of trials"):
+            task.trial_starts(0)
+    finally:
+        task.close()
+
+
 def test_upright_share_starts_that_share_of_episodes_near_upright_and_keeps_old_seeds():
     plain = TASKS.create("pendulum", image_size=16)
     mixed = TASKS.create("pendulum", image_size=16, upright_share=0.5)

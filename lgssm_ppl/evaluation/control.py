@@ -119,7 +119,8 @@ def record_control(costs: dict, run_dir, order: int = 40):
                      (bool(np.mean(w) < np.mean(wo)) if w and wo else None)])
     return write_section(
         run_dir, "control", "Closed-loop control under occlusions (IV-B)", order=order,
-        text="Cumulative squared joint tracking error from the logged ground truth, per occlusion class, "
+        text="Cumulative squared tracking error of the logged ground-truth positions (UR10: joints; "
+             "pendulum: wrapped angle), per occlusion class, "
              "with and without α under the same seeds.",
         tables=[{"caption": "Tracking cost per occlusion class", "columns":
                  ["occlusion class", "runs", "with α mean", "with α sd", "without α mean", "without α sd",
