@@ -389,12 +389,13 @@ def novelty_calibration(state: Mapping[str, Any]):
 
 
 def measure_novelty(model: nn.Module, config: RunConfig, root: Path, batch_size: int = 32,
-                    device="cpu", progress: bool = True):
+                    device="cpu", progress: bool = True, quantile: float | None = None):
     """Every novelty score's calibration (:func:`lgssm_ppl.novelty.measure_novelty_calibration`)
-    over the training split of ``root``, in non-overlapping windows."""
+    over the training split of ``root``, in non-overlapping windows, at ``quantile`` (default
+    :data:`lgssm_ppl.novelty.QUANTILE`)."""
     from tqdm.auto import tqdm
 
-    from lgssm_ppl.novelty import measure_novelty_calibration
+    from lgssm_ppl.novelty import QUANTILE, measure_novelty_calibration
 
     dataset = calibration_set(config, root)
     starts = range(0, len(dataset), batch_size)
@@ -407,13 +408,14 @@ def measure_novelty(model: nn.Module, config: RunConfig, root: Path, batch_size:
     was_training = model.training
     model.eval()
     try:
-        return measure_novelty_calibration(model, windows())
+        return measure_novelty_calibration(model, windows(),
+                                           QUANTILE if quantile is None else quantile)
     finally:
         model.train(was_training)
 
 
 def calibrate(checkpoint: str | os.PathLike, data_dir: str | os.PathLike | None = None,
-              device: str = "cpu", progress: bool = True) -> float:
+              device: str = "cpu", progress: bool = True, quantile: float | None = None) -> float:
     """Recompute ``L̄_train`` and every novelty score's calibration
     (``novelty_calibration``, :class:`~lgssm_ppl.novelty.NoveltyCalibration`) over the
     checkpoint's training split and rewrite the file atomically.
@@ -423,10 +425,16 @@ def calibrate(checkpoint: str | os.PathLike, data_dir: str | os.PathLike | None 
     Args:
         checkpoint: path of a checkpoint.
         data_dir: episodes directory; defaults to the one recorded in the checkpoint.
+        quantile: share of clean training frames each calibrated score leaves at ``alpha = 1``
+            (default :data:`lgssm_ppl.novelty.QUANTILE`); lower detects more and costs clean
+            frames more.
 
     Returns:
         the new ``L̄_train``.
     """
+    if quantile is not None and not 0.5 <= quantile < 1:
+        raise ValueError(f"--quantile: got {quantile}, expected in [0.5, 1) (the share of clean "
+                         "training frames that keep alpha = 1)")
     path = Path(checkpoint)
     state = read_checkpoint(path)
     model, meta = model_from_state(state, path, map_location=device)
@@ -434,7 +442,7 @@ def calibrate(checkpoint: str | os.PathLike, data_dir: str | os.PathLike | None 
     root = Path(data_dir) if data_dir is not None else Path(meta.get("data", {}).get("root", ""))
     state["L_train"] = L_train
     state["novelty_calibration"] = measure_novelty(model, meta["config"], root, device=device,
-                                                   progress=progress).to_dict()
+                                                   progress=progress, quantile=quantile).to_dict()
     data = _serialised(state)
     atomic_write(path, lambda f: f.write(data))
     return L_train

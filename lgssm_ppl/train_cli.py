@@ -50,7 +50,8 @@ def _run_train(args: argparse.Namespace) -> int:
 def _run_calibrate(args: argparse.Namespace) -> int:
     from lgssm_ppl.checkpoint import calibrate
 
-    L_train = calibrate(args.checkpoint, args.data, device=args.device, progress=not args.no_progress)
+    L_train = calibrate(args.checkpoint, args.data, device=args.device,
+                        progress=not args.no_progress, quantile=args.quantile)
     print(f"L_train = {L_train:.6g} written to {args.checkpoint}")
     return 0
 
@@ -106,13 +107,17 @@ def add_cli(subparsers) -> None:
 
     c = subparsers.add_parser(
         "calibrate",
-        help="recompute L_train (eq. 13) for a checkpoint",
+        help="recompute L_train (eq. 13) and the novelty calibration for a checkpoint",
         description="Measure L_train, the mean squared reconstruction error over the training "
-        "split (eq. 13), and write it into the checkpoint atomically.",
+        "split (eq. 13), and every calibrated novelty score's training quantile, and write them "
+        "into the checkpoint atomically.",
     )
     c.add_argument("checkpoint", help="checkpoint .pt file")
     c.add_argument("--data", default=None, help="episodes directory (default: the checkpoint's)")
     c.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
+    c.add_argument("--quantile", type=float, default=None, metavar="Q",
+                   help="share of clean training frames each calibrated novelty score leaves "
+                        "at alpha = 1 (default 0.99); lower detects more, costs clean frames more")
     c.add_argument("--no-progress", action="store_true", help="no progress bar")
     c.set_defaults(func=_run_calibrate)
 

@@ -118,6 +118,18 @@ def test_calibrate_recomputes_L_train(straight, capsys):
     assert "L_train = " in capsys.readouterr().out
     assert read_checkpoint(broken)["L_train"] == pytest.approx(stored, rel=1e-6)
 
+    # --quantile: the reconstruction threshold is that quantile of the training frames' L
+    assert cli_main(["calibrate", str(broken), "--quantile", "0.6", "--no-progress"]) == 0
+    cal = read_checkpoint(broken)["novelty_calibration"]
+    with torch.no_grad():
+        L = (x - model.decode(model.encode(x)[0])).square().sum((-3, -2, -1)).flatten()
+    assert cal["quantile"] == 0.6 and cal["recon"] == pytest.approx(float(torch.quantile(L, 0.6)),
+                                                                     rel=1e-4)
+    assert cal["recon"] < read_checkpoint(path)["novelty_calibration"]["recon"]
+    capsys.readouterr()
+    assert cli_main(["calibrate", str(broken), "--quantile", "1.5", "--no-progress"]) == 2
+    assert "--quantile: got 1.5, expected in [0.5, 1)" in capsys.readouterr().err
+
 
 def test_resume_after_kill_matches_uninterrupted(straight, tmp_path):
     """Kill a CLI run (SIGKILL) after its first checkpoint, resume it: same parameters and
