@@ -389,13 +389,14 @@ def novelty_calibration(state: Mapping[str, Any]):
 
 
 def measure_novelty(model: nn.Module, config: RunConfig, root: Path, batch_size: int = 32,
-                    device="cpu", progress: bool = True, quantile: float | None = None):
+                    device="cpu", progress: bool = True, quantile: float | None = None,
+                    recon_quantile: float | None = None):
     """Every novelty score's calibration (:func:`lgssm_ppl.novelty.measure_novelty_calibration`)
-    over the training split of ``root``, in non-overlapping windows, at ``quantile`` (default
-    :data:`lgssm_ppl.novelty.QUANTILE`)."""
+    over the training split of ``root``, in non-overlapping windows, at ``quantile`` and
+    ``recon_quantile`` (defaults :data:`lgssm_ppl.novelty.QUANTILE`, ``RECON_QUANTILE``)."""
     from tqdm.auto import tqdm
 
-    from lgssm_ppl.novelty import QUANTILE, measure_novelty_calibration
+    from lgssm_ppl.novelty import QUANTILE, RECON_QUANTILE, measure_novelty_calibration
 
     dataset = calibration_set(config, root)
     starts = range(0, len(dataset), batch_size)
@@ -408,14 +409,16 @@ def measure_novelty(model: nn.Module, config: RunConfig, root: Path, batch_size:
     was_training = model.training
     model.eval()
     try:
-        return measure_novelty_calibration(model, windows(),
-                                           QUANTILE if quantile is None else quantile)
+        return measure_novelty_calibration(
+            model, windows(), QUANTILE if quantile is None else quantile,
+            RECON_QUANTILE if recon_quantile is None else recon_quantile)
     finally:
         model.train(was_training)
 
 
 def calibrate(checkpoint: str | os.PathLike, data_dir: str | os.PathLike | None = None,
-              device: str = "cpu", progress: bool = True, quantile: float | None = None) -> float:
+              device: str = "cpu", progress: bool = True, quantile: float | None = None,
+              recon_quantile: float | None = None) -> float:
     """Recompute ``L̄_train`` and every novelty score's calibration
     (``novelty_calibration``, :class:`~lgssm_ppl.novelty.NoveltyCalibration`) over the
     checkpoint's training split and rewrite the file atomically.
@@ -425,16 +428,19 @@ def calibrate(checkpoint: str | os.PathLike, data_dir: str | os.PathLike | None 
     Args:
         checkpoint: path of a checkpoint.
         data_dir: episodes directory; defaults to the one recorded in the checkpoint.
-        quantile: share of clean training frames each calibrated score leaves at ``alpha = 1``
-            (default :data:`lgssm_ppl.novelty.QUANTILE`); lower detects more and costs clean
-            frames more.
+        quantile: share of clean training frames the ``scale`` and ``innovation`` scores
+            leave at ``alpha = 1`` (default :data:`lgssm_ppl.novelty.QUANTILE`); lower detects
+            more and costs clean frames more.
+        recon_quantile: the same for ``recon`` (default
+            :data:`lgssm_ppl.novelty.RECON_QUANTILE`).
 
     Returns:
         the new ``L̄_train``.
     """
-    if quantile is not None and not 0.5 <= quantile < 1:
-        raise ValueError(f"--quantile: got {quantile}, expected in [0.5, 1) (the share of clean "
-                         "training frames that keep alpha = 1)")
+    for name, q in (("--quantile", quantile), ("--recon-quantile", recon_quantile)):
+        if q is not None and not 0.5 <= q < 1:
+            raise ValueError(f"{name}: got {q}, expected in [0.5, 1) (the share of clean "
+                             "training frames that keep alpha = 1)")
     path = Path(checkpoint)
     state = read_checkpoint(path)
     model, meta = model_from_state(state, path, map_location=device)
@@ -442,7 +448,8 @@ def calibrate(checkpoint: str | os.PathLike, data_dir: str | os.PathLike | None 
     root = Path(data_dir) if data_dir is not None else Path(meta.get("data", {}).get("root", ""))
     state["L_train"] = L_train
     state["novelty_calibration"] = measure_novelty(model, meta["config"], root, device=device,
-                                                   progress=progress, quantile=quantile).to_dict()
+                                                   progress=progress, quantile=quantile,
+                                                   recon_quantile=recon_quantile).to_dict()
     data = _serialised(state)
     atomic_write(path, lambda f: f.write(data))
     return L_train

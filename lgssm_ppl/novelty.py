@@ -31,7 +31,8 @@ training frames, so that clean frames get ``alpha = 1`` with probability ``quant
   ``(Da,)`` from its training mean and covariance (two-sided: the encoder's posterior scale
   moves on frames unlike its training set, fig. 6); ``alpha_k = min(1, tau / s_k)``.
 - ``recon``: eq. 13 calibrated: ``alpha_k = min(1, log(1 + tau / L_k) / log 2)``, i.e. 1 up to
-  the training quantile of ``L`` and ``~ tau / (L_k log 2)`` beyond.
+  the training quantile of ``L`` (:data:`RECON_QUANTILE`, 0.9: the map falls slowly past it)
+  and ``~ tau / (L_k log 2)`` beyond.
 - ``combined``: ``min`` of ``innovation``, ``scale`` and ``recon``: each catches failures the
   others miss (a clean frame from the wrong time reconstructs perfectly; a uniformly dark frame
   may sit close to the prediction's measurement).
@@ -50,7 +51,7 @@ from torch import Tensor
 
 from lgssm_ppl.plugins import NOVELTY
 
-__all__ = ["MAX_ALPHA", "ALPHA_FLOOR", "QUANTILE", "paper_score", "released_score",
+__all__ = ["MAX_ALPHA", "ALPHA_FLOOR", "QUANTILE", "RECON_QUANTILE", "paper_score", "released_score",
            "FrameStatistics", "NoveltyCalibration", "Novelty", "as_novelty", "mahalanobis_sq",
            "fit_calibration", "measure_novelty_calibration"]
 
@@ -95,7 +96,17 @@ ALPHA_FLOOR = 0.02
 """Weights below this are set to exactly 0: the frame is skipped (``alpha = 0`` is exact)."""
 
 QUANTILE = 0.99
-"""Default calibration quantile: 99 % of clean training frames get ``alpha = 1``."""
+"""Default calibration quantile of ``scale`` and ``innovation``: 99 % of clean training frames
+get ``alpha = 1`` from each."""
+
+RECON_QUANTILE = 0.9
+"""Default calibration quantile of ``recon``. Its map ``log(1 + tau / L) / log 2`` falls slowly
+past ``tau`` (0.8 at ``1.4 tau``), so a frame just beyond the threshold keeps most of its
+weight: at 0.9 the shipped pendulum model's clean frames kept mean alpha 0.983 (``recon``) and
+0.965 (``combined``) and the same clean prediction (0.143 against 0.146 rad at step 20), while
+a corruption that raises ``L`` only a little (stripes, a black occluder) no longer ties with
+the clean frames at ``alpha = 1``: ``combined``'s AUROC on stripes rose from 0.877 to 0.927
+(``bench/novelty.py``)."""
 
 
 @dataclass(frozen=True)
@@ -113,7 +124,10 @@ class NoveltyCalibration:
 
     Attributes:
         L_train: mean reconstruction error over the training frames (eq. 13).
-        quantile: the quantile the thresholds are taken at (:data:`QUANTILE`).
+        quantile: the quantile the ``scale`` and ``innovation`` thresholds are taken at
+            (:data:`QUANTILE`).
+        recon_quantile: the quantile of the ``recon`` threshold (:data:`RECON_QUANTILE`;
+            None in older checkpoints, whose ``recon`` was taken at ``quantile``).
         recon: quantile of ``L``; ``scale``: quantile of the ``log sigma`` Mahalanobis distance,
             with ``scale_mean (Da,)``, ``scale_precision (Da, Da)`` its training mean and
             inverse covariance; ``innovation``, ``innovation_first``: quantiles of ``d^2`` over
@@ -124,6 +138,7 @@ class NoveltyCalibration:
 
     L_train: Optional[float] = None
     quantile: Optional[float] = None
+    recon_quantile: Optional[float] = None
     recon: Optional[float] = None
     scale: Optional[float] = None
     scale_mean: Optional[list] = None
@@ -264,13 +279,20 @@ def _quantile(x: Tensor, q: float) -> float:
     return float(torch.quantile(x, q)) if x.numel() <= 16_000_000 else float(x.sort().values[int(q * (x.numel() - 1))])
 
 
+def _check_quantile(q: float, name: str = "quantile") -> None:
+    if not 0.5 <= q < 1:
+        raise ValueError(f"{name}: got {q}, expected in [0.5, 1) (the share of clean frames "
+                         "that keep alpha = 1)")
+
+
 def fit_calibration(L: Tensor, log_scale: Tensor, d2_first: Tensor, d2_rest: Tensor,
-                    quantile: float = QUANTILE) -> NoveltyCalibration:
+                    quantile: float = QUANTILE,
+                    recon_quantile: float = RECON_QUANTILE) -> NoveltyCalibration:
     """Thresholds from clean training frames: ``L (N,)``, ``log_scale (N, Da)``, the innovation
-    ``d^2`` of first frames ``(M,)`` and of the others ``(N - M,)`` (an ungated filter)."""
-    if not 0.5 <= quantile < 1:
-        raise ValueError(f"quantile: got {quantile}, expected in [0.5, 1) (the share of clean "
-                         "frames that keep alpha = 1)")
+    ``d^2`` of first frames ``(M,)`` and of the others ``(N - M,)`` (an ungated filter); ``recon``
+    at ``recon_quantile``, the others at ``quantile``."""
+    _check_quantile(quantile)
+    _check_quantile(recon_quantile, "recon_quantile")
     ls = log_scale.double().reshape(-1, log_scale.shape[-1])
     mu = ls.mean(0)
     cov = torch.cov(ls.T).reshape(ls.shape[1], ls.shape[1])
@@ -279,14 +301,16 @@ def fit_calibration(L: Tensor, log_scale: Tensor, d2_first: Tensor, d2_rest: Ten
     partial = NoveltyCalibration(scale_mean=mu.tolist(), scale_precision=prec.tolist())
     s = scale_statistic(ls, partial)
     return NoveltyCalibration(
-        L_train=float(L.double().mean()), quantile=float(quantile), recon=_quantile(L, quantile),
+        L_train=float(L.double().mean()), quantile=float(quantile),
+        recon_quantile=float(recon_quantile), recon=_quantile(L, recon_quantile),
         scale=_quantile(s, quantile), scale_mean=mu.tolist(), scale_precision=prec.tolist(),
         innovation=_quantile(d2_rest, quantile), innovation_first=_quantile(d2_first, quantile),
         frames=int(L.numel()))
 
 
 @torch.no_grad()
-def measure_novelty_calibration(model, batches, quantile: float = QUANTILE) -> NoveltyCalibration:
+def measure_novelty_calibration(model, batches, quantile: float = QUANTILE,
+                                recon_quantile: float = RECON_QUANTILE) -> NoveltyCalibration:
     """Every score of :func:`fit_calibration` over clean training windows.
 
     Args:
@@ -314,7 +338,8 @@ def measure_novelty_calibration(model, batches, quantile: float = QUANTILE) -> N
     if not Ls:
         raise ValueError("cannot calibrate the novelty scores on an empty training split")
     return fit_calibration(torch.cat(Ls), torch.cat(scales), torch.cat(first),
-                           torch.cat(rest) if rest else torch.cat(first), quantile)
+                           torch.cat(rest) if rest else torch.cat(first), quantile,
+                           recon_quantile)
 
 
 def calibrated_plugin(model) -> Optional[str]:

@@ -51,7 +51,8 @@ def _run_calibrate(args: argparse.Namespace) -> int:
     from lgssm_ppl.checkpoint import calibrate
 
     L_train = calibrate(args.checkpoint, args.data, device=args.device,
-                        progress=not args.no_progress, quantile=args.quantile)
+                        progress=not args.no_progress, quantile=args.quantile,
+                        recon_quantile=args.recon_quantile)
     print(f"L_train = {L_train:.6g} written to {args.checkpoint}")
     return 0
 
@@ -116,8 +117,12 @@ def add_cli(subparsers) -> None:
     c.add_argument("--data", default=None, help="episodes directory (default: the checkpoint's)")
     c.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
     c.add_argument("--quantile", type=float, default=None, metavar="Q",
-                   help="share of clean training frames each calibrated novelty score leaves "
-                        "at alpha = 1 (default 0.99); lower detects more, costs clean frames more")
+                   help="share of clean training frames the scale and innovation scores "
+                        "leave at alpha = 1 (default 0.99); lower detects more, costs clean "
+                        "frames more")
+    c.add_argument("--recon-quantile", type=float, default=None, metavar="Q",
+                   help="the same for the recon score (default 0.9: its weight falls slowly "
+                        "past the threshold)")
     c.add_argument("--no-progress", action="store_true", help="no progress bar")
     c.set_defaults(func=_run_calibrate)
 

@@ -14,8 +14,9 @@ from test_model import SMALL, batch, small_model
 BATCH_SHAPES = [(), (4,), (3, 2)]
 
 
-def _calibrated(model, x, u, quantile=0.9):
-    model.novelty_calibration = measure_novelty_calibration(model, [(x, u)], quantile)
+def _calibrated(model, x, u, quantile=0.9, recon_quantile=None):
+    model.novelty_calibration = measure_novelty_calibration(
+        model, [(x, u)], quantile, quantile if recon_quantile is None else recon_quantile)
     return model.novelty_calibration
 
 
@@ -92,8 +93,10 @@ def test_a_swapped_measurement_gets_low_alpha_and_the_rest_keep_one(batch_shape)
 def test_calibration_quantile_keeps_alpha_one_on_that_share_of_training_frames(name):
     model = small_model()
     x, u = batch(B=8, T=10)
-    q = 0.8
-    cal = _calibrated(model, x, u, q)
+    # recon has its own quantile (RECON_QUANTILE by default): each score keeps its share
+    cal = _calibrated(model, x, u, 0.8, recon_quantile=0.65)
+    q = {"recon": 0.65, "scale": 0.8}[name]
+    assert cal.quantile == 0.8 and cal.recon_quantile == 0.65
     with torch.no_grad():
         _, alpha = model.filter_images(x, u, novelty=name)
     share = float((alpha == 1).double().mean())

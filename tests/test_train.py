@@ -118,13 +118,14 @@ def test_calibrate_recomputes_L_train(straight, capsys):
     assert "L_train = " in capsys.readouterr().out
     assert read_checkpoint(broken)["L_train"] == pytest.approx(stored, rel=1e-6)
 
-    # --quantile: the reconstruction threshold is that quantile of the training frames' L
-    assert cli_main(["calibrate", str(broken), "--quantile", "0.6", "--no-progress"]) == 0
+    # --recon-quantile: the reconstruction threshold is that quantile of the training frames' L
+    assert cli_main(["calibrate", str(broken), "--quantile", "0.95", "--recon-quantile", "0.6",
+                     "--no-progress"]) == 0
     cal = read_checkpoint(broken)["novelty_calibration"]
+    assert cal["quantile"] == 0.95 and cal["recon_quantile"] == 0.6
     with torch.no_grad():
         L = (x - model.decode(model.encode(x)[0])).square().sum((-3, -2, -1)).flatten()
-    assert cal["quantile"] == 0.6 and cal["recon"] == pytest.approx(float(torch.quantile(L, 0.6)),
-                                                                     rel=1e-4)
+    assert cal["recon"] == pytest.approx(float(torch.quantile(L, 0.6)), rel=1e-4)
     assert cal["recon"] < read_checkpoint(path)["novelty_calibration"]["recon"]
     capsys.readouterr()
     assert cli_main(["calibrate", str(broken), "--quantile", "1.5", "--no-progress"]) == 2
