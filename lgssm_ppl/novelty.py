@@ -101,7 +101,7 @@ get ``alpha = 1`` from each."""
 
 RECON_QUANTILE = 0.9
 """Default calibration quantile of ``recon``. Its map ``log(1 + tau / L) / log 2`` falls slowly
-past ``tau`` (0.8 at ``1.4 tau``), so a frame just beyond the threshold keeps most of its
+past ``tau`` (0.78 at ``1.4 tau``), so a frame just beyond the threshold keeps most of its
 weight: at 0.9 the shipped pendulum model's clean frames kept mean alpha 0.983 (``recon``) and
 0.965 (``combined``) and the same clean prediction (0.143 against 0.146 rad at step 20), while
 a corruption that raises ``L`` only a little (stripes, a black occluder) no longer ties with
