@@ -27,7 +27,8 @@ from lgssm_ppl.mcap_log import PLAN_TOPIC
 from lgssm_ppl.metrics import cost_spec
 from lgssm_ppl.plugins import observation_task
 
-__all__ = ["goal_state_for", "run_control", "run_control_experiment"]
+__all__ = ["goal_state_for", "run_control", "run_control_experiment", "controlled_prediction",
+           "plot_controlled_prediction"]
 
 
 def _load(ckpt: str | os.PathLike, task_name: str):
@@ -134,7 +135,8 @@ def run_control(ckpt: str | os.PathLike, task_name: str, out_dir: str | os.PathL
     frames plus one (``pendulum_balance``: 4, so the first plan sees motion), else 1.
 
     Balance episodes (an upright pendulum goal) also get ``OUT/balance.png``, every episode's
-    angle against time.
+    angle against time. ``OUT/prediction_strip.png`` shows the first episode as the model
+    predicted it (:func:`plot_controlled_prediction`).
 
     Returns:
         one row per episode: ``path, start, cost`` (tracking cost), ``final_error``
@@ -173,9 +175,61 @@ def run_control(ckpt: str | os.PathLike, task_name: str, out_dir: str | os.PathL
             rows.append({"episode": i, "start": None if start is None else start.tolist(), **row})
         if rows and "upright_pi6" in rows[0]:
             _plot_balance(rows, task, os.path.join(os.fspath(out_dir), "balance.png"))
+        if rows and steps + 1 > history:  # the first episode as the model predicted it
+            from lgssm_ppl.mcap_log import read_episode
+
+            plot_controlled_prediction(model, read_episode(rows[0]["path"]),
+                                       os.path.join(os.fspath(out_dir), "prediction_strip.png"),
+                                       n_init=history,
+                                       horizon=min(policy.config.horizon, steps + 1 - history),
+                                       use_alpha=use_alpha)
     finally:
         task.close()
     return rows
+
+
+def controlled_prediction(model, episode, n_init: int, horizon: int, use_alpha: bool = True):
+    """What the model predicts of a controlled episode: frames ``1..n_init`` of the log (as the
+    controller saw them, corruptions included) filtered with the controls applied between
+    them, then ``horizon`` frames predicted open loop under the controls the controller went on
+    to apply. For ``n_init`` the controller's history this is its first plan's view of the
+    episode, with the applied controls in place of the plan.
+
+    Returns:
+        ``(truth, model_frames, alpha)``: the clean frames ``(n_init + horizon, H, W)`` in
+        ``[0, 1]``; the filtered reconstructions then the predictions, same shape; the weight
+        each input frame got ``(n_init,)``.
+    """
+    import torch
+
+    from lgssm_ppl.evaluation.prediction import initialised_prediction
+
+    T = n_init + horizon
+    if n_init < 1 or horizon < 1 or T > episode.n_frames:
+        raise ValueError(f"{episode.path}: {episode.n_frames} frames cannot hold {n_init} filtered "
+                         f"+ {horizon} predicted frames (need n_init >= 1, horizon >= 1)")
+    seen = torch.from_numpy(episode.images[:n_init].astype(np.float32) / 255.0)[None, :, None]
+    u = torch.from_numpy(episode.actions[:T - 1].astype(np.float32))[None]
+    with torch.no_grad():
+        cal = getattr(model, "novelty_calibration", None)
+        alpha, recon, pred = initialised_prediction(model, getattr(cal, "L_train", None), seen,
+                                                    u[:, :n_init - 1], u[:, n_init - 1:],
+                                                    use_alpha)
+    frames = torch.cat([recon[0], pred.images[0]]).float().squeeze(-3).clamp(0, 1).numpy()
+    clean = episode.images if episode.clean_images is None else episode.clean_images
+    return clean[:T].astype(np.float64) / 255.0, frames.astype(np.float64), alpha[0].numpy()
+
+
+def plot_controlled_prediction(model, episode, path: str, n_init: int, horizon: int,
+                               use_alpha: bool = True):
+    """``path``: the strip of :func:`controlled_prediction` (truth on top, the model below)."""
+    from lgssm_ppl.plots import plot_prediction_strip
+
+    truth, frames, _ = controlled_prediction(model, episode, n_init, horizon, use_alpha)
+    return plot_prediction_strip(
+        truth, {"model": frames}, n_init, path,
+        title=f"{os.path.basename(episode.path)}: the first {n_init} frames (red) filtered, then "
+              f"{horizon} predicted under the controls the MPC applied; top: what happened")
 
 
 def _plot_balance(rows: list, task, path: str) -> None:

@@ -585,6 +585,39 @@ def test_control_rows_say_whether_the_start_could_be_balanced(checkpoint, task, 
     assert table.count("infeasible start") == n_bad
 
 
+def test_controlled_prediction_filters_what_was_seen_and_predicts_under_the_applied_controls(
+        checkpoint, tmp_path):
+    from lgssm_ppl.checkpoint import load_checkpoint
+    from lgssm_ppl.closed_loop import controlled_prediction, run_control
+
+    rows = run_control(checkpoint, "pendulum", tmp_path, episodes=1, steps=6, seed=2, history=2,
+                       mpc_overrides={"horizon": 3}, progress=False,
+                       corruption=Corruption(kind="obstruction", N_o=1, D=1))
+    assert (tmp_path / "prediction_strip.png").stat().st_size > 0
+    ep = read_episode(rows[0]["path"])
+    model, _ = load_checkpoint(checkpoint)
+    truth, frames, alpha = controlled_prediction(model, ep, n_init=2, horizon=4)
+    np.testing.assert_array_equal(truth, ep.clean_images[:6] / 255.0)  # the clean frames
+    assert frames.shape == truth.shape and alpha.shape == (2,)
+    # the reference: the eq.-13 weights of the seen frames, the plain filter, the model's rollout
+    x = torch.from_numpy(ep.images[:2].astype(np.float32) / 255.0)[None, :, None]
+    u = torch.from_numpy(ep.actions[:5].astype(np.float32))[None]
+    with torch.no_grad():
+        a, _ = model.encode(x)
+        want_alpha = model.alpha(x, L_TRAIN)
+        post = model.filter(a, u[:, :1], want_alpha)
+        want = model.predict(post, u[:, 1:]).images[0, :, 0].clamp(0, 1).numpy()
+    np.testing.assert_allclose(alpha, want_alpha[0].numpy(), rtol=1e-5)
+    np.testing.assert_allclose(frames[2:], want, atol=1e-5)
+    # other controls after the filtered frames change the prediction, not the filtered part
+    ep.actions[1:] = -ep.actions[1:] + 0.5
+    _, other, _ = controlled_prediction(model, ep, n_init=2, horizon=4)
+    np.testing.assert_allclose(other[:2], frames[:2], atol=1e-6)
+    assert np.abs(other[2:] - frames[2:]).max() > 1e-4
+    with pytest.raises(ValueError, match="cannot hold 2 filtered \\+ 9 predicted"):
+        controlled_prediction(model, ep, n_init=2, horizon=9)
+
+
 def test_a_tasks_control_defaults_sit_between_the_papers_and_the_callers():
     from lgssm_ppl.plugins import TASKS
 
