@@ -43,6 +43,19 @@ def _load(ckpt: str | os.PathLike, task_name: str):
     return model, (None if L_train is None else float(L_train)), meta
 
 
+def _create_task(name: str, model, options: Optional[dict]):
+    """The task ``name`` rendering at the model's image size, with ``options``."""
+    from lgssm_ppl.plugins import TASKS
+
+    options = dict(options or {})
+    if "image_size" in options and options["image_size"] != model.config.image_size:
+        raise ValueError(f"task option image_size={options['image_size']}: the model sees "
+                         f"{model.config.image_size}x{model.config.image_size} frames; drop the "
+                         "option (the task renders at the model's size)")
+    options.pop("image_size", None)
+    return TASKS.create(name, image_size=model.config.image_size, **options)
+
+
 def _checkpoint_task(meta: dict) -> Optional[str]:
     """The task a checkpoint's run config collected its data from (``meta["config"]`` is a
     :class:`lgssm_ppl.config.RunConfig`)."""
@@ -144,13 +157,12 @@ def run_control(ckpt: str | os.PathLike, task_name: str, out_dir: str | os.PathL
     """
     from tqdm import tqdm
 
-    from lgssm_ppl.plugins import TASKS
     from lgssm_ppl.rollout import episode_path
 
     ckpt = resolve_checkpoint(ckpt)  # a path, or a shipped model's name
     model, L_train, _ = _load(ckpt, task_name)
     ckpt_hash = file_sha256(ckpt)
-    task = TASKS.create(task_name, image_size=model.config.image_size, **(task_options or {}))
+    task = _create_task(task_name, model, task_options)
     try:
         starts = task.start_configurations() if hasattr(task, "start_configurations") else None
         if episodes is None:
@@ -169,7 +181,8 @@ def run_control(ckpt: str | os.PathLike, task_name: str, out_dir: str | os.PathL
         for i in tqdm(range(episodes), desc=f"control {task_name}", unit="ep",
                       disable=not progress):
             start = None if starts is None else starts[i % len(starts)]
-            meta = {"episode": i, "trial": None if starts is None else i % len(starts)}
+            meta = {"episode": i, "trial": None if starts is None else i % len(starts),
+                    "task_options": dict(task_options or {})}
             row = _run_one(task, recorder, goal, goal_frames, steps, episode_path(out, i),
                            seed + i, corruption, start, (os.fspath(ckpt), ckpt_hash), meta)
             rows.append({"episode": i, "start": None if start is None else start.tolist(), **row})
@@ -251,7 +264,8 @@ def run_control_experiment(ckpt: str | os.PathLike, task: str = "ur10",
                            cost: str = DEFAULT_COST,
                            goal_frames: int = DEFAULT_GOAL_FRAMES,
                            mpc_overrides: Optional[dict] = None, progress: bool = True,
-                           offset_free: float = 0.0, n_trials: int = 10) -> list[dict]:
+                           offset_free: float = 0.0, n_trials: int = 10,
+                           task_options: Optional[dict] = None) -> list[dict]:
     """The ablation of section IV-B: every trial x occlusion class x repeat, with and without
     alpha, under the same seed (so the same corruption schedule and rectangles).
 
@@ -269,13 +283,13 @@ def run_control_experiment(ckpt: str | os.PathLike, task: str = "ur10",
             ``out_dir/results/control.json`` (``lgssm report out_dir`` renders it).
         seed: base seed; run ``(t, class, r)`` uses a seed derived from ``(seed, t, class, r)``.
         kind: corruption kind (:data:`lgssm_ppl.tasks.corruptions.KINDS`).
+        task_options: options of the task (``lgssm control --option``, e.g. ``lead_in=6``).
 
     Returns:
         one row per run: ``trial, N_o, D, repeat, seed, use_alpha, cost, final_error, path, ...``.
     """
     from tqdm import tqdm
 
-    from lgssm_ppl.plugins import TASKS
     from lgssm_ppl.tasks.corruptions import Corruption
 
     if repeats < 1:
@@ -286,7 +300,7 @@ def run_control_experiment(ckpt: str | os.PathLike, task: str = "ur10",
         raise ValueError(f"checkpoint {os.fspath(ckpt)} has no alpha calibration (L_train); the "
                          "experiment compares with and without alpha and needs it")
     ckpt_hash = file_sha256(ckpt)
-    env = TASKS.create(task, image_size=model.config.image_size)
+    env = _create_task(task, model, task_options)
     out = os.path.join(os.fspath(out_dir), "control")
     rows = []
     try:
@@ -323,7 +337,8 @@ def run_control_experiment(ckpt: str | os.PathLike, task: str = "ur10",
             for flag, recorder in recorders.items():
                 label = "with" if flag else "without"
                 path = os.path.join(out, f"trial{t}_No{N_o}_D{D}_rep{r}_{label}.mcap")
-                meta = {"trial": t, "repeat": r, "experiment": "control"}
+                meta = {"trial": t, "repeat": r, "experiment": "control",
+                        "task_options": dict(task_options or {})}
                 row = _run_one(env, recorder, goal, goal_frames, steps, path, run_seed,
                                corruption, trials[t], (os.fspath(ckpt), ckpt_hash), meta)
                 rows.append({"trial": t, "N_o": int(N_o), "D": int(D), "repeat": r,

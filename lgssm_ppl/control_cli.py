@@ -126,6 +126,9 @@ def _cli_control(args: argparse.Namespace) -> int:
     out = args.out or (os.path.join("logs", f"{Path(args.checkpoint).stem}-control")
                        if is_pretrained(args.checkpoint) else os.path.dirname(os.path.abspath(args.checkpoint)))
     goal = None if args.goal in (None, "default") else _floats(args.goal, "--goal")
+    from lgssm_ppl.rollout import _parse_options
+
+    task_options = _parse_options(args.option)
     if args.experiment:
         if args.task == "pendulum":
             # the pendulum's experiment is balance: the plain task's starts are uniform in angle,
@@ -139,14 +142,14 @@ def _cli_control(args: argparse.Namespace) -> int:
             repeats=args.repeats, out_dir=out, seed=args.seed, steps=args.steps, goal=goal,
             kind=corruption.kind if corruption else "obstruction", history=args.history,
             cost=args.cost, goal_frames=args.goal_frames, mpc_overrides=overrides,
-            offset_free=args.offset_free, n_trials=args.trials)
+            offset_free=args.offset_free, n_trials=args.trials, task_options=task_options)
         print(format_experiment(rows))
         return 0
     rows = run_control(
         args.checkpoint, args.task, out, episodes=args.episodes, steps=args.steps,
         seed=args.seed, goal=goal, corruption=corruption, use_alpha=not args.no_alpha,
         history=args.history, cost=args.cost, goal_frames=args.goal_frames,
-        mpc_overrides=overrides, offset_free=args.offset_free)
+        mpc_overrides=overrides, offset_free=args.offset_free, task_options=task_options)
     print(format_table(rows))
     return 0
 
@@ -220,6 +223,9 @@ def add_cli(subparsers) -> None:
     classes = ",".join(f"{n}x{d}" for n, d in DEFAULT_CLASSES)
     p.add_argument("--classes", default=classes, metavar="N_OxD,...",
                    help=f"occlusion classes for --experiment (default {classes})")
+    p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
+                   help="task option, e.g. lead_in=6 or start_fraction=0.5 for pendulum_balance "
+                        "(repeatable; the model's image size is kept)")
     p.add_argument("--trials", type=int, default=10,
                    help="random starts for --experiment on a task without fixed start "
                         "configurations (pendulum_balance; default 10)")

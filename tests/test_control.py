@@ -480,6 +480,23 @@ def test_pendulum_experiment_runs_balance_trials_with_and_without_alpha(checkpoi
     assert falls[:2] == ["1", "1"]
     assert [int(v) for v in falls[2:4]] == [sum(r["fell"] for r in rows if r["use_alpha"] is f)
                                             for f in (True, False)]
+    # a task option reaches the task: a longer lead-in starts each trial further back
+    capsys.readouterr()
+    assert main(["control", str(checkpoint), "--task", "pendulum_balance", "--experiment",
+                 "--trials", "1", "--repeats", "1", "--classes", "1x1", "--steps", "2",
+                 "--horizon", "3", "--initial-plans", "1", "--option", "lead_in=5",
+                 "--out", str(tmp_path / "lead5")]) == 0
+    longer = json.loads((tmp_path / "lead5" / "control" / "experiment.json").read_text())["rows"]
+    balance5 = TASKS.create("pendulum_balance", image_size=SMOKE.model.image_size, lead_in=5)
+    try:
+        ep = read_episode(longer[0]["path"])
+        np.testing.assert_allclose(ep.states[0], balance5.trial_starts(1)[0], atol=1e-9)
+        assert ep.metadata["task_options"] == {"lead_in": 5} and ep.metadata["history"] == 6
+    finally:
+        balance5.close()
+    assert main(["control", str(checkpoint), "--task", "pendulum_balance", "--episodes", "1",
+                 "--option", "image_size=32", "--out", str(tmp_path / "bad")]) == 2
+    assert "task option image_size=32: the model sees 64x64 frames" in capsys.readouterr().err
     with pytest.raises(ValueError, match="neither start_configurations"):
         run_control_experiment(checkpoint, "pendulum", out_dir=tmp_path, progress=False)
 
