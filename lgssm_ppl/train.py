@@ -432,8 +432,14 @@ def train_model(config: RunConfig, data_dir: str | os.PathLike | None = None,
                       init_from=init_from)
 
 
-def _init_weights(model: nn.Module, config: RunConfig, ref, device) -> None:
-    """Load the weights of checkpoint ``ref`` into ``model`` (fine-tuning, ``--init``)."""
+def _init_weights(model: nn.Module, config: RunConfig, ref, device) -> tuple[list, int]:
+    """Load the weights of checkpoint ``ref`` into ``model`` (fine-tuning, ``--init``).
+
+    Returns:
+        ``(lineage, steps)``: the stages that made ``ref`` (its own ``fine_tuned_from`` and
+        then ``ref`` itself: steps, data fingerprint, path) and the optimiser steps they took in
+        all, so a fine-tuned checkpoint says what it was trained on.
+    """
     from lgssm_ppl.checkpoint import resolve_checkpoint
 
     path = resolve_checkpoint(ref)
@@ -448,6 +454,10 @@ def _init_weights(model: nn.Module, config: RunConfig, ref, device) -> None:
         raise ValueError(f"--init {path}: its model differs from the recipe's ({lines}); use a "
                          "recipe with the checkpoint's model settings")
     load_model_state(model, saved["model"], path)
+    lineage = list(saved.get("fine_tuned_from") or [])
+    lineage.append({"stage": len(lineage) + 1, "step": int(saved["step"]),
+                    "data": saved.get("data"), "checkpoint": str(path)})
+    return lineage, int(saved.get("steps_total", saved["step"]))
 
 
 def _train(config: RunConfig, data_dir, out: Path, *, resume: bool, device: str,
@@ -489,7 +499,9 @@ def _train(config: RunConfig, data_dir, out: Path, *, resume: bool, device: str,
         if resume:
             raise ValueError("--init starts a new run from a checkpoint's weights and --resume "
                              "continues a run: pass one of them")
-        _init_weights(model, config, init_from, proc.device)
+    lineage, base_steps = None, 0  # the stages before this run (fine-tuning), their steps
+    if init_from is not None:
+        lineage, base_steps = _init_weights(model, config, init_from, proc.device)
     optimizer = torch.optim.Adam(model.parameters(), lr=t.lr)
     step, saved = 0, None
     if resume:
@@ -513,6 +525,9 @@ def _train(config: RunConfig, data_dir, out: Path, *, resume: bool, device: str,
         optimizer.load_state_dict(saved["optimizer"])
         set_rng_state({**saved["rng"], "torch": saved["rng"]["torch"].cpu()})
         step = int(saved["step"])
+        if saved.get("fine_tuned_from") is not None:
+            lineage = saved["fine_tuned_from"]
+            base_steps = int(saved.get("steps_total", step)) - step
     data_info = data_fingerprint(root) if proc.main else None
     if saved is not None and proc.main and saved["data"]["sha256"] != data_info["sha256"]:
         raise ValueError(
@@ -559,6 +574,8 @@ def _train(config: RunConfig, data_dir, out: Path, *, resume: bool, device: str,
                         init_from=None if init_from is None else str(init_from),
                         metrics={"val": last_val}, steps_per_epoch=steps_per_epoch,
                         distributed={"world_size": proc.world_size, "param_spread": spread})
+            if lineage is not None:
+                meta.update(fine_tuned_from=lineage, steps_total=base_steps + step)
             if novelty is not None:  # every novelty score's training quantiles (lgssm calibrate's)
                 meta["novelty_calibration"] = novelty.to_dict()
             save_checkpoint(ckpt_path, model, config, optimizer=optimizer, **meta)

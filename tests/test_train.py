@@ -300,7 +300,13 @@ def test_init_fine_tunes_from_a_checkpoints_weights(straight, tmp_path):
     tuned = train_model(CONFIG.override("train.max_steps=1", "train.lr=1e-9"), straight["data"],
                         tmp_path / "tuned", progress=False, init_from=src)
     assert tuned["step"] == 1  # a new run: its own step count
-    weights = read_checkpoint(tmp_path / "tuned" / "checkpoint.pt")["model"]
+    state = read_checkpoint(tmp_path / "tuned" / "checkpoint.pt")
+    weights = state["model"]
+    # its lineage: the source's steps and data, and the steps of both stages together
+    (stage,) = state["fine_tuned_from"]
+    assert stage["step"] == CONFIG.train.max_steps and stage["checkpoint"] == str(src)
+    assert stage["data"]["sha256"] == read_checkpoint(src)["data"]["sha256"]
+    assert state["steps_total"] == CONFIG.train.max_steps + 1
     fresh = LatentDynamicsModel(CONFIG.model).state_dict()
     for k, v in source.items():
         assert (weights[k] - v).abs().max() < 1e-6, k
@@ -315,6 +321,19 @@ def test_init_fine_tunes_from_a_checkpoints_weights(straight, tmp_path):
                                     1e-4 + 9e-4 * 0.5 * (1 + np.cos(3 * np.pi / 4))])
     saved = read_checkpoint(tmp_path / "cosine" / "checkpoint.pt")
     assert saved["optimizer"]["param_groups"][0]["lr"] == pytest.approx(logged[-1])
+    # a second fine-tune from the first: two stages before it
+    twice = train_model(CONFIG.override("train.max_steps=2"), straight["data"], tmp_path / "twice",
+                        progress=False, init_from=tmp_path / "tuned" / "checkpoint.pt")
+    state = read_checkpoint(tmp_path / "twice" / "checkpoint.pt")
+    assert twice["step"] == 2 and [s["step"] for s in state["fine_tuned_from"]] == [
+        CONFIG.train.max_steps, 1]
+    assert state["steps_total"] == CONFIG.train.max_steps + 1 + 2
+    # resumed, a fine-tune keeps its lineage and counts on
+    train_model(CONFIG.override("train.max_steps=3"), straight["data"], tmp_path / "twice",
+                resume=True, progress=False)
+    resumed = read_checkpoint(tmp_path / "twice" / "checkpoint.pt")
+    assert resumed["fine_tuned_from"] == state["fine_tuned_from"]
+    assert resumed["steps_total"] == CONFIG.train.max_steps + 1 + 3
     with pytest.raises(ValueError, match=r"--init .*model\.z_dim: checkpoint 3 vs recipe 4"):
         train_model(CONFIG.override("model.z_dim=4"), straight["data"], tmp_path / "other",
                     progress=False, init_from=src)
