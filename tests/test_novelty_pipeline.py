@@ -106,7 +106,8 @@ def test_calibration_quantile_keeps_alpha_one_on_that_share_of_training_frames(n
         L = model.reconstruction_error(x)
     assert cal.frames == N and cal.L_train == pytest.approx(float(L.double().mean()), rel=1e-5)
     # the scale statistic is a Mahalanobis distance: its training mean is Da
-    _, scale = model.encode(x)
+    with torch.no_grad():
+        _, scale = model.encode(x)
     assert float(scale_statistic(scale.log(), cal).double().mean()) == pytest.approx(SMALL["a_dim"], rel=0.05)
 
 
