@@ -144,6 +144,10 @@ def _cli_control(args: argparse.Namespace) -> int:
             cost=args.cost, goal_frames=args.goal_frames, mpc_overrides=overrides,
             offset_free=args.offset_free, n_trials=args.trials, task_options=task_options)
         print(format_experiment(rows))
+        print(f"logs: {os.path.join(out, 'control')}; box plots: "
+              f"{os.path.join(out, 'figures', 'tracking_costs.png')}; report section: "
+              f"{os.path.join(out, 'results', 'control.json')} (lgssm report {out})",
+              file=sys.stderr)
         return 0
     rows = run_control(
         args.checkpoint, args.task, out, episodes=args.episodes, steps=args.steps,
@@ -151,6 +155,10 @@ def _cli_control(args: argparse.Namespace) -> int:
         history=args.history, cost=args.cost, goal_frames=args.goal_frames,
         mpc_overrides=overrides, offset_free=args.offset_free, task_options=task_options)
     print(format_table(rows))
+    figures = [os.path.join(out, name) for name in ("balance.png", "prediction_strip.png")
+               if os.path.isfile(os.path.join(out, name))]
+    print(f"logs: {os.path.join(out, 'control')} (open the .mcap files in Foxglove)"
+          + (f"; figures: {', '.join(figures)}" if figures else ""), file=sys.stderr)
     return 0
 
 

@@ -106,8 +106,12 @@ def test_cli_episode_logs_every_topic(checkpoint, tmp_path, capsys):
     assert meta["mpc_config"]["horizon"] == 3 and meta["mpc_config"]["backend"] == "osqp"
     dims, periodic = cost_spec("pendulum", meta["state_names"])
     cost = float(tracking_cost(ep.states, meta["goal_state"], dims, periodic))
-    out = capsys.readouterr().out
+    captured = capsys.readouterr()
+    out = captured.out
     assert f"{cost:.4f}" in out and "episode_00000.mcap" in out
+    # where it wrote: the logs and the strip of the first episode as the model predicted it
+    assert "figures: " in captured.err and str(tmp_path / "prediction_strip.png") in captured.err
+    assert (tmp_path / "prediction_strip.png").stat().st_size > 0
     # the reference columns: holding the start for every frame, and the closest approach
     hold = np.repeat(ep.states[:1], ep.n_frames, axis=0)
     assert f"{float(tracking_cost(hold, meta['goal_state'], dims, periodic)):.4f}" in out
@@ -465,6 +469,7 @@ def test_pendulum_experiment_runs_balance_trials_with_and_without_alpha(checkpoi
         torch.set_num_threads(threads)
     out, err = capsys.readouterr()
     assert "runs balance (task pendulum_balance" in err
+    assert f"box plots: {tmp_path / 'figures' / 'tracking_costs.png'}" in err
     rows = json.loads((tmp_path / "control" / "experiment.json").read_text())["rows"]
     assert len(rows) == 4 and {r["trial"] for r in rows} == {0, 1}
     balance = TASKS.create("pendulum_balance", image_size=SMOKE.model.image_size)
