@@ -441,7 +441,11 @@ def calibrate(checkpoint: str | os.PathLike, data_dir: str | os.PathLike | None 
         if q is not None and not 0.5 <= q < 1:
             raise ValueError(f"{name}: got {q}, expected in [0.5, 1) (the share of clean "
                              "training frames that keep alpha = 1)")
-    path = Path(checkpoint)
+    path = resolve_checkpoint(checkpoint)
+    if is_pretrained(path):
+        raise ValueError(f"{checkpoint!r} is a shipped model ({path}); calibrate a copy instead of "
+                         f"rewriting the package's file: cp {path} my_model.pt && lgssm calibrate "
+                         "my_model.pt --data DIR")
     state = read_checkpoint(path)
     model, meta = model_from_state(state, path, map_location=device)
     L_train = measure_calibration(model, meta, data_dir, device=device, progress=progress)

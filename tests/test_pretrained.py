@@ -32,6 +32,16 @@ def test_shipped_models_resolve_by_name_and_are_marked_pretrained():
         assert path == pretrained_dir() / f"{name}.pt" and is_pretrained(path)
 
 
+def test_calibrate_refuses_to_rewrite_a_shipped_model(capsys):
+    from lgssm_ppl.cli import main
+
+    before = (pretrained_dir() / "pendulum.pt").read_bytes()
+    for ref in ("pendulum", str(pretrained_dir() / "pendulum.pt")):
+        assert main(["calibrate", ref, "--no-progress"]) == 2
+        assert "is a shipped model" in capsys.readouterr().err
+    assert (pretrained_dir() / "pendulum.pt").read_bytes() == before
+
+
 def test_export_drops_the_optimiser_and_keeps_what_a_user_needs(tiny_run, tmp_path):
     import torch
 
