@@ -437,10 +437,11 @@ def calibrate(checkpoint: str | os.PathLike, data_dir: str | os.PathLike | None 
     Returns:
         the new ``L̄_train``.
     """
+    from lgssm_ppl.novelty import check_quantile
+
     for name, q in (("--quantile", quantile), ("--recon-quantile", recon_quantile)):
-        if q is not None and not 0.5 <= q < 1:
-            raise ValueError(f"{name}: got {q}, expected in [0.5, 1) (the share of clean "
-                             "training frames that keep alpha = 1)")
+        if q is not None:  # checked before the measurement, not after it
+            check_quantile(q, name)
     path = resolve_checkpoint(checkpoint)
     if is_pretrained(path):
         raise ValueError(f"{checkpoint!r} is a shipped model ({path}); calibrate a copy instead of "

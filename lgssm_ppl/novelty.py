@@ -51,7 +51,7 @@ from torch import Tensor
 
 from lgssm_ppl.plugins import NOVELTY
 
-__all__ = ["MAX_ALPHA", "ALPHA_FLOOR", "QUANTILE", "RECON_QUANTILE", "paper_score", "released_score",
+__all__ = ["MAX_ALPHA", "ALPHA_FLOOR", "QUANTILE", "RECON_QUANTILE", "check_quantile", "paper_score", "released_score",
            "FrameStatistics", "NoveltyCalibration", "Novelty", "as_novelty", "mahalanobis_sq",
            "fit_calibration", "measure_novelty_calibration"]
 
@@ -279,7 +279,8 @@ def _quantile(x: Tensor, q: float) -> float:
     return float(torch.quantile(x, q)) if x.numel() <= 16_000_000 else float(x.sort().values[int(q * (x.numel() - 1))])
 
 
-def _check_quantile(q: float, name: str = "quantile") -> None:
+def check_quantile(q: float, name: str = "quantile") -> None:
+    """A calibration quantile must be in [0.5, 1): a ValueError naming ``name`` otherwise."""
     if not 0.5 <= q < 1:
         raise ValueError(f"{name}: got {q}, expected in [0.5, 1) (the share of clean frames "
                          "that keep alpha = 1)")
@@ -291,8 +292,8 @@ def fit_calibration(L: Tensor, log_scale: Tensor, d2_first: Tensor, d2_rest: Ten
     """Thresholds from clean training frames: ``L (N,)``, ``log_scale (N, Da)``, the innovation
     ``d^2`` of first frames ``(M,)`` and of the others ``(N - M,)`` (an ungated filter); ``recon``
     at ``recon_quantile``, the others at ``quantile``."""
-    _check_quantile(quantile)
-    _check_quantile(recon_quantile, "recon_quantile")
+    check_quantile(quantile)
+    check_quantile(recon_quantile, "recon_quantile")
     ls = log_scale.double().reshape(-1, log_scale.shape[-1])
     mu = ls.mean(0)
     cov = torch.cov(ls.T).reshape(ls.shape[1], ls.shape[1])
