@@ -200,6 +200,10 @@ class TrainConfig:
         kl_anneal_steps: steps over which the KL weight rises linearly from ``kl_anneal_start``
             to 1 (0: no annealing).
         kl_anneal_start: KL weight at step 0 when annealing.
+        frame_dropout: probability that each frame after the first is left out of a training
+            window (``mask = False``: neither reconstructed nor used as a measurement), so the
+            dynamics learn to carry the state across missing frames, as they must when alpha
+            rejects a corrupted one. Drawn per window and step from the run's seed. 0: off.
         log_every: steps between training-curve records (and progress-bar ELBO terms).
         eval_every: steps between validation ELBOs.
         val_size: validation windows evaluated each time (a fixed subset).
@@ -221,6 +225,7 @@ class TrainConfig:
     dynamics_warmup_steps: int = 0
     kl_anneal_steps: int = 0
     kl_anneal_start: float = 1.0
+    frame_dropout: float = 0.0
     log_every: int = 10
     eval_every: int = 500
     val_size: int = 256
@@ -243,6 +248,8 @@ class TrainConfig:
                f"train.lr_final must be in [0, train.lr={self.lr}], got {self.lr_final}")
         _check(_positive(self.clip_norm),
                f"train.clip_norm must be finite and > 0, got {self.clip_norm}")
+        _check(_finite(self.frame_dropout) and 0.0 <= self.frame_dropout < 1.0,
+               f"train.frame_dropout must be in [0, 1), got {self.frame_dropout}")
         _check(
             0.0 <= self.kl_anneal_start <= 1.0,
             f"train.kl_anneal_start must be in [0, 1], got {self.kl_anneal_start}",

@@ -29,7 +29,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator, Mapping
+from typing import Any, Iterator, Mapping, Optional
 
 import torch
 import torch.distributed as torch_dist
@@ -85,8 +85,10 @@ class ELBOLoss(nn.Module):
 
         self.elbo = pyro.infer.Trace_ELBO()
 
-    def forward(self, x: torch.Tensor, u: torch.Tensor, kl_scale: float = 1.0) -> torch.Tensor:
-        return self.elbo.differentiable_loss(self.model.model, self.model.guide, x, u, kl_scale=kl_scale)
+    def forward(self, x: torch.Tensor, u: torch.Tensor, kl_scale: float = 1.0,
+                mask: Optional[torch.Tensor] = None) -> torch.Tensor:
+        return self.elbo.differentiable_loss(self.model.model, self.model.guide, x, u,
+                                             mask=mask, kl_scale=kl_scale)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -112,6 +114,19 @@ class _Process:
     @property
     def distributed(self) -> bool:
         return self.world_size > 1
+
+
+def dropout_mask(t, batch: int, frames: int, *seed_parts) -> Optional[torch.Tensor]:
+    """The training mask ``(batch, frames)`` bool of ``t.frame_dropout`` (a :class:`TrainConfig`;
+    None when it is 0): frame 0 always kept, each later frame dropped with probability
+    ``frame_dropout``, from a generator seeded by ``(t.seed, "dropout", *seed_parts)`` so that a
+    resumed run draws the same masks."""
+    if t.frame_dropout == 0.0:
+        return None
+    g = torch.Generator().manual_seed(_derived_seed(t.seed, "dropout", *seed_parts))
+    keep = torch.rand(batch, frames, generator=g) >= t.frame_dropout
+    keep[:, 0] = True
+    return keep
 
 
 def _setup_process(device: str) -> _Process:
@@ -604,9 +619,11 @@ def _train(config: RunConfig, data_dir, out: Path, *, resume: bool, device: str,
                 x, u = x.to(proc.device, non_blocking=True), u.to(proc.device, non_blocking=True)
                 m = proc.rank + j * proc.world_size  # this micro-batch's index in the global batch
                 torch.manual_seed(_derived_seed(t.seed, "elbo", step, m))
+                mask = dropout_mask(t, x.shape[0], x.shape[1], step, m)
+                mask = None if mask is None else mask.to(proc.device)
                 sync = j == parts_per_rank - 1 or not proc.distributed
                 with contextlib.nullcontext() if sync else ddp.no_sync():
-                    loss = ddp(x, u, kl_scale) * scale
+                    loss = ddp(x, u, kl_scale, mask) * scale
                     loss.backward()
                 local += loss.detach().double()
             if not torch.isfinite(local):

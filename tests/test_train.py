@@ -11,7 +11,7 @@ import torch
 
 from lgssm_ppl.cli import main as cli_main
 from lgssm_ppl.config import load_recipe
-from lgssm_ppl.dataset import EpisodeDataset
+from lgssm_ppl.dataset import EpisodeDataset, collate
 from lgssm_ppl.model import LatentDynamicsModel
 from lgssm_ppl.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint
 from lgssm_ppl.train import mixing_network_params, read_curves, train_model
@@ -340,3 +340,37 @@ def test_init_fine_tunes_from_a_checkpoints_weights(straight, tmp_path):
     with pytest.raises(ValueError, match="pass one of them"):
         train_model(CONFIG, straight["data"], tmp_path / "tuned", resume=True, progress=False,
                     init_from=src)
+
+
+def test_frame_dropout_leaves_frames_out_of_the_bound(straight, tmp_path):
+    from lgssm_ppl.config import TrainConfig
+    from lgssm_ppl.train import ELBOLoss, dropout_mask
+
+    assert dropout_mask(TrainConfig(), 4, 8, 0, 0) is None  # off by default
+    t = TrainConfig(frame_dropout=0.3, seed=5)
+    m = dropout_mask(t, 2000, 10, 7, 1)
+    assert m.dtype == torch.bool and m[:, 0].all()  # the first frame is always kept
+    assert abs(float((~m[:, 1:]).float().mean()) - 0.3) < 0.02
+    assert torch.equal(m, dropout_mask(t, 2000, 10, 7, 1))  # a resumed run draws the same
+    assert not torch.equal(m, dropout_mask(t, 2000, 10, 8, 1))
+    with pytest.raises(ValueError, match=r"frame_dropout must be in \[0, 1\)"):
+        CONFIG.override("train.frame_dropout=1.0")
+    # a dropped frame neither is reconstructed nor measures: changing it leaves the loss alone
+    model, _ = load_checkpoint(straight["out"] / "checkpoint.pt")
+    x, u = collate(EpisodeDataset(straight["data"], window=6, stride=6), [0])
+    mask = torch.ones(1, 6, dtype=torch.bool)
+    mask[0, 3] = False
+    other = x.clone()
+    other[0, 3] = 1.0 - other[0, 3]
+    loss = ELBOLoss(model)
+
+    def at(images, mask):
+        torch.manual_seed(0)
+        return float(loss(images, u, 1.0, mask))
+
+    assert at(other, mask) == pytest.approx(at(x, mask), rel=1e-6)
+    assert at(other, None) != pytest.approx(at(x, None), rel=1e-3)
+    run = train_model(CONFIG.override("train.max_steps=2", "train.frame_dropout=0.5"),
+                      straight["data"], tmp_path / "dropout", progress=False)
+    assert run["step"] == 2
+    assert all(np.isfinite(r["loss"]) for r in read_curves(tmp_path / "dropout") if "loss" in r)
