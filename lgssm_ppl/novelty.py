@@ -23,10 +23,13 @@ training frames, so that clean frames get ``alpha = 1`` with probability ``quant
 
 - ``innovation``: ``s_k = d_k^2 = r_k^T S_k^{-1} r_k``, the squared Mahalanobis distance of the
   innovation ``r_k = a_k - C_k m_k^-`` with ``S_k = C_k P_k^- C_k^T + R`` (``chi^2_Da`` for a
-  model that fits); ``alpha_k = min(1, tau / d_k^2)``, a Student-t / Huber style weight
+  model that fits); ``alpha_k = min(1, tau_k / d_k^2)``, a Student-t / Huber style weight
   computed *inside* the filter, so frame k is judged against the prediction from the frames
-  before it (``tau_first`` for frame 1, predicted by the prior). A rejected frame leaves ``P``
-  to grow, so the gate widens until the filter re-acquires.
+  before it. ``tau_k`` is pooled over frames 2.. of the training windows and raised, for the
+  first :data:`INNOVATION_STEPS` frames, to each index's own quantile where that is larger
+  (frame 1 is predicted by the prior, frame 2 before any velocity is seen: a learned filter's
+  ``d^2`` there is heavier than later on). A
+  rejected frame leaves ``P`` to grow, so the gate widens until the filter re-acquires.
 - ``scale``: ``s_k`` the squared Mahalanobis distance of the encoder's ``log sigma_phi(x_k)``
   ``(Da,)`` from its training mean and covariance (two-sided: the encoder's posterior scale
   moves on frames unlike its training set, fig. 6); ``alpha_k = min(1, tau / s_k)``.
@@ -51,7 +54,7 @@ from torch import Tensor
 
 from lgssm_ppl.plugins import NOVELTY
 
-__all__ = ["MAX_ALPHA", "ALPHA_FLOOR", "QUANTILE", "RECON_QUANTILE", "check_quantile", "paper_score", "released_score",
+__all__ = ["MAX_ALPHA", "ALPHA_FLOOR", "QUANTILE", "RECON_QUANTILE", "INNOVATION_STEPS", "check_quantile", "paper_score", "released_score",
            "FrameStatistics", "NoveltyCalibration", "Novelty", "as_novelty", "mahalanobis_sq",
            "fit_calibration", "measure_novelty_calibration"]
 
@@ -99,6 +102,9 @@ QUANTILE = 0.99
 """Default calibration quantile of ``scale`` and ``innovation``: 99 % of clean training frames
 get ``alpha = 1`` from each."""
 
+INNOVATION_STEPS = 12
+"""Frames at the start of a window whose innovation threshold may be raised to its own index's
+quantile (where a calibration set has at least ``10 / (1 - quantile)`` windows)."""
 RECON_QUANTILE = 0.9
 """Default calibration quantile of ``recon``. Its map ``log(1 + tau / L) / log 2`` falls slowly
 past ``tau`` (0.78 at ``1.4 tau``), so a frame just beyond the threshold keeps most of its
@@ -130,8 +136,11 @@ class NoveltyCalibration:
             None in older checkpoints, whose ``recon`` was taken at ``quantile``).
         recon: quantile of ``L``; ``scale``: quantile of the ``log sigma`` Mahalanobis distance,
             with ``scale_mean (Da,)``, ``scale_precision (Da, Da)`` its training mean and
-            inverse covariance; ``innovation``, ``innovation_first``: quantiles of ``d^2`` over
-            frames 2.. and over frame 1 (predicted by the prior).
+            inverse covariance; ``innovation_first``: quantile of ``d^2`` over frame 1
+            (predicted by the prior); ``innovation_steps``: quantile of ``d^2`` at each frame
+            index ``0 .. K-1`` of a window (None in older checkpoints); ``innovation``: over
+            frames ``K ..`` (frames 2.. where no per-index thresholds were fitted). See
+            :meth:`innovation_threshold`.
         frames: how many training frames were measured.
     None where not measured (an old checkpoint carries ``L_train`` alone).
     """
@@ -145,6 +154,7 @@ class NoveltyCalibration:
     scale_precision: Optional[list] = None
     innovation: Optional[float] = None
     innovation_first: Optional[float] = None
+    innovation_steps: Optional[list] = None
     frames: Optional[int] = None
 
     def to_dict(self) -> dict:
@@ -154,6 +164,30 @@ class NoveltyCalibration:
     def from_dict(cls, d: dict) -> "NoveltyCalibration":
         known = {f.name for f in fields(cls)}
         return cls(**{k: v for k, v in d.items() if k in known})
+
+    def innovation_threshold(self, k: int) -> float:
+        """``tau_k`` of the innovation gate for frame index ``k`` (0-based) of a filtered run:
+        its own where ``innovation_steps`` covers ``k``, else ``innovation_first`` for frame 0
+        and ``innovation`` after it."""
+        if self.innovation_steps is not None and k < len(self.innovation_steps):
+            return float(self.innovation_steps[k])
+        self.need("innovation", "innovation_first")
+        return float(self.innovation_first if k == 0 else self.innovation)
+
+    def summary(self) -> str:
+        """The thresholds on one line, as ``lgssm calibrate`` prints them."""
+        def f(v):
+            return "-" if v is None else f"{v:.3g}"
+        parts = [f"recon {f(self.recon)} (q {f(self.recon_quantile)})",
+                 f"scale {f(self.scale)} (q {f(self.quantile)})"]
+        if self.innovation_steps:
+            steps = " ".join(f(v) for v in self.innovation_steps)
+            parts.append(f"innovation frames 1-{len(self.innovation_steps)}: {steps}; "
+                         f"after: {f(self.innovation)}")
+        else:
+            parts.append(f"innovation frame 1: {f(self.innovation_first)}; after: "
+                         f"{f(self.innovation)}")
+        return ", ".join(parts) + f"; {self.frames or 0} frames"
 
     def need(self, *names: str) -> None:
         missing = [n for n in names if getattr(self, n) is None]
@@ -228,15 +262,16 @@ class Novelty:
 
     def alpha_fn(self, cal: NoveltyCalibration):
         """The filter's :data:`lgssm_ppl.dynamics.AlphaFn` for the gate (None without one):
-        ``min(alpha_in, min(1, tau / d_k^2))``, ``tau_first`` for the first frame."""
+        ``min(alpha_in, min(1, tau_k / d_k^2))``, ``tau_k`` of
+        :meth:`NoveltyCalibration.innovation_threshold` for the k-th frame it is called on."""
         if not self.gate:
             return None
         cal.need("innovation", "innovation_first")
-        first = [True]
+        count = [0]
 
         def alpha_fn(pred_mean, pred_cov, a, C, R, alpha):
-            tau = cal.innovation_first if first[0] else cal.innovation
-            first[0] = False
+            tau = cal.innovation_threshold(count[0])
+            count[0] += 1
             g = _floor(_inverse_weight(innovation_statistic(pred_mean, pred_cov, a, C, R), tau))
             return g if alpha is None else torch.minimum(g, alpha)
 
@@ -286,14 +321,23 @@ def check_quantile(q: float, name: str = "quantile") -> None:
                          "that keep alpha = 1)")
 
 
-def fit_calibration(L: Tensor, log_scale: Tensor, d2_first: Tensor, d2_rest: Tensor,
+def fit_calibration(L: Tensor, log_scale: Tensor, d2: Tensor,
                     quantile: float = QUANTILE,
-                    recon_quantile: float = RECON_QUANTILE) -> NoveltyCalibration:
-    """Thresholds from clean training frames: ``L (N,)``, ``log_scale (N, Da)``, the innovation
-    ``d^2`` of first frames ``(M,)`` and of the others ``(N - M,)`` (an ungated filter); ``recon``
-    at ``recon_quantile``, the others at ``quantile``."""
+                    recon_quantile: float = RECON_QUANTILE,
+                    steps: int = INNOVATION_STEPS) -> NoveltyCalibration:
+    """Thresholds from clean training frames: ``L (N,)``, ``log_scale (N, Da)`` and the
+    innovation ``d^2 (W, T)`` of ``W`` windows of ``T`` frames (an ungated filter); ``recon``
+    at ``recon_quantile``, the others at ``quantile``. Frame 1's innovation threshold is its
+    own; the others' is pooled over frames 2..T, and raised to each frame index's own quantile
+    for the first ``min(steps, T)`` frames where that is larger and ``W >= 10 / (1 - quantile)``
+    (ten windows expected above each): the start of a window, where a learned filter's ``d^2``
+    is heavier than later on. No threshold is tighter than the pooled one, since a closed-loop
+    run goes on far past the training windows (measured: on the pendulum balance task a
+    per-index threshold from frames 12-24 rejected 40 % of clean frames after frame 12)."""
     check_quantile(quantile)
     check_quantile(recon_quantile, "recon_quantile")
+    if d2.dim() != 2 or d2.shape[0] == 0 or d2.shape[1] == 0:
+        raise ValueError(f"d2: got shape {tuple(d2.shape)}, expected (windows, frames), non-empty")
     ls = log_scale.double().reshape(-1, log_scale.shape[-1])
     mu = ls.mean(0)
     cov = torch.cov(ls.T).reshape(ls.shape[1], ls.shape[1])
@@ -301,11 +345,19 @@ def fit_calibration(L: Tensor, log_scale: Tensor, d2_first: Tensor, d2_rest: Ten
     prec = torch.linalg.inv(cov)
     partial = NoveltyCalibration(scale_mean=mu.tolist(), scale_precision=prec.tolist())
     s = scale_statistic(ls, partial)
+    W, T = d2.shape
+    per_index = W * (1.0 - quantile) >= 10.0 and T > 1
+    first = _quantile(d2[:, 0], quantile)
+    pooled = _quantile(d2[:, 1:] if T > 1 else d2, quantile)
+    # never tighter than the pooled threshold: a closed-loop run goes on far past the training
+    # windows, and its d^2 there is not in the calibration set
+    own = [first] + [max(_quantile(d2[:, k], quantile), pooled) for k in range(1, min(steps, T))]
     return NoveltyCalibration(
         L_train=float(L.double().mean()), quantile=float(quantile),
         recon_quantile=float(recon_quantile), recon=_quantile(L, recon_quantile),
         scale=_quantile(s, quantile), scale_mean=mu.tolist(), scale_precision=prec.tolist(),
-        innovation=_quantile(d2_rest, quantile), innovation_first=_quantile(d2_first, quantile),
+        innovation=pooled, innovation_first=first,
+        innovation_steps=own if per_index else None,
         frames=int(L.numel()))
 
 
@@ -321,7 +373,7 @@ def measure_novelty_calibration(model, batches, quantile: float = QUANTILE,
     """
     from lgssm_ppl.dynamics import filter_sequential
 
-    Ls, scales, first, rest = [], [], [], []
+    Ls, scales, d2s = [], [], []
     for x, u in batches:
         a, _, stats = model.frame_statistics(x)
         d2 = []
@@ -333,13 +385,13 @@ def measure_novelty_calibration(model, batches, quantile: float = QUANTILE,
         filter_sequential(model.dynamics, a, u, None, record)  # ungated: alpha = 1
         Ls.append(stats.L.flatten())
         scales.append(stats.log_scale.reshape(-1, stats.log_scale.shape[-1]))
-        first.append(d2[0].flatten())
-        if len(d2) > 1:
-            rest.append(torch.stack(d2[1:], -1).flatten())
+        d2s.append(torch.stack(d2, -1).reshape(-1, len(d2)))
     if not Ls:
         raise ValueError("cannot calibrate the novelty scores on an empty training split")
-    return fit_calibration(torch.cat(Ls), torch.cat(scales), torch.cat(first),
-                           torch.cat(rest) if rest else torch.cat(first), quantile,
+    if len({d.shape[1] for d in d2s}) > 1:
+        raise ValueError("calibration windows must all have the same number of frames, got "
+                         f"{sorted({d.shape[1] for d in d2s})}")
+    return fit_calibration(torch.cat(Ls), torch.cat(scales), torch.cat(d2s), quantile,
                            recon_quantile)
 
 

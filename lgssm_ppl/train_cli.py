@@ -54,6 +54,11 @@ def _run_calibrate(args: argparse.Namespace) -> int:
                         progress=not args.no_progress, quantile=args.quantile,
                         recon_quantile=args.recon_quantile)
     print(f"L_train = {L_train:.6g} written to {args.checkpoint}")
+    from lgssm_ppl.checkpoint import novelty_calibration, read_checkpoint, resolve_checkpoint
+
+    cal = novelty_calibration(read_checkpoint(resolve_checkpoint(args.checkpoint)))
+    if cal is not None:
+        print(f"novelty thresholds: {cal.summary()}")
     return 0
 
 

@@ -20,14 +20,19 @@ def _calibrated(model, x, u, quantile=0.9, recon_quantile=None):
     return model.novelty_calibration
 
 
+@pytest.mark.parametrize("per_index", [False, True], ids=["pooled", "per-index"])
 @pytest.mark.parametrize("name", ["innovation", "combined"])
-def test_gated_filter_equals_filterpy_with_the_same_alpha(name):
-    """Each alpha is min(frame alpha, tau / d^2) with d^2 from filterpy's own innovation of the
-    frames before it, and the posterior is filterpy's with R / alpha (alpha = 0: no update)."""
+def test_gated_filter_equals_filterpy_with_the_same_alpha(name, per_index):
+    """Each alpha is min(frame alpha, tau_k / d^2) with d^2 from filterpy's own innovation of
+    the frames before it, and the posterior is filterpy's with R / alpha (alpha = 0: no
+    update); tau_k pooled after frame 1, or per frame index for the first frames."""
     model = small_model(dynamics="constant")
     x, u = batch(B=3, T=8)
     cal = _calibrated(model, x, u)
-    cal = NoveltyCalibration(**{**cal.to_dict(), "innovation": 0.3 * cal.innovation})
+    assert cal.innovation_steps is None  # 3 windows: too few for a threshold per index
+    steps = [cal.innovation_first, 0.1 * cal.innovation, 3.0 * cal.innovation] if per_index else None
+    cal = NoveltyCalibration(**{**cal.to_dict(), "innovation": 0.3 * cal.innovation,
+                                "innovation_steps": steps})
     model.novelty_calibration = cal
     with torch.no_grad():
         post, alpha = model.filter_images(x.double().float(), u, novelty=name)
@@ -47,7 +52,8 @@ def test_gated_filter_equals_filterpy_with_the_same_alpha(name):
             r = z - C @ kf.x
             S = C @ kf.P @ C.T + d.R.double().numpy()
             d2 = r @ np.linalg.solve(S, r)
-            tau = cal.innovation_first if k == 0 else cal.innovation
+            tau = steps[k] if per_index and k < len(steps) else (
+                cal.innovation_first if k == 0 else cal.innovation)
             want = min(1.0, tau / d2)
             want = 0.0 if want < ALPHA_FLOOR else want
             if frame is not None:
@@ -87,6 +93,44 @@ def test_a_swapped_measurement_gets_low_alpha_and_the_rest_keep_one(batch_shape)
     assert (clean == 1).all()
     assert (bad[..., 6] < 0.05).all()
     assert (bad[..., :6] == 1).all()
+
+
+def test_innovation_thresholds_per_frame_index_keep_their_quantile():
+    """With enough windows, each of the first frames whose d^2 is heavier than the pooled one
+    gets its own threshold, leaving the quantile's share of that index's training d^2 below
+    it; no frame's threshold is below the pooled one (frames 2..), which the later share."""
+    from lgssm_ppl.novelty import fit_calibration
+
+    torch.manual_seed(0)
+    W, T, q = 400, 16, 0.9
+    # a learned filter's d^2 shrinks over the first frames: frame index k scaled by 1 / (k + 1)
+    d2 = torch.distributions.Chi2(4.0).sample((W, T)) / torch.arange(1, T + 1.0)
+    cal = fit_calibration(torch.rand(W * T), torch.randn(W * T, 3), d2, q, 0.9, steps=12)
+    assert len(cal.innovation_steps) == 12
+    pooled = float(torch.quantile(d2[:, 1:].double().flatten(), q))
+    assert cal.innovation == pytest.approx(pooled)
+    own = 0
+    for k in range(T):
+        tau = cal.innovation_threshold(k)
+        share = float((d2[:, k] <= tau).double().mean())
+        if k == 0 or (k < 12 and tau > pooled):
+            own += k > 0
+            assert share == pytest.approx(q, abs=1.5 / W), k
+        else:
+            assert tau == pytest.approx(pooled) and share > q, k
+    assert own >= 2  # frames 2 and 3 here, looser than the pooled threshold
+    assert cal.innovation_threshold(0) == cal.innovation_first == cal.innovation_steps[0]
+    assert cal.innovation_threshold(12) == cal.innovation == cal.innovation_threshold(99)
+    # few windows: pooled after frame 1, as an older checkpoint's calibration reads
+    few = fit_calibration(torch.rand(50 * T), torch.randn(50 * T, 3), d2[:50], q, 0.9)
+    assert few.innovation_steps is None
+    assert few.innovation_threshold(0) == few.innovation_first
+    assert few.innovation_threshold(3) == few.innovation
+    old = NoveltyCalibration.from_dict({k: v for k, v in cal.to_dict().items()
+                                        if k != "innovation_steps"})
+    assert old.innovation_threshold(1) == cal.innovation
+    with pytest.raises(ValueError, match=r"expected \(windows, frames\)"):
+        fit_calibration(torch.rand(5), torch.randn(5, 3), torch.rand(5), q, 0.9)
 
 
 @pytest.mark.parametrize("name", ["recon", "scale"])

@@ -127,7 +127,9 @@ def test_calibrate_recomputes_L_train(straight, capsys):
         L = (x - model.decode(model.encode(x)[0])).square().sum((-3, -2, -1)).flatten()
     assert cal["recon"] == pytest.approx(float(torch.quantile(L, 0.6)), rel=1e-4)
     assert cal["recon"] < read_checkpoint(path)["novelty_calibration"]["recon"]
-    capsys.readouterr()
+    printed = capsys.readouterr().out  # the thresholds, as stored
+    assert f"novelty thresholds: recon {cal['recon']:.3g} (q 0.6), scale {cal['scale']:.3g} (q 0.95)" in printed
+    assert f"after: {cal['innovation']:.3g}" in printed
     assert cli_main(["calibrate", str(broken), "--quantile", "1.5", "--no-progress"]) == 2
     assert "--quantile: got 1.5, expected in [0.5, 1)" in capsys.readouterr().err
 

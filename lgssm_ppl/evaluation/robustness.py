@@ -165,7 +165,9 @@ def robustness_rows(result: RobustnessResult) -> list:
     out = []
     for p, r in result.clean.items():
         lo, hi = r["diff_ci"]
-        out.append(["clean", p, "", "", f"{r['alpha_clean']:.3f}", f"{r['err_alpha']:.3f} / {r['err_plain']:.3f}",
+        out.append(["clean", p, "", "", f"{r['alpha_clean']:.3f}",
+                    f"{r['err_alpha']:.3f} / {r['err_plain']:.3f} "
+                    f"({r['err_alpha'] / max(r['err_plain'], 1e-12) - 1:+.1%} with α)",
                     f"{r['err_alpha'] - r['err_plain']:+.3f} [{lo:+.3f}, {hi:+.3f}]", f"{r['blow_ups']}"])
     for r in result.rows:
         lo, hi = r["diff_ci"]
