@@ -73,11 +73,14 @@ class Task(abc.ABC):
         control_defaults: :class:`lgssm_ppl.mpc.MPCConfig` fields this task's latent MPC
             uses unless the caller overrides them (``lgssm_ppl.control.mpc_config_for``);
             empty: the paper's settings.
+        evaluation_horizon: frames ``lgssm evaluate`` predicts by default (the pendulum's 20,
+            as in the paper's fig. 4; a task with short episodes sets less).
     """
 
     name: str
     image_shape: tuple[int, int, int] = (1, 64, 64)
     control_defaults: dict = {}
+    evaluation_horizon: int = 20
     action_dim: int
     state_names: tuple[str, ...]
     control_period: float

@@ -83,6 +83,8 @@ class UR10ReacherTask(Task):
     state_names = ("shoulder_lift_angle", "elbow_angle", "shoulder_lift_velocity", "elbow_velocity")
     control_period = 0.5
     episode_length = 15
+    # the 9-step MPC horizon: 4 filtered + 9 predicted frames fit a 15-frame episode
+    evaluation_horizon = 9
 
     def __init__(self, image_size: int = 64, exploration_std: float | None = None,
                  exploration_rest: float = 0.0, **options):

@@ -55,6 +55,7 @@ def test_evaluate_writes_every_promised_file_on_the_validation_split(run, capsys
     data = json.loads((out / "results" / "evaluate.json").read_text())["data"]
     assert set(data) == KEYS
     assert data["L_train"] == meta["L_train"] and data["calibrated"] is False
+    assert data["horizon"] == 20  # the pendulum's evaluation_horizon, no --horizon given
     assert set(data["auc"]) == {"noise", "obstruction", "drop"}
     s = data["prediction"]
     assert set(CONDITIONS) <= set(s)
@@ -130,3 +131,15 @@ def test_episodes_of_a_task_with_the_same_observations_are_accepted():
         _check_episodes([episode("ur10")], config, "ckpt")
     with pytest.raises(ValueError, match="expects 32x32"):
         _check_episodes([episode("pendulum_balance", 16)], config, "ckpt")
+
+
+def test_each_task_default_horizon_fits_its_episodes():
+    """`lgssm evaluate` without --horizon predicts the task's evaluation_horizon, which with the
+    4 filtered frames fits the task's own episodes (UR10: 4 + 9 of 15)."""
+    from lgssm_ppl.plugins import TASKS
+
+    assert TASKS.get("pendulum").evaluation_horizon == 20
+    assert TASKS.get("ur10").evaluation_horizon == 9
+    for name in ("pendulum", "pendulum_balance", "ur10"):
+        cls = TASKS.get(name)
+        assert 4 + cls.evaluation_horizon <= cls.episode_length, name

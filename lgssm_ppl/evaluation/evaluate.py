@@ -218,7 +218,7 @@ def _check_episodes(episodes: Sequence, run_config, ckpt) -> None:
 
 
 def evaluate(checkpoint, data_dir=None, out_dir=None, *, episodes: int | None = None, seed: int = 0,
-             latent: bool = True, split: str = "val", n_init: int = 4, horizon: int = 20,
+             latent: bool = True, split: str = "val", n_init: int = 4, horizon: int | None = None,
              corruptions: tuple = ((2, "noise"), (4, "obstruction")), ci: str = "t",
              L_train: float | None = None, probe_data=None, skill: bool = True,
              robustness: bool = False, progress: bool = True) -> dict:
@@ -233,7 +233,8 @@ def evaluate(checkpoint, data_dir=None, out_dir=None, *, episodes: int | None = 
         seed: seed of the corruptions.
         latent: draw the latent-structure figures.
         split: ``"val"`` (the checkpoint's validation split of ``data_dir``) or ``"all"``.
-        n_init, horizon, corruptions, ci: :class:`~lgssm_ppl.evaluation.prediction.PredictionConfig`.
+        n_init, horizon, corruptions, ci: :class:`~lgssm_ppl.evaluation.prediction.PredictionConfig`;
+            ``horizon`` None is the task's ``evaluation_horizon`` (pendulum 20, UR10 9).
         L_train: use this ``L̄_train`` instead of the checkpoint's (no calibration). Without it an
             uncalibrated checkpoint has it measured on the loaded weights (``calibrated`` is then
             true); the checkpoint file is never rewritten.
@@ -268,6 +269,10 @@ def evaluate(checkpoint, data_dir=None, out_dir=None, *, episodes: int | None = 
     if not files:
         raise FileNotFoundError(f"no *.mcap episode logs in {root}; pass --data with the episodes")
     chosen = select_episodes(files, run_config.data, split, trained.get("files"))
+    if horizon is None:
+        from lgssm_ppl.plugins import TASKS
+
+        horizon = int(getattr(TASKS.get(run_config.data.task), "evaluation_horizon", 20))
     pconf = PredictionConfig(n_init=n_init, horizon=horizon, corruptions=corruptions, ci=ci, seed=seed,
                                 options=tuple(obstruction_options(run_config.model.image_size).items()))
     loaded = load_episodes(chosen, progress=progress)
@@ -399,7 +404,8 @@ def add_cli(subparsers) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the corruptions")
     p.add_argument("--no-latent", action="store_true", help="skip the latent-structure figures")
     p.add_argument("--n-init", type=int, default=4, help="initial frames filtered")
-    p.add_argument("--horizon", type=int, default=20, help="predicted frames")
+    p.add_argument("--horizon", type=int, default=None,
+                   help="predicted frames (default: the task's, pendulum 20, ur10 9)")
     p.add_argument("--corruptions", default="2=noise,4=obstruction", metavar="SPEC",
                    help="corrupted initial frames, FRAME=KIND,... numbered from 1 ('' for none)")
     p.add_argument("--ci", choices=("t", "bootstrap"), default="t", help="confidence-interval method")
