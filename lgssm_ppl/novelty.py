@@ -105,6 +105,7 @@ get ``alpha = 1`` from each."""
 INNOVATION_STEPS = 12
 """Frames at the start of a window whose innovation threshold may be raised to its own index's
 quantile (where a calibration set has at least ``10 / (1 - quantile)`` windows)."""
+
 RECON_QUANTILE = 0.9
 """Default calibration quantile of ``recon``. Its map ``log(1 + tau / L) / log 2`` falls slowly
 past ``tau`` (0.78 at ``1.4 tau``), so a frame just beyond the threshold keeps most of its
@@ -137,10 +138,10 @@ class NoveltyCalibration:
         recon: quantile of ``L``; ``scale``: quantile of the ``log sigma`` Mahalanobis distance,
             with ``scale_mean (Da,)``, ``scale_precision (Da, Da)`` its training mean and
             inverse covariance; ``innovation_first``: quantile of ``d^2`` over frame 1
-            (predicted by the prior); ``innovation_steps``: quantile of ``d^2`` at each frame
-            index ``0 .. K-1`` of a window (None in older checkpoints); ``innovation``: over
-            frames ``K ..`` (frames 2.. where no per-index thresholds were fitted). See
-            :meth:`innovation_threshold`.
+            (predicted by the prior); ``innovation``: over frames 2.. pooled;
+            ``innovation_steps``: the threshold of each frame index ``0 .. K-1`` of a run, each
+            index's own quantile where larger than the pooled one (None in older checkpoints,
+            and for calibration sets too small for it). See :meth:`innovation_threshold`.
         frames: how many training frames were measured.
     None where not measured (an old checkpoint carries ``L_train`` alone).
     """
