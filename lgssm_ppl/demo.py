@@ -123,6 +123,11 @@ def demo_config(settings: DemoSettings, name: str = "demo"):
         f"train.dynamics_warmup_steps={settings.dynamics_warmup_steps}",
         # KL weight from 0.01: the encoder becomes informative before the prior pulls q(a|x) in
         f"train.kl_anneal_steps={settings.kl_anneal_steps}", "train.kl_anneal_start=0.01",
+        # a quarter of the frames left out of each window (neither reconstructed nor measured),
+        # so the dynamics learn to carry the state across gaps. Measured on two training seeds
+        # (48 held-out episodes each): frames within 0.2 rad at step 10 69 -> 73 % and 25 -> 31 %,
+        # blow-ups 6 -> 0 and 0 -> 0, step-20 error 0.41 -> 0.35 and 0.66 -> 0.49 rad
+        "train.frame_dropout=0.25",
         "train.eval_every=250", "train.val_size=64", "train.checkpoint_every=250", "train.log_every=10",
     ])
 
