@@ -352,13 +352,14 @@ def fit_calibration(L: Tensor, log_scale: Tensor, d2: Tensor,
     pooled = _quantile(d2[:, 1:] if T > 1 else d2, quantile)
     # never tighter than the pooled threshold: a closed-loop run goes on far past the training
     # windows, and its d^2 there is not in the calibration set
-    own = [first] + [max(_quantile(d2[:, k], quantile), pooled) for k in range(1, min(steps, T))]
+    own = ([first] + [max(_quantile(d2[:, k], quantile), pooled) for k in range(1, min(steps, T))]
+           if per_index else None)
     return NoveltyCalibration(
         L_train=float(L.double().mean()), quantile=float(quantile),
         recon_quantile=float(recon_quantile), recon=_quantile(L, recon_quantile),
         scale=_quantile(s, quantile), scale_mean=mu.tolist(), scale_precision=prec.tolist(),
         innovation=pooled, innovation_first=first,
-        innovation_steps=own if per_index else None,
+        innovation_steps=own,
         frames=int(L.numel()))
 
 
