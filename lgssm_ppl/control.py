@@ -34,7 +34,7 @@ from lgssm_ppl.control_settings import (COSTS, DEFAULT_COST, DEFAULT_GOAL_FRAMES
 # FilterState and filter_step are re-exported: control.py was their home
 from lgssm_ppl.dynamics import DynamicsState, FilterState, filter_step
 from lgssm_ppl.mcap_log import ALPHA_TOPIC, LATENT_TOPIC, PLAN_TOPIC
-from lgssm_ppl.mpc import LatentMPC, MPCConfig, MPCSolveError, OffsetEstimator
+from lgssm_ppl.mpc import LatentMPC, MeasurementGoal, MPCConfig, MPCSolveError, OffsetEstimator
 from lgssm_ppl.novelty import FrameStatistics, NoveltyCalibration, as_novelty
 
 __all__ = ["FilterState", "filter_step", "MPCPolicy", "goal_images", "mpc_config_for"]
@@ -80,7 +80,12 @@ class MPCPolicy:
             ``"measurement"`` (``Q = C_g^T Q_mpc C_g + 1e-3 I`` with ``C_g`` the measurement
             matrix at the goal: distance in the measurement space ``a``, which ignores latent
             directions the images do not determine; ``Q_mpc`` must then be a scalar or
-            ``(Da,)``/``(Da, Da)``).
+            ``(Da,)``/``(Da, Da)``), or ``"measurement_per_step"``: the model's predicted
+            measurement ``C_k z_k`` at every plan step against the goal images' encoded
+            measurement ``a_g``, ``Σ ‖C_k z_k - a_g‖²_{Q_mpc} + 1e-3 ‖z_k - z_g‖²``
+            (:class:`lgssm_ppl.mpc.MeasurementGoal`). The fixed ``C_g`` is the goal's
+            linearisation of the images; a plan that swings round passes through poses far from
+            it, where only the model's own ``C_k`` says what the image will show.
         offset_free: gain in (0, 1] of offset-free MPC (:class:`lgssm_ppl.mpc.OffsetEstimator`):
             the filter's corrections of its one-step predictions, averaged with this weight
             and with each frame's ``alpha``, are added to the plan's model, so a drift the
@@ -138,6 +143,7 @@ class MPCPolicy:
         self.mpc = LatentMPC(c.z_dim, c.u_dim, mpc_config)
         self.config = mpc_config
         self.z_goal: Optional[np.ndarray] = None
+        self._measurement: Optional[MeasurementGoal] = None
         self._dtype = next(model.parameters()).dtype
         self._state: Optional[FilterState] = None
         self._u_prev: Optional[Tensor] = None
@@ -197,14 +203,24 @@ class MPCPolicy:
         u = torch.zeros(1, x.shape[0] - 1, self.model.config.u_dim, dtype=a.dtype)
         post = self.model.filter(a[None], u, weight[None])
         self.z_goal = post.means[0, -1].double().numpy().copy()
-        if self.cost == "measurement":
+        if self.cost in ("measurement", "measurement_per_step"):
             C = post.C[0, -1].double().numpy()  # (Da, Dz)
             Qa = np.asarray(self.config.Q_mpc, float)
             Qa = Qa * np.eye(C.shape[0]) if Qa.ndim == 0 else np.diag(Qa) if Qa.ndim == 1 else Qa
             if Qa.shape != (C.shape[0], C.shape[0]):
-                raise ValueError(f"cost='measurement' weighs a ({C.shape[0]} dims): Q_mpc must "
+                raise ValueError(f"cost={self.cost!r} weighs a ({C.shape[0]} dims): Q_mpc must "
                                  f"be a scalar, ({C.shape[0]},) or {C.shape[0]}x{C.shape[0]}, "
                                  f"got shape {Qa.shape}")
+        if self.cost == "measurement_per_step":
+            # the goal images' own measurement (weighted as observations are), and C_k along
+            # each plan from the model; the latent weight only anchors the ridge
+            w = weight.double().clamp_min(0)
+            a_goal = ((a.double() * w[:, None]).sum(0) / w.sum().clamp_min(1e-12)).numpy()
+            self._measurement = MeasurementGoal(a_goal, Qa, 1e-3)
+            self.mpc = LatentMPC(C.shape[1], self.model.config.u_dim,
+                                 dataclasses.replace(self.config, Q_mpc=1.0))
+            return self.z_goal
+        if self.cost == "measurement":
             # a small ridge keeps the QP strictly convex in the directions C_g does not see
             Q = C.T @ Qa @ C + 1e-3 * np.eye(C.shape[1])
             self.mpc = LatentMPC(C.shape[1], self.model.config.u_dim,
@@ -293,10 +309,12 @@ class MPCPolicy:
         state = DynamicsState(s.h, s.a)
         dtype = self._dtype
 
-        def linearize(z0_: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            A, B = self.model.linearize(torch.as_tensor(z0_, dtype=dtype)[None], state,
-                                        torch.as_tensor(u, dtype=dtype)[None])
-            return A[0].double().numpy(), B[0].double().numpy()
+        with_C = self._measurement is not None
+
+        def linearize(z0_: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, ...]:
+            out = self.model.linearize(torch.as_tensor(z0_, dtype=dtype)[None], state,
+                                       torch.as_tensor(u, dtype=dtype)[None], measurement=with_C)
+            return tuple(x[0].double().numpy() for x in out)
 
         T = self.config.horizon
         if self._plan_u is None:
@@ -308,7 +326,8 @@ class MPCPolicy:
         offset = None if self.offset is None else self.offset.d.copy()
         logged = np.zeros(self.mpc.n) if offset is None else offset
         try:
-            plan = self.mpc.plan(z0, self.z_goal, linearize, u_init, offset=offset)
+            plan = self.mpc.plan(z0, self.z_goal, linearize, u_init, offset=offset,
+                                 measurement=self._measurement)
         except MPCSolveError as err:
             warnings.warn(f"MPC solve failed at frame {k} ({err}); using the previous plan "
                           "shifted by one step", RuntimeWarning, stacklevel=3)

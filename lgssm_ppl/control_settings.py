@@ -5,7 +5,10 @@ __all__ = ["COSTS", "DEFAULT_COST", "DEFAULT_STEPS", "DEFAULT_HORIZON", "DEFAULT
            "DEFAULT_CLASSES", "DEFAULT_MAX_ITERS"]
 
 # MPC cost spaces of MPCPolicy
-COSTS = ("latent", "measurement")
+# ("measurement_per_step": the model's predicted measurement C_k z_k along the plan against the
+# goal image's measurement; a swing-up has to pass through measurements far from the goal's,
+# which a fixed C_g weighs wrongly, see MPCPolicy)
+COSTS = ("latent", "measurement", "measurement_per_step")
 # The default weighs the measurement a = C_g z rather than z itself: a learned latent has
 # directions the images do not determine (filtering 3 or 10 static goal frames of a one-hour
 # UR10 model leaves z differing by up to 12 units there), and Q_mpc = I on z then steers the

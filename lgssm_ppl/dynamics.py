@@ -95,7 +95,9 @@ class SequentialFiltered(NamedTuple):
 class Rollout(NamedTuple):
     """Open-loop prediction: ``means (*b, H, Dz)``, ``covs (*b, H, Dz, Dz)`` of ``z`` (``None``
     for a mean-only rollout), ``a_means (*b, H, Da)``, and the ``A (*b, H, Dz, Dz)``,
-    ``B (*b, H, Dz, Du)`` that moved the mean there, with the final :class:`DynamicsState`."""
+    ``B (*b, H, Dz, Du)`` that moved the mean there, with the final :class:`DynamicsState`,
+    and the ``C (*b, H, Da, Dz)`` that gave ``a_means = C means`` (a per-step measurement
+    cost in the MPC needs it)."""
 
     means: Tensor
     covs: Optional[Tensor]
@@ -103,6 +105,7 @@ class Rollout(NamedTuple):
     A: Tensor
     B: Tensor
     state: DynamicsState
+    C: Optional[Tensor] = None
 
 
 def _positive(name: str, value: float) -> float:
@@ -474,7 +477,7 @@ def rollout(dynamics: LinearGaussianDynamics, mean: Tensor, cov: Optional[Tensor
     # Computed once: torch.broadcast_shapes costs more than a step's arithmetic.
     batch = None if cov is not None else torch.broadcast_shapes(mean.shape[:-1], u.shape[:-2])
     h, a = state
-    out = {k: [] for k in ("means", "covs", "a_means", "A", "B")}
+    out = {k: [] for k in ("means", "covs", "a_means", "A", "B", "C")}
     for u_k in u.unbind(-2):
         A, B, C, h = dynamics.step(mean, a, u_k, h)
         if cov is None:
@@ -482,16 +485,17 @@ def rollout(dynamics: LinearGaussianDynamics, mean: Tensor, cov: Optional[Tensor
         else:
             mean, cov = kalman.predict_step(mean, cov, A, B, u_k, Q)
         a = (C @ mean.unsqueeze(-1)).squeeze(-1)
-        for k, v in zip(out, (mean, cov, a, A, B)):
+        for k, v in zip(out, (mean, cov, a, A, B, C)):
             out[k].append(v)
     batch = out["means"][0].shape[:-1]
-    Dz = dynamics.z_dim
+    Dz, Da = dynamics.z_dim, dynamics.a_dim
     return Rollout(torch.stack(out["means"], -2),
                    None if cov is None else torch.stack(out["covs"], -3),
                    torch.stack(out["a_means"], -2),
                    torch.stack([A.expand(*batch, Dz, Dz) for A in out["A"]], -3),
                    torch.stack([B.expand(*batch, Dz, dynamics.u_dim) for B in out["B"]], -3),
-                   DynamicsState(h, a))
+                   DynamicsState(h, a),
+                   torch.stack([C.expand(*batch, Da, Dz) for C in out["C"]], -3))
 
 
 def fused_rollout(dynamics: LinearGaussianDynamics, mean: Tensor, state: DynamicsState,
@@ -531,15 +535,15 @@ def fused_rollout(dynamics: LinearGaussianDynamics, mean: Tensor, state: Dynamic
 
     inputs = [flat(mean, Dz), flat(a, Da), flat(h, H), flat(u, T, Du)]
     out = [torch.empty(N, *shape, dtype=dtype) for shape in
-           ((T, Dz), (T, Da), (T, Dz, Dz), (T, Dz, Du), (H,), (Da,))]
+           ((T, Dz), (T, Da), (T, Dz, Dz), (T, Dz, Du), (T, Da, Dz), (H,), (Da,))]
     In = (Da if dynamics.reads_measurement else Dz) + Du
     work = torch.empty(8 * H + K + 2 * (Dz + Da) + In, dtype=torch.float64)
     fn = lib.gru_rollout_f64 if dtype == torch.float64 else lib.gru_rollout_f32
     fn(N, T, Dz, Da, Du, H, K, int(dynamics.reads_measurement),
        *(x.data_ptr() for x in inputs), *_kernel_weights(dynamics, weights)[1],
        *(x.data_ptr() for x in out), work.data_ptr())
-    means, a_means, A, B, h_out, a_out = (x.reshape(*batch, *x.shape[1:]) for x in out)
-    return Rollout(means, None, a_means, A, B, DynamicsState(h_out, a_out))
+    means, a_means, A, B, C, h_out, a_out = (x.reshape(*batch, *x.shape[1:]) for x in out)
+    return Rollout(means, None, a_means, A, B, DynamicsState(h_out, a_out), C)
 
 
 def _kernel_weights(dynamics: "_GRUDynamics", weights: tuple[Tensor, ...]

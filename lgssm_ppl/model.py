@@ -302,10 +302,12 @@ class LatentDynamicsModel(nn.Module):
                     posterior.state, u_future)
         return Prediction(r.means, r.covs, r.a_means, self.decode(r.a_means), r.A, r.B, r.state)
 
-    def linearize(self, z0: Tensor, state: DynamicsState, u_plan: Tensor
-                  ) -> tuple[Tensor, Tensor]:
+    def linearize(self, z0: Tensor, state: DynamicsState, u_plan: Tensor,
+                  measurement: bool = False) -> tuple[Tensor, ...]:
         """``A (*b, T, Dz, Dz)``, ``B (*b, T, Dz, Du)`` along the mean trajectory from
         ``z0 (*b, Dz)`` under ``u_plan (*b, T, Du)``, for the MPC's QP (eq. 14). The QP uses
-        the mean only, so no covariance is propagated (the same matrices as :meth:`predict`)."""
+        the mean only, so no covariance is propagated (the same matrices as :meth:`predict`).
+        With ``measurement=True`` also ``C (*b, T, Da, Dz)``, step ``k``'s measurement matrix
+        of ``z_{k+1}`` (the predicted measurement is ``C_k z_{k+1}``)."""
         r = rollout(self.dynamics, z0, None, state, u_plan)
-        return r.A, r.B
+        return (r.A, r.B, r.C) if measurement else (r.A, r.B)

@@ -21,6 +21,13 @@ Two backends solve it behind :meth:`LatentMPC.solve`:
 :meth:`LatentMPC.plan` re-linearises the learned dynamics around the latest plan and re-solves
 until the plan moves by less than ``tol`` or ``max_iters`` is hit, as the paper describes.
 
+A cost on the model's *predicted measurement* instead of the latent (:class:`MeasurementGoal`):
+``Σ_k ‖C_k z_{k+1} - a_g‖²_W + ρ ‖z_{k+1} - z_g‖² + u_kᵀ R u_k`` with ``C_k`` the learned
+measurement matrix along the plan (``linearize`` then returns it too). For fixed ``C_k`` it is
+eq. 14 with a per-step weight ``Q_k = C_kᵀ W C_k + ρ I`` and per-step goal
+``z_{g,k} = Q_k⁻¹ (C_kᵀ W a_g + ρ z_g)`` (up to a constant), which is what the QP solves; the
+cost the line search compares is the measurement cost itself.
+
 Solver status is checked on every solve. "solved" is accepted; "solved inaccurate" is accepted,
 logged as a warning and reported in ``QPSolution.status``; anything else (infeasible, iteration
 or time limit, non-convex, solver error) raises :class:`MPCSolveError`. Controls are clipped to
@@ -36,13 +43,14 @@ import logging
 import time
 import warnings
 from dataclasses import dataclass
-from typing import Callable, NamedTuple, Sequence
+from typing import Callable, NamedTuple, Optional, Sequence
 
 import numpy as np
 import scipy.sparse as sp
 
 __all__ = [
     "MPCConfig",
+    "MeasurementGoal",
     "MPCSolveError",
     "OffsetEstimator",
     "QPSolution",
@@ -57,7 +65,7 @@ _BACKENDS = ("osqp", "cvxpy")
 # Multiple of the solver's primal tolerance within which a bound violation is rounding, not error.
 _BOUND_SLACK = 10.0
 
-Linearize = Callable[[np.ndarray, np.ndarray], "tuple[np.ndarray, np.ndarray]"]
+Linearize = Callable[[np.ndarray, np.ndarray], "tuple[np.ndarray, ...]"]
 
 
 class MPCSolveError(RuntimeError):
@@ -152,6 +160,37 @@ class MPCConfig:
             )
         if not 0.0 < self.damping <= 1.0:
             raise ValueError(f"MPCConfig.damping must be in (0, 1], got {self.damping!r}")
+
+
+class MeasurementGoal(NamedTuple):
+    """The goal of a cost on the predicted measurement (see the module docstring).
+
+    Attributes:
+        a_goal: ``(Da,)`` goal measurement (e.g. the encoder's mean of the goal image).
+        weight: ``(Da, Da)`` symmetric PSD weight ``W`` of ``C_k z - a_g``.
+        ridge: ``ρ >= 0`` on ``‖z - z_g‖²``; a small one keeps the QP strictly convex in the
+            latent directions ``C_k`` does not see.
+    """
+
+    a_goal: np.ndarray
+    weight: np.ndarray
+    ridge: float = 1e-3
+
+
+def _measurement_goal(goal, da: Optional[int] = None) -> MeasurementGoal:
+    """``goal`` checked: finite ``a_goal``, a symmetric PSD ``(Da, Da)`` weight, ``ridge >= 0``."""
+    if not isinstance(goal, MeasurementGoal):
+        raise ValueError(f"measurement: expected a MeasurementGoal, got {type(goal).__name__}")
+    a = np.asarray(goal.a_goal, dtype=np.float64)
+    if a.ndim != 1 or (da is not None and a.shape != (da,)):
+        raise ValueError(f"measurement.a_goal: got shape {a.shape}, expected "
+                         f"({'Da' if da is None else da},), the goal measurement")
+    a = _as_array(a, a.shape, "measurement.a_goal")
+    W = _weight(goal.weight, a.shape[0], "measurement.weight", definite=False)
+    ridge = float(goal.ridge)
+    if not (np.isfinite(ridge) and ridge >= 0):
+        raise ValueError(f"measurement.ridge: expected a finite number >= 0, got {goal.ridge!r}")
+    return MeasurementGoal(a, W, ridge)
 
 
 class QPSolution(NamedTuple):
@@ -337,6 +376,37 @@ def _cost(z: np.ndarray, u: np.ndarray, z_goal: np.ndarray, Q: np.ndarray, R: np
     return float((e * (e @ Q)).sum() + (u * (u @ R)).sum())
 
 
+def _problem_cost(prob: "_Problem", z: np.ndarray, u: np.ndarray) -> float:
+    """The cost of ``u`` and its latents ``z (T+1, Dz)`` under ``prob``: eq. 14, or with a
+    :class:`MeasurementGoal` ``Σ ‖C_k z_{k+1} - a_g‖²_W + ρ ‖z_{k+1} - z_g‖² + uᵀ R u``."""
+    if prob.C is None:
+        return _cost(z, u, prob.z_goal, prob.Q, prob.R)
+    g = prob.measurement
+    e = np.einsum("kij,kj->ki", prob.C, z[1:]) - g.a_goal
+    d = z[1:] - prob.z_goal
+    return float((e * (e @ g.weight)).sum() + g.ridge * (d * d).sum() + (u * (u @ prob.R)).sum())
+
+
+def _step_weights(prob: "_Problem") -> tuple[np.ndarray, np.ndarray]:
+    """Per-step ``Q_k (T, Dz, Dz)`` and goals ``z_{g,k} (T, Dz)`` whose quadratic
+    ``Σ (z_{k+1} - z_{g,k})ᵀ Q_k (z_{k+1} - z_{g,k})`` is the problem's state cost up to a
+    constant: ``Q`` and ``z_g`` repeated for eq. 14; ``C_kᵀ W C_k + ρ I`` and
+    ``Q_k⁻¹ (C_kᵀ W a_g + ρ z_g)`` for a measurement goal."""
+    T, n = prob.A.shape[0], prob.A.shape[1]
+    if prob.C is None:
+        return np.broadcast_to(prob.Q, (T, n, n)), np.broadcast_to(prob.z_goal, (T, n))
+    g = prob.measurement
+    CtW = np.swapaxes(prob.C, 1, 2) @ g.weight  # (T, Dz, Da)
+    Qk = CtW @ prob.C + g.ridge * np.eye(n)
+    rhs = CtW @ g.a_goal + g.ridge * prob.z_goal
+    try:
+        zg = np.linalg.solve(Qk, rhs[..., None])[..., 0]
+    except np.linalg.LinAlgError:
+        raise ValueError("the measurement cost is singular in the latent (C_k^T W C_k has a "
+                         "null space): give MeasurementGoal a ridge > 0") from None
+    return Qk, zg
+
+
 class _Problem(NamedTuple):
     """Validated, resolved data of one eq.-14 instance."""
 
@@ -349,6 +419,8 @@ class _Problem(NamedTuple):
     lo: np.ndarray
     hi: np.ndarray
     offset: np.ndarray | None = None  # (T, Dz) added to each step, or None
+    C: np.ndarray | None = None  # (T, Da, Dz) per plan step, with a measurement goal
+    measurement: MeasurementGoal | None = None
 
 
 def _finish(prob: _Problem, u: np.ndarray, predict: Callable[[np.ndarray], np.ndarray],
@@ -367,7 +439,7 @@ def _finish(prob: _Problem, u: np.ndarray, predict: Callable[[np.ndarray], np.nd
     if status != "solved":
         _log.warning("MPC QP status %r: solution accepted with reduced accuracy", status)
     z = predict(u)
-    return QPSolution(u, z, _cost(z, u, prob.z_goal, prob.Q, prob.R), status,
+    return QPSolution(u, z, _problem_cost(prob, z, u), status,
                       time.perf_counter() - t0, int(iters), solver)
 
 
@@ -557,14 +629,23 @@ class LatentMPC:
 
     # ------------------------------------------------------------------ public
 
-    def _problem(self, z0, z_goal, A, B, source: str, offset=None) -> _Problem:
+    def _problem(self, z0, z_goal, A, B, source: str, offset=None, C=None,
+                 measurement=None) -> _Problem:
         T, n, m = self.config.horizon, self.n, self.m
         A, B = _check_dynamics(A, B, T, n, m, source)
         z0 = _as_array(z0, (n,), "z0", "the initial latent (Dz,)")
         zg = _as_array(z_goal, (n,), "z_goal", "the goal latent (Dz,)")
-        return _Problem(z0, zg, A, B, self.Q, self.R, self.lo, self.hi, _offset(offset, T, n))
+        if (C is None) != (measurement is None):
+            raise ValueError("a measurement cost needs both C (T, Da, Dz) and a MeasurementGoal")
+        if measurement is not None:
+            measurement = _measurement_goal(measurement)
+            da = measurement.a_goal.shape[0]
+            C = _as_array(C, (T, da, n), f"{source} C", "one (Da, Dz) measurement matrix per step")
+        return _Problem(z0, zg, A, B, self.Q, self.R, self.lo, self.hi, _offset(offset, T, n),
+                        C, measurement)
 
-    def solve(self, z0, z_goal, A, B, warm_u=None, offset=None) -> QPSolution:
+    def solve(self, z0, z_goal, A, B, warm_u=None, offset=None, C=None,
+              measurement: Optional[MeasurementGoal] = None) -> QPSolution:
         """Solve eq. 14 once for the given dynamics.
 
         Args:
@@ -575,11 +656,14 @@ class LatentMPC:
             offset: ``(T, Dz)`` or ``(Dz,)`` latent offsets ``c_k`` of affine dynamics
                 ``z_{k+1} = A_k z_k + B_k u_k + c_k`` (an estimated disturbance, see
                 :class:`OffsetEstimator`), or None.
+            C, measurement: ``(T, Da, Dz)`` measurement matrices of ``z_2..z_{T+1}`` and a
+                :class:`MeasurementGoal`: the cost on the predicted measurement ``C_k z_{k+1}``
+                instead of eq. 14's latent cost (``z_goal`` then only anchors the ridge).
         Returns:
             :class:`QPSolution`. Raises :class:`MPCSolveError` when the solver fails.
         """
         t0 = time.perf_counter()
-        prob = self._problem(z0, z_goal, A, B, "solve():", offset)
+        prob = self._problem(z0, z_goal, A, B, "solve():", offset, C, measurement)
         if warm_u is not None:
             warm_u = _as_array(warm_u, (self.config.horizon, self.m), "warm_u")
         return self._solve(prob, warm_u, t0)
@@ -589,9 +673,11 @@ class LatentMPC:
         M = self._condense(prob.z0, prob.A, prob.B, prob.offset)
         Gam = M[:, :, 1:]
         T, n, nu = self.config.horizon, self.n, self._nu
-        c = M[:, :, 0] - prob.z_goal  # (T, Dz): Φ z0 - Z_g
+        # per-step weights and goals (eq. 14's Q and z_g repeated, unless a measurement cost)
+        Qk, zgk = (self.Q, prob.z_goal) if prob.C is None else _step_weights(prob)
+        c = M[:, :, 0] - zgk  # (T, Dz): Φ z0 - Z_g
         if self.config.backend == "osqp":
-            QG = np.matmul(self.Q, Gam).reshape(T * n, nu)
+            QG = np.matmul(Qk, Gam).reshape(T * n, nu)
             G = Gam.reshape(T * n, nu)
             # condensed eq. 14 (halved, as OSQP minimises ½ xᵀPx + qᵀx):
             # P = Γᵀ Q̄ Γ + R̄,  q = Γᵀ Q̄ (Φ z0 - Z_g)
@@ -611,8 +697,10 @@ class LatentMPC:
             import cvxpy as cp
 
             # G = Q̄^{1/2} Γ, h = Q̄^{1/2} (Φ z0 - Z_g), so ||G U + h||² = (Z - Z_g)ᵀ Q̄ (Z - Z_g)
-            self._G.value = np.matmul(self._Lq, Gam).reshape(T * n, nu)
-            self._h.value = (c @ self._Lq.T).reshape(T * n)
+            Lq = self._Lq if prob.C is None else np.stack([_psd_factor(q) for q in Qk])
+            self._G.value = np.matmul(Lq, Gam).reshape(T * n, nu)
+            h = c @ Lq.T if Lq.ndim == 2 else np.einsum("kij,kj->ki", Lq, c)
+            self._h.value = h.reshape(T * n)
             with warnings.catch_warnings():
                 # the status is checked (and an inaccurate solve logged) right below
                 warnings.filterwarnings("ignore", "Solution may be inaccurate", UserWarning)
@@ -632,7 +720,8 @@ class LatentMPC:
         """Forget the previous plan (start of a new episode)."""
         self._last_u = None
 
-    def plan(self, z0, z_goal, linearize: Linearize, u_init=None, offset=None) -> Plan:
+    def plan(self, z0, z_goal, linearize: Linearize, u_init=None, offset=None,
+             measurement: Optional[MeasurementGoal] = None) -> Plan:
         """Re-linearise and re-solve eq. 14 until the plan settles (section III-C).
 
         Round i: ``A, B = linearize(z0, u_i)``; ``v = solve(z0, z_goal, A, B, warm_u=u_i)``;
@@ -652,6 +741,9 @@ class LatentMPC:
             offset: ``(Dz,)`` constant latent offset added to every environment step of the
                 model (offset-free MPC: the negative of the drift the model predicts and the
                 system does not show, from :class:`OffsetEstimator`), or None.
+            measurement: a :class:`MeasurementGoal`: plan on the predicted measurement
+                ``C_k z_{k+1}`` (see the module docstring); ``linearize`` must then return
+                ``(A, B, C)`` with ``C (T*r, Da, Dz)`` (step ``k``'s matrix of ``z_{k+1}``).
         Returns:
             :class:`Plan`.
         """
@@ -662,6 +754,8 @@ class LatentMPC:
         z_goal = _as_array(z_goal, (self.n,), "z_goal", "the goal latent (Dz,)")
         if offset is not None:
             offset = _as_array(offset, (self.n,), "offset", "a latent offset (Dz,)")
+        if measurement is not None:
+            measurement = _measurement_goal(measurement)
         if u_init is not None:
             u = _as_array(u_init, (T, m), "u_init")
         elif self._last_u is not None:
@@ -670,16 +764,17 @@ class LatentMPC:
             u = np.zeros((T, m))
         u = np.clip(u, self.lo, self.hi)
         if cfg.line_search:
-            return self._plan_line_search(z0, z_goal, linearize, u, offset, t0)
+            return self._plan_line_search(z0, z_goal, linearize, u, offset, t0, measurement)
         deltas, statuses, times, iters = [], [], [], []
         lin_time = 0.0
         converged = False
         beta = 1.0
         for _ in range(cfg.max_iters):
-            A, B, off, seconds = self._matrices(z0, u, linearize, offset)
+            A, B, off, C, seconds = self._matrices(z0, u, linearize, offset, measurement)
             lin_time += seconds
             t_solve = time.perf_counter()
-            prob = _Problem(z0, z_goal, A, B, self.Q, self.R, self.lo, self.hi, off)
+            prob = _Problem(z0, z_goal, A, B, self.Q, self.R, self.lo, self.hi, off, C,
+                            measurement)
             sol = self._solve(prob, u, t_solve)
             delta = float(np.max(np.abs(sol.u - u)))
             if deltas and delta >= deltas[-1]:
@@ -693,7 +788,7 @@ class LatentMPC:
                 # a convex combination of two points in the box stays in the box
                 u = u + beta * (sol.u - u)
                 z = _rollout(z0, A, B, u, off)
-                cost = _cost(z, u, z_goal, prob.Q, prob.R)
+                cost = _problem_cost(prob, z, u)
             deltas.append(delta)
             if delta < cfg.tol:
                 converged = True
@@ -706,18 +801,30 @@ class LatentMPC:
             linearize_time_s=lin_time, total_time_s=time.perf_counter() - t0,
         )
 
-    def _matrices(self, z0, u, linearize: Linearize, offset):
-        """The plan-step ``A, B`` (and offsets) of ``linearize`` along the plan ``u``, checked
+    def _matrices(self, z0, u, linearize: Linearize, offset, measurement=None):
+        """The plan-step ``A, B`` (and offsets, and with a ``measurement`` goal the ``C`` of
+        each plan step's last environment step) of ``linearize`` along the plan ``u``, checked
         and composed over the action repeat, and the seconds ``linearize`` took."""
         T, r = self.config.horizon, self.config.action_repeat
         t = time.perf_counter()
-        A, B = linearize(z0.copy(), np.repeat(u, r, axis=0))
+        out = linearize(z0.copy(), np.repeat(u, r, axis=0))
         seconds = time.perf_counter() - t
-        A, B = _check_dynamics(A, B, T * r, self.n, self.m, "linearize() returned")
+        want = 2 if measurement is None else 3
+        if not isinstance(out, (tuple, list)) or len(out) != want:
+            raise ValueError(f"linearize() must return {'(A, B)' if want == 2 else '(A, B, C)'}"
+                             + ("" if want == 2 else " for a measurement cost") + f", got "
+                             f"{len(out) if isinstance(out, (tuple, list)) else type(out).__name__}"
+                             + (" values" if isinstance(out, (tuple, list)) else ""))
+        A, B = _check_dynamics(out[0], out[1], T * r, self.n, self.m, "linearize() returned")
+        C = None
+        if measurement is not None:
+            da = measurement.a_goal.shape[0]
+            C = _as_array(out[2], (T * r, da, self.n), "linearize() returned C",
+                          "one (Da, Dz) measurement matrix per step")[r - 1::r]
         off = None if offset is None else compose_offset(A, offset, r)
         if r > 1:
             A, B = compose_action_repeat(A, B, r)
-        return A, B, off, seconds
+        return A, B, off, C, seconds
 
     def _initial_plans(self, u_warm: np.ndarray) -> list[np.ndarray]:
         """The candidates of ``config.initial_plans``: warm start, zero, either bound, and the
@@ -731,7 +838,8 @@ class LatentMPC:
         return [np.clip(p, self.lo, self.hi).astype(np.float64)
                 for p in plans[:self.config.initial_plans]]
 
-    def _plan_line_search(self, z0, z_goal, linearize: Linearize, u_warm, offset, t0) -> Plan:
+    def _plan_line_search(self, z0, z_goal, linearize: Linearize, u_warm, offset, t0,
+                          measurement=None) -> Plan:
         """:meth:`plan` with ``config.line_search`` (see :class:`MPCConfig`)."""
         cfg = self.config
         lin_time = [0.0]
@@ -739,19 +847,20 @@ class LatentMPC:
         def model_cost(u: np.ndarray):
             # the model's own cost of u: its matrices along u, rolled out (the same mean
             # trajectory the model predicts), so cost(u) is the nonlinear eq. 14
-            A, B, off, seconds = self._matrices(z0, u, linearize, offset)
+            A, B, off, C, seconds = self._matrices(z0, u, linearize, offset, measurement)
             lin_time[0] += seconds
             z = _rollout(z0, A, B, u, off)
-            return _cost(z, u, z_goal, self.Q, self.R), z, (A, B, off)
+            prob = _Problem(z0, z_goal, A, B, self.Q, self.R, self.lo, self.hi, off, C,
+                            measurement)
+            return _problem_cost(prob, z, u), z, prob
 
         scored = [(u0, *model_cost(u0)) for u0 in self._initial_plans(u_warm)]
-        u, cost, z, (A, B, off) = min(scored, key=lambda c: c[1])
+        u, cost, z, prob = min(scored, key=lambda c: c[1])
         deltas, statuses, times, iters = [], [], [], []
         reason = "max_iters"
         for _ in range(cfg.max_iters):
             t_solve = time.perf_counter()
-            sol = self._solve(_Problem(z0, z_goal, A, B, self.Q, self.R, self.lo, self.hi, off),
-                              u, t_solve)
+            sol = self._solve(prob, u, t_solve)
             statuses.append(sol.status)
             times.append(sol.solve_time_s)
             iters.append(sol.solver_iters)
@@ -773,7 +882,7 @@ class LatentMPC:
                 reason = "stationary"
                 break
             decrease = cost - step[1]
-            u, cost, z, (A, B, off) = step
+            u, cost, z, prob = step
             if decrease <= cfg.cost_rtol * max(abs(cost), 1e-12):
                 reason = "converged"
                 break

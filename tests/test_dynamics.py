@@ -156,10 +156,12 @@ def test_fused_mean_rollout_matches_the_torch_loop(name, dtype, batch_shape):
     reference = rollout(dyn, z0, None, state, uf)  # autograd records: the torch loop
     assert reference.A.requires_grad and not fused.A.requires_grad
     tol = dict(rtol=1e-5, atol=1e-5) if dtype == torch.float32 else dict(rtol=1e-12, atol=1e-12)
-    for key in ("means", "a_means", "A", "B"):
+    for key in ("means", "a_means", "A", "B", "C"):
         x, y = getattr(fused, key), getattr(reference, key)
         assert x.shape == y.shape and x.dtype == dtype, key
         torch.testing.assert_close(x, y.detach(), **tol)
+    # C is the matrix of the predicted measurement: a_k = C_k z_{k+1}
+    torch.testing.assert_close(fused.a_means, (fused.C @ fused.means[..., None])[..., 0], **tol)
     torch.testing.assert_close(fused.state.h, reference.state.h.detach(), **tol)
     torch.testing.assert_close(fused.state.a, reference.state.a.detach(), **tol)
 

@@ -6,6 +6,7 @@ import pytest
 
 from lgssm_ppl.mpc import (
     LatentMPC,
+    MeasurementGoal,
     MPCConfig,
     MPCSolveError,
     OffsetEstimator,
@@ -434,3 +435,107 @@ def test_offset_estimator_weights_and_checks():
         OffsetEstimator(2, 0.0)
     with pytest.raises(ValueError, match="innovation must have shape"):
         est.update([1.0])
+
+
+# ----------------------------------------------------------------------------- measurement cost
+
+
+def measurement_problem(seed, T=9, n=10, m=2, da=3):
+    rng = np.random.default_rng(200 + seed)
+    z0, z_goal, A, B = bounded_problem(seed)
+    C = rng.normal(size=(T, da, n)) + rng.normal(size=(da, n))  # varies along the plan
+    W = np.diag(rng.uniform(0.5, 2.0, size=da))
+    return z0, z_goal, A, B, C, MeasurementGoal(rng.normal(size=da) * 2.0, W, 1e-2)
+
+
+def naive_measurement_solve(z0, z_goal, A, B, C, goal, cfg):
+    """Σ ‖C_k z_{k+1} - a_g‖²_W + ρ ‖z_{k+1} - z_g‖² + u_kᵀ R u_k over (z, u) with the
+    dynamics as constraints, built directly in cvxpy and solved by Clarabel."""
+    T, n, m = B.shape
+    z, u = cp.Variable((T + 1, n)), cp.Variable((T, m))
+    Lw = np.linalg.cholesky(goal.weight).T
+    R = cfg.R_mpc * np.eye(m)
+    cost, cons = 0, [z[0] == z0, u >= cfg.u_min, u <= cfg.u_max]
+    for k in range(T):
+        cons.append(z[k + 1] == A[k] @ z[k] + B[k] @ u[k])
+        cost += cp.sum_squares(Lw @ (C[k] @ z[k + 1] - goal.a_goal))
+        cost += goal.ridge * cp.sum_squares(z[k + 1] - z_goal) + cp.quad_form(u[k], R)
+    prob = cp.Problem(cp.Minimize(cost), cons)
+    prob.solve(solver=cp.CLARABEL, **CLARABEL_TIGHT)
+    return u.value, prob.value
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("seed", range(3), ids=str)
+def test_measurement_cost_qp_matches_a_direct_build(backend, seed):
+    """The per-step measurement cost (C_k varying along the plan) against the problem written
+    out in cvxpy over (z, u): same controls, same cost (constant term included)."""
+    z0, z_goal, A, B, C, goal = measurement_problem(seed)
+    cfg = MPCConfig(u_min=-0.5, u_max=0.5, backend=backend, **TIGHT)
+    ref_u, ref_cost = naive_measurement_solve(z0, z_goal, A, B, C, goal, cfg)
+    sol = LatentMPC(10, 2, cfg).solve(z0, z_goal, A, B, C=C, measurement=goal)
+    np.testing.assert_allclose(sol.u, ref_u, atol=1e-6)
+    assert sol.cost == pytest.approx(ref_cost, rel=1e-7)
+    # and it is not eq. 14's latent problem
+    latent = LatentMPC(10, 2, cfg).solve(z0, z_goal, A, B)
+    assert not np.allclose(latent.u, sol.u, atol=1e-3)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_constant_C_is_the_fixed_goal_measurement_cost(backend):
+    """With C_k = C_g at every step the cost is eq. 14 with Q = C_gᵀ W C_g + ρ I around
+    z_g when a_g = C_g z_g (MPCPolicy's cost='measurement')."""
+    z0, z_goal, A, B, C, goal = measurement_problem(0)
+    Cg = C[0]
+    goal = goal._replace(a_goal=Cg @ z_goal)
+    Q = Cg.T @ goal.weight @ Cg + goal.ridge * np.eye(10)
+    cfg = MPCConfig(u_min=-0.5, u_max=0.5, backend=backend, **TIGHT)
+    fixed = LatentMPC(10, 2, dataclasses.replace(cfg, Q_mpc=Q)).solve(z0, z_goal, A, B)
+    per_step = LatentMPC(10, 2, cfg).solve(z0, z_goal, A, B, C=np.repeat(Cg[None], 9, 0),
+                                           measurement=goal)
+    np.testing.assert_allclose(per_step.u, fixed.u, atol=1e-7)
+    assert per_step.cost == pytest.approx(fixed.cost, rel=1e-9)
+
+
+def test_plan_with_measurement_goal_uses_each_plan_steps_last_C():
+    """With an action repeat of r, plan step i's latent is z after env step (i+1) r - 1, so
+    its measurement matrix is that env step's C; the plan's cost is the measurement cost of
+    its own rollout."""
+    rng = np.random.default_rng(3)
+    T, r, n, m, da = 4, 3, 3, 1, 2
+    A = np.stack([np.eye(n) + 0.05 * rng.normal(size=(n, n)) for _ in range(T * r)])
+    B = 0.2 * rng.normal(size=(T * r, n, m))
+    C = rng.normal(size=(T * r, da, n))
+    goal = MeasurementGoal(np.array([1.0, -0.5]), np.eye(da), 1e-3)
+    cfg = MPCConfig(horizon=T, action_repeat=r, u_min=-1, u_max=1, line_search=True, R_mpc=0.1)
+    mpc = LatentMPC(n, m, cfg)
+    z0, zg = rng.normal(size=n), np.zeros(n)
+    plan = mpc.plan(z0, zg, lambda z, u: (A, B, C), measurement=goal)
+    z = z0.copy()
+    cost = 0.1 * float((plan.u ** 2).sum())
+    for k in range(T * r):
+        z = A[k] @ z + B[k] @ plan.u[k // r]
+        if k % r == r - 1:
+            np.testing.assert_allclose(plan.z[k // r + 1], z, atol=1e-9)
+            e = C[k] @ z - goal.a_goal
+            cost += e @ e + 1e-3 * z @ z
+    assert plan.cost == pytest.approx(cost, rel=1e-9)
+    ref = LatentMPC(n, m, dataclasses.replace(cfg, line_search=False, action_repeat=1))
+    At, Bt = compose_action_repeat(A, B, r)
+    direct = ref.solve(z0, zg, At, Bt, C=C[r - 1::r], measurement=goal)
+    np.testing.assert_allclose(plan.u, direct.u, atol=1e-5)  # linear model: one QP is the plan
+
+
+def test_measurement_goal_errors_are_clear():
+    z0, z_goal, A, B, C, goal = measurement_problem(0)
+    mpc = LatentMPC(10, 2, MPCConfig(horizon=9))
+    with pytest.raises(ValueError, match=r"must return \(A, B, C\) for a measurement cost"):
+        mpc.plan(z0, z_goal, lambda z, u: (A, B), measurement=goal)
+    with pytest.raises(ValueError, match="needs both C"):
+        mpc.solve(z0, z_goal, A, B, C=C)
+    with pytest.raises(ValueError, match=r"C must have shape \(9, 3, 10\)"):
+        mpc.solve(z0, z_goal, A, B, C=C[:, :2], measurement=goal)
+    with pytest.raises(ValueError, match="ridge"):
+        mpc.solve(z0, z_goal, A, B, C=C, measurement=goal._replace(ridge=-1.0))
+    with pytest.raises(ValueError, match="positive semidefinite"):
+        mpc.solve(z0, z_goal, A, B, C=C, measurement=goal._replace(weight=-np.eye(3)))

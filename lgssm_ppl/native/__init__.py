@@ -104,8 +104,8 @@ def _bind(lib: ctypes.CDLL) -> ctypes.CDLL:
     for name in ("gru_rollout_f32", "gru_rollout_f64"):
         fn = getattr(lib, name)
         # N, T, Dz, Da, Du, H, K, reads_a; z0, a0, h0, u; WihT, bih, WhhT, bhh, WlT, bl;
-        # Ab, Bb, Cb; six output pointers; work
-        fn.argtypes = [long] * 8 + [ptr] * 4 + [ptr] * 6 + [ptr] * 3 + [ptr] * 6 + [ptr]
+        # Ab, Bb, Cb; seven output pointers; work
+        fn.argtypes = [long] * 8 + [ptr] * 4 + [ptr] * 6 + [ptr] * 3 + [ptr] * 7 + [ptr]
         fn.restype = None
     lib.kf_max_dim.restype = long
     return lib

@@ -13,7 +13,7 @@
  * 8 H + K + 2 (Dz + Da) + In doubles (its first 6 H hold REALs).
  *
  * Outputs: means (N, T, Dz), a_means (N, T, Da), A_out (N, T, Dz, Dz), B_out (N, T, Dz, Du),
- * h_out (N, H), a_out (N, Da) (the final state).
+ * C_out (N, T, Da, Dz) (the C that gave a_means), h_out (N, H), a_out (N, Da) (the final state).
  */
 
 void FN(long N, long T, long Dz, long Da, long Du, long H, long K, long reads_a,
@@ -21,7 +21,8 @@ void FN(long N, long T, long Dz, long Da, long Du, long H, long K, long reads_a,
         const REAL *WihT, const REAL *bih, const REAL *WhhT, const REAL *bhh,
         const REAL *WlT, const REAL *bl,
         const REAL *Ab, const REAL *Bb, const REAL *Cb,
-        REAL *means, REAL *a_means, REAL *A_out, REAL *B_out, REAL *h_out, REAL *a_out,
+        REAL *means, REAL *a_means, REAL *A_out, REAL *B_out, REAL *C_out, REAL *h_out,
+        REAL *a_out,
         double *work)
 {
     long In = (reads_a ? Da : Dz) + Du;
@@ -39,6 +40,7 @@ void FN(long N, long T, long Dz, long Da, long Du, long H, long K, long reads_a,
         for (k = 0; k < T; k++) {
             const REAL *uk = u + (n * T + k) * Du;
             REAL *Ak = A_out + (n * T + k) * Dz * Dz, *Bk = B_out + (n * T + k) * Dz * Du;
+            REAL *Ck = C_out + (n * T + k) * Da * Dz;
             double mx, total;
             /* x = [a or z, u] */
             if (reads_a) for (i = 0; i < Da; i++) x[i] = a[i];
@@ -95,6 +97,7 @@ void FN(long N, long T, long Dz, long Da, long Du, long H, long K, long reads_a,
             for (i = 0; i < Da * Dz; i++) {
                 double s = 0.0;
                 for (j = 0; j < K; j++) s += w[j] * (double)Cb[j * Da * Dz + i];
+                Ck[i] = (REAL)s;
                 an[i / Dz] += s * z[i % Dz];
             }
             for (i = 0; i < Da; i++) a[i] = an[i];
