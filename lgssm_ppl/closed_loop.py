@@ -134,7 +134,7 @@ def _run_one(task, recorder: _Recorder, goal: np.ndarray, goal_frames: int, step
 def run_control(ckpt: str | os.PathLike, task_name: str, out_dir: str | os.PathLike,
                 episodes: Optional[int] = None, steps: int = DEFAULT_STEPS, seed: int = 0,
                 goal=None, corruption=None, use_alpha: bool = True,
-                history: Optional[int] = None, cost: str = DEFAULT_COST,
+                history: Optional[int] = None, cost: Optional[str] = None,
                 goal_frames: int = DEFAULT_GOAL_FRAMES, mpc_overrides: Optional[dict] = None,
                 task_options: Optional[dict] = None, progress: bool = True,
                 offset_free: float = 0.0) -> list[dict]:
@@ -172,6 +172,7 @@ def run_control(ckpt: str | os.PathLike, task_name: str, out_dir: str | os.PathL
         goal = goal_state_for(task, goal)
         if history is None:
             history = int(getattr(task, "lead_in_frames", 0)) + 1
+        cost = getattr(task, "control_cost", DEFAULT_COST) if cost is None else cost
         policy = MPCPolicy(model, L_train, mpc_config_for(task, **(mpc_overrides or {})),
                            use_alpha=use_alpha, history=history, cost=cost,
                            offset_free=offset_free)
@@ -261,7 +262,7 @@ def run_control_experiment(ckpt: str | os.PathLike, task: str = "ur10",
                            repeats: int = 5, out_dir: str | os.PathLike = "logs/control_experiment",
                            seed: int = 0, steps: int = DEFAULT_STEPS, goal=None,
                            kind: str = "obstruction", history: Optional[int] = None,
-                           cost: str = DEFAULT_COST,
+                           cost: Optional[str] = None,
                            goal_frames: int = DEFAULT_GOAL_FRAMES,
                            mpc_overrides: Optional[dict] = None, progress: bool = True,
                            offset_free: float = 0.0, n_trials: int = 10,
@@ -322,6 +323,7 @@ def run_control_experiment(ckpt: str | os.PathLike, task: str = "ur10",
         if history is None:  # as run_control
             history = int(getattr(env, "lead_in_frames", 0)) + 1
         config = mpc_config_for(env, **(mpc_overrides or {}))
+        cost = getattr(env, "control_cost", DEFAULT_COST) if cost is None else cost
         recorders = {flag: _Recorder(MPCPolicy(model, L_train, config, use_alpha=flag,
                                                history=history, cost=cost,
                                                offset_free=offset_free))

@@ -85,7 +85,11 @@ class MPCPolicy:
             measurement ``a_g``, ``Σ ‖C_k z_k - a_g‖²_{Q_mpc} + 1e-3 ‖z_k - z_g‖²``
             (:class:`lgssm_ppl.mpc.MeasurementGoal`). The fixed ``C_g`` is the goal's
             linearisation of the images; a plan that swings round passes through poses far from
-            it, where only the model's own ``C_k`` says what the image will show.
+            it, where only the model's own ``C_k`` says what the image will show. Or
+            ``"image"``: the decoded predicted frame against the goal frame, both blurred
+            (:class:`lgssm_ppl.image_cost.ImageGoalCost`, ``Q_mpc`` scales it): a learned
+            measurement's distance to the goal can fall again far from it (the pendulum's:
+            a hill at 1 rad off upright, a valley at 2 rad), the blurred image distance grows.
         offset_free: gain in (0, 1] of offset-free MPC (:class:`lgssm_ppl.mpc.OffsetEstimator`):
             the filter's corrections of its one-step predictions, averaged with this weight
             and with each frame's ``alpha``, are added to the plan's model, so a drift the
@@ -203,7 +207,7 @@ class MPCPolicy:
         u = torch.zeros(1, x.shape[0] - 1, self.model.config.u_dim, dtype=a.dtype)
         post = self.model.filter(a[None], u, weight[None])
         self.z_goal = post.means[0, -1].double().numpy().copy()
-        if self.cost in ("measurement", "measurement_per_step"):
+        if self.cost in ("measurement", "measurement_per_step", "image"):
             C = post.C[0, -1].double().numpy()  # (Da, Dz)
             Qa = np.asarray(self.config.Q_mpc, float)
             Qa = Qa * np.eye(C.shape[0]) if Qa.ndim == 0 else np.diag(Qa) if Qa.ndim == 1 else Qa
@@ -211,6 +215,18 @@ class MPCPolicy:
                 raise ValueError(f"cost={self.cost!r} weighs a ({C.shape[0]} dims): Q_mpc must "
                                  f"be a scalar, ({C.shape[0]},) or {C.shape[0]}x{C.shape[0]}, "
                                  f"got shape {Qa.shape}")
+        if self.cost == "image":
+            from lgssm_ppl.image_cost import ImageGoalCost
+
+            q = np.asarray(self.config.Q_mpc, float)
+            if q.ndim:
+                raise ValueError(f"cost='image' scales the image distance by a scalar Q_mpc, got "
+                                 f"shape {q.shape}")
+            self._measurement = ImageGoalCost(self.model.decode, x[-1], C.shape[0],
+                                              scale=1000.0 * float(q))
+            self.mpc = LatentMPC(C.shape[1], self.model.config.u_dim,
+                                 dataclasses.replace(self.config, Q_mpc=1.0))
+            return self.z_goal
         if self.cost == "measurement_per_step":
             # the goal images' own measurement (weighted as observations are), and C_k along
             # each plan from the model; the latent weight only anchors the ridge
@@ -312,9 +328,14 @@ class MPCPolicy:
         with_C = self._measurement is not None
 
         def linearize(z0_: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, ...]:
+            out = linearize_batch(z0_, u[None])
+            return tuple(x[0] for x in out)
+
+        def linearize_batch(z0_: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, ...]:
+            # N plans from the one filtered state: (1, Dz) broadcasts against u (N, T, Du)
             out = self.model.linearize(torch.as_tensor(z0_, dtype=dtype)[None], state,
-                                       torch.as_tensor(u, dtype=dtype)[None], measurement=with_C)
-            return tuple(x[0].double().numpy() for x in out)
+                                       torch.as_tensor(u, dtype=dtype), measurement=with_C)
+            return tuple(x.double().numpy() for x in out)
 
         T = self.config.horizon
         if self._plan_u is None:
@@ -327,7 +348,7 @@ class MPCPolicy:
         logged = np.zeros(self.mpc.n) if offset is None else offset
         try:
             plan = self.mpc.plan(z0, self.z_goal, linearize, u_init, offset=offset,
-                                 measurement=self._measurement)
+                                 measurement=self._measurement, linearize_batch=linearize_batch)
         except MPCSolveError as err:
             warnings.warn(f"MPC solve failed at frame {k} ({err}); using the previous plan "
                           "shifted by one step", RuntimeWarning, stacklevel=3)

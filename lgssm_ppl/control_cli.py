@@ -37,11 +37,20 @@ def format_table(rows: Sequence[dict]) -> str:
                      f"{r['final_error']:>13.4f}  {closest:>15}  {r['converged']:>9.2f}  "
                      f"{r['step_ms']:>7.2f}  {os.path.basename(r['path'])}"
                      + ("  (infeasible start: no torque can balance it)"
-                        if r.get("start_recoverable") is False else ""))
+                        if r.get("start_recoverable") is False
+                        and r.get("control_kind") != "swingup" else ""))
     median = lambda key: np.median([r[key] for r in rows])  # noqa: E731
     lines.append(f"{'median':>7}  {median('cost'):>13.4f}  {median('hold_cost'):>13.4f}  "
                  f"{median('final_error'):>13.4f}  {median('closest_error'):>15.4f}")
-    balance = [r for r in rows if "upright_pi6" in r]
+    balance = [r for r in rows if "upright_pi6" in r and r.get("control_kind") != "swingup"]
+    swingup = [r for r in rows if "return" in r and r.get("control_kind") == "swingup"]
+    if swingup:
+        returns = np.array([r["return"] for r in swingup])
+        lines.append(f"swing-up: dm-control return (physics steps within 8 deg of upright) mean "
+                     f"{returns.mean():.1f}, median {np.median(returns):.1f}, min {returns.min():.0f}"
+                     f", max {returns.max():.0f} of {swingup[0]['physics_steps']} physics steps; "
+                     f"{100 * np.mean([r['upright_pi6'] for r in swingup]):.1f} % of frames within "
+                     "pi/6")
     if balance:
         mean = lambda key: 100 * np.mean([r[key] for r in balance])  # noqa: E731
         fell = sum(r["fell"] for r in balance)
@@ -50,7 +59,8 @@ def format_table(rows: Sequence[dict]) -> str:
                      f"8 deg) mean {np.mean([r['reward'] for r in balance]):.1f} of "
                      f"{balance[0]['frames']} frames; "
                      f"{fell} of {len(balance)} episodes fell (|theta| > pi/2)")
-    judged = [r["start_recoverable"] for r in rows if r.get("start_recoverable") is not None]
+    judged = [r["start_recoverable"] for r in rows if r.get("start_recoverable") is not None
+              and r.get("control_kind") != "swingup"]
     if judged:
         lines.append(f"{len(judged) - sum(judged)} of {len(judged)} starts cannot be balanced by any "
                      "controller (outside the recoverable set, linearised at upright)")
@@ -149,6 +159,12 @@ def _cli_control(args: argparse.Namespace) -> int:
               f"{os.path.join(out, 'results', 'control.json')} (lgssm report {out})",
               file=sys.stderr)
         return 0
+    if args.task == "pendulum":
+        # to upright from the plain task's random starts is the swing-up: run it as dm-control's
+        # benchmark does (at rest, uniform angle; its return), with the same frames and physics
+        print("lgssm control: --task pendulum runs the swing-up (task pendulum_swingup: "
+              "dm-control's starts and return)", file=sys.stderr)
+        args.task = "pendulum_swingup"
     rows = run_control(
         args.checkpoint, args.task, out, episodes=args.episodes, steps=args.steps,
         seed=args.seed, goal=goal, corruption=corruption, use_alpha=not args.no_alpha,
@@ -206,10 +222,13 @@ def add_cli(subparsers) -> None:
     p.add_argument("--initial-plans", type=int, default=None, metavar="N",
                    help="plans the line search starts from, the cheapest kept (1-6: warm start, "
                         "zero, either bound, bang-bang; default 1; pendulum tasks 6)")
-    p.add_argument("--cost", choices=COSTS, default=DEFAULT_COST,
-                   help="eq. 14 on the measurement a = C_g z at the goal (default: it ignores "
-                        "latent directions the images do not determine) or on the latent z "
-                        "with Q_mpc = I (the paper's literal form)")
+    p.add_argument("--cost", choices=COSTS, default=None,
+                   help=f"eq. 14 on the measurement a = C_g z at the goal (default, "
+                        f"{DEFAULT_COST!r}: it ignores latent directions the images do not "
+                        "determine), on the latent z with Q_mpc = I (the paper's literal form), "
+                        "on the predicted measurement C_k z_k at every plan step, or on the "
+                        "blurred decoded frame against the blurred goal frame ('image', the "
+                        "swing-up's default: a distance that grows with the swing)")
     p.add_argument("--u-max", type=float, default=None, metavar="BOUND",
                    help="plan within |u_j| <= BOUND, inside the task's bounds (default: the "
                         "task's bounds); e.g. the speeds the training data explored")

@@ -8,7 +8,9 @@ __all__ = ["COSTS", "DEFAULT_COST", "DEFAULT_STEPS", "DEFAULT_HORIZON", "DEFAULT
 # ("measurement_per_step": the model's predicted measurement C_k z_k along the plan against the
 # goal image's measurement; a swing-up has to pass through measurements far from the goal's,
 # which a fixed C_g weighs wrongly, see MPCPolicy)
-COSTS = ("latent", "measurement", "measurement_per_step")
+# ("image": the blurred decoded frame against the blurred goal frame, lgssm_ppl.image_cost: a
+# distance that keeps growing with the distance from the goal where the measurement's folds)
+COSTS = ("latent", "measurement", "measurement_per_step", "image")
 # The default weighs the measurement a = C_g z rather than z itself: a learned latent has
 # directions the images do not determine (filtering 3 or 10 static goal frames of a one-hour
 # UR10 model leaves z differing by up to 12 units there), and Q_mpc = I on z then steers the

@@ -52,6 +52,7 @@ __all__ = [
     "CORRUPTION_TOPIC",
     "STATE_TOPIC",
     "ACTION_TOPIC",
+    "REWARD_TOPIC",
     "LATENT_TOPIC",
     "ALPHA_TOPIC",
     "PLAN_TOPIC",
@@ -63,6 +64,8 @@ CLEAN_IMAGE_TOPIC = "/camera/image_clean"
 CORRUPTION_TOPIC = "/camera/corruption"
 STATE_TOPIC = "/state"
 ACTION_TOPIC = "/action"
+# the task's own reward of each step, where it has one (dm-control's for the pendulum)
+REWARD_TOPIC = "/reward"
 # written by the controller (lgssm_ppl.control.MPCPolicy), read back by lgssm replay
 LATENT_TOPIC = "/latent"
 ALPHA_TOPIC = "/alpha"

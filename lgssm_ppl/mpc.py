@@ -117,6 +117,11 @@ class MPCConfig:
             the warm start (the previous plan shifted), then zero control, full control at either
             bound, and bang-bang switches between the bounds at mid-horizon (up to 6). With
             ``line_search`` only; 1 is the warm start alone.
+        switch_periods: more initial plans (``line_search``): bang-bang between the bounds,
+            switching every ``P // 2`` plan steps, at 4 phases, for each period ``P`` (plan
+            steps). A system that must be pumped (a pendulum swinging up under a weak torque)
+            gains from no plan a local search reaches from the six above; the cheapest by the
+            model's cost is kept, as for the others.
         ls_steps: halvings of ``beta`` tried per round (``line_search``).
         cost_rtol: relative cost decrease below which a ``line_search`` plan has converged.
     """
@@ -137,6 +142,7 @@ class MPCConfig:
     solver_max_iter: int = 4000
     line_search: bool = False
     initial_plans: int = 1
+    switch_periods: tuple = ()
     ls_steps: int = 5
     cost_rtol: float = 1e-6
 
@@ -147,6 +153,12 @@ class MPCConfig:
             value = getattr(self, name)
             if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"MPCConfig.{name} must be an integer >= 1, got {value!r}")
+        periods = tuple(self.switch_periods)
+        if not all(isinstance(p, (int, np.integer)) and not isinstance(p, bool) and p >= 2
+                   for p in periods):
+            raise ValueError(f"MPCConfig.switch_periods must be integers >= 2 (plan steps), got "
+                             f"{self.switch_periods!r}")
+        object.__setattr__(self, "switch_periods", tuple(int(p) for p in periods))
         if not isinstance(self.initial_plans, (int, np.integer)) or not 1 <= self.initial_plans <= 6:
             raise ValueError(f"MPCConfig.initial_plans must be an integer in [1, 6], got "
                              f"{self.initial_plans!r}")
@@ -166,8 +178,9 @@ class MeasurementGoal(NamedTuple):
     """The goal of a cost on the predicted measurement (see the module docstring).
 
     Attributes:
-        a_goal: ``(Da,)`` goal measurement (e.g. the encoder's mean of the goal image).
-        weight: ``(Da, Da)`` symmetric PSD weight ``W`` of ``C_k z - a_g``.
+        a_goal: ``(Da,)`` goal measurement (e.g. the encoder's mean of the goal image), or
+            ``(T, Da)``, one per plan step (a :class:`MeasurementCost`'s expansion).
+        weight: ``(Da, Da)`` symmetric PSD weight ``W`` of ``C_k z - a_g``, or ``(T, Da, Da)``.
         ridge: ``ρ >= 0`` on ``‖z - z_g‖²``; a small one keeps the QP strictly convex in the
             latent directions ``C_k`` does not see.
     """
@@ -177,16 +190,60 @@ class MeasurementGoal(NamedTuple):
     ridge: float = 1e-3
 
 
-def _measurement_goal(goal, da: Optional[int] = None) -> MeasurementGoal:
-    """``goal`` checked: finite ``a_goal``, a symmetric PSD ``(Da, Da)`` weight, ``ridge >= 0``."""
+class MeasurementCost:
+    """A nonlinear cost of the predicted measurements ``a_k = C_k z_{k+1}`` of a plan, for
+    :meth:`LatentMPC.plan`: the line search compares ``value(a) + ρ Σ ‖z - z_g‖² + uᵀ R u``
+    (the model's own cost of a plan), and each QP uses the quadratic :meth:`expand` returns
+    at the plan it linearises around (Gauss-Newton, as iLQR does for a nonlinear cost).
+
+    Subclasses set ``da`` (the measurement size) and ``ridge`` (``ρ >= 0``) and implement
+    :meth:`value` and :meth:`expand`; :class:`lgssm_ppl.control.ImageGoalCost` is one.
+    """
+
+    da: int
+    ridge: float = 1e-3
+
+    def value(self, a: np.ndarray) -> float:
+        """The cost ``Σ_k c(a_k)`` of the measurements ``a (T, Da)`` of one plan."""
+        raise NotImplementedError
+
+    def values(self, a: np.ndarray) -> np.ndarray:
+        """:meth:`value` of each of ``N`` plans' measurements ``a (N, T, Da)``, ``(N,)``
+        (override it to do them at once)."""
+        return np.array([self.value(ai) for ai in a])
+
+    def expand(self, a: np.ndarray) -> MeasurementGoal:
+        """A per-step quadratic ``(a_k - t_k)ᵀ W_k (a_k - t_k)`` of ``c`` around ``a (T, Da)``:
+        ``MeasurementGoal(t (T, Da), W (T, Da, Da), ridge)``."""
+        raise NotImplementedError
+
+
+def _measurement_goal(goal, T: Optional[int] = None) -> MeasurementGoal:
+    """``goal`` checked: finite ``a_goal`` ``(Da,)`` or ``(T, Da)``, symmetric PSD weights
+    ``(Da, Da)`` or ``(T, Da, Da)``, ``ridge >= 0``."""
     if not isinstance(goal, MeasurementGoal):
         raise ValueError(f"measurement: expected a MeasurementGoal, got {type(goal).__name__}")
     a = np.asarray(goal.a_goal, dtype=np.float64)
-    if a.ndim != 1 or (da is not None and a.shape != (da,)):
-        raise ValueError(f"measurement.a_goal: got shape {a.shape}, expected "
-                         f"({'Da' if da is None else da},), the goal measurement")
+    if a.ndim not in (1, 2) or (a.ndim == 2 and T is not None and a.shape[0] != T):
+        raise ValueError(f"measurement.a_goal: got shape {a.shape}, expected (Da,) or "
+                         f"({'T' if T is None else T}, Da), the goal measurement")
     a = _as_array(a, a.shape, "measurement.a_goal")
-    W = _weight(goal.weight, a.shape[0], "measurement.weight", definite=False)
+    da = a.shape[-1]
+    w = np.asarray(goal.weight, dtype=np.float64)
+    if w.ndim == 3:
+        if w.shape[0] != (a.shape[0] if a.ndim == 2 else w.shape[0]) or \
+                (T is not None and w.shape[0] != T):
+            raise ValueError(f"measurement.weight: got shape {w.shape}, expected one ({da}, "
+                             f"{da}) weight per plan step")
+        w = _as_array(w, (w.shape[0], da, da), "measurement.weight")
+        W = 0.5 * (w + np.swapaxes(w, 1, 2))
+        scale = np.maximum(1.0, np.abs(w).max(axis=(1, 2)))
+        if np.abs(w - W).max(initial=0.0) > 1e-10 * scale.max(initial=1.0) or \
+                (np.linalg.eigvalsh(W)[:, 0] < -1e-12 * scale).any():
+            raise ValueError("measurement.weight must be symmetric positive semidefinite "
+                             "at every plan step")
+    else:
+        W = _weight(w, da, "measurement.weight", definite=False)
     ridge = float(goal.ridge)
     if not (np.isfinite(ridge) and ridge >= 0):
         raise ValueError(f"measurement.ridge: expected a finite number >= 0, got {goal.ridge!r}")
@@ -384,7 +441,9 @@ def _problem_cost(prob: "_Problem", z: np.ndarray, u: np.ndarray) -> float:
     g = prob.measurement
     e = np.einsum("kij,kj->ki", prob.C, z[1:]) - g.a_goal
     d = z[1:] - prob.z_goal
-    return float((e * (e @ g.weight)).sum() + g.ridge * (d * d).sum() + (u * (u @ prob.R)).sum())
+    W = np.broadcast_to(g.weight, (e.shape[0],) + g.weight.shape[-2:])
+    return float(np.einsum("ki,kij,kj->", e, W, e) + g.ridge * (d * d).sum()
+                 + (u * (u @ prob.R)).sum())
 
 
 def _step_weights(prob: "_Problem") -> tuple[np.ndarray, np.ndarray]:
@@ -398,7 +457,8 @@ def _step_weights(prob: "_Problem") -> tuple[np.ndarray, np.ndarray]:
     g = prob.measurement
     CtW = np.swapaxes(prob.C, 1, 2) @ g.weight  # (T, Dz, Da)
     Qk = CtW @ prob.C + g.ridge * np.eye(n)
-    rhs = CtW @ g.a_goal + g.ridge * prob.z_goal
+    a_goal = np.broadcast_to(g.a_goal, (T, g.a_goal.shape[-1]))
+    rhs = (CtW @ a_goal[..., None])[..., 0] + g.ridge * prob.z_goal
     try:
         zg = np.linalg.solve(Qk, rhs[..., None])[..., 0]
     except np.linalg.LinAlgError:
@@ -638,8 +698,8 @@ class LatentMPC:
         if (C is None) != (measurement is None):
             raise ValueError("a measurement cost needs both C (T, Da, Dz) and a MeasurementGoal")
         if measurement is not None:
-            measurement = _measurement_goal(measurement)
-            da = measurement.a_goal.shape[0]
+            measurement = _measurement_goal(measurement, T)
+            da = measurement.a_goal.shape[-1]
             C = _as_array(C, (T, da, n), f"{source} C", "one (Da, Dz) measurement matrix per step")
         return _Problem(z0, zg, A, B, self.Q, self.R, self.lo, self.hi, _offset(offset, T, n),
                         C, measurement)
@@ -721,7 +781,8 @@ class LatentMPC:
         self._last_u = None
 
     def plan(self, z0, z_goal, linearize: Linearize, u_init=None, offset=None,
-             measurement: Optional[MeasurementGoal] = None) -> Plan:
+             measurement: "MeasurementGoal | MeasurementCost | None" = None,
+             linearize_batch: Optional[Callable] = None) -> Plan:
         """Re-linearise and re-solve eq. 14 until the plan settles (section III-C).
 
         Round i: ``A, B = linearize(z0, u_i)``; ``v = solve(z0, z_goal, A, B, warm_u=u_i)``;
@@ -741,9 +802,13 @@ class LatentMPC:
             offset: ``(Dz,)`` constant latent offset added to every environment step of the
                 model (offset-free MPC: the negative of the drift the model predicts and the
                 system does not show, from :class:`OffsetEstimator`), or None.
-            measurement: a :class:`MeasurementGoal`: plan on the predicted measurement
-                ``C_k z_{k+1}`` (see the module docstring); ``linearize`` must then return
-                ``(A, B, C)`` with ``C (T*r, Da, Dz)`` (step ``k``'s matrix of ``z_{k+1}``).
+            measurement: a :class:`MeasurementGoal` or a :class:`MeasurementCost`: plan on
+                the predicted measurement ``C_k z_{k+1}`` (see the module docstring);
+                ``linearize`` must then return ``(A, B, C)`` with ``C (T*r, Da, Dz)`` (step
+                ``k``'s matrix of ``z_{k+1}``).
+            linearize_batch: ``linearize`` for ``N`` plans at once, ``(z0, u (N, T*r, Du)) ->``
+                the same matrices with a leading ``N``: the ``line_search``'s initial plans are
+                then scored in one call (and a :class:`MeasurementCost` in one ``values``).
         Returns:
             :class:`Plan`.
         """
@@ -754,8 +819,14 @@ class LatentMPC:
         z_goal = _as_array(z_goal, (self.n,), "z_goal", "the goal latent (Dz,)")
         if offset is not None:
             offset = _as_array(offset, (self.n,), "offset", "a latent offset (Dz,)")
-        if measurement is not None:
-            measurement = _measurement_goal(measurement)
+        if isinstance(measurement, MeasurementCost):
+            da, ridge = getattr(measurement, "da", None), getattr(measurement, "ridge", None)
+            if not (isinstance(da, (int, np.integer)) and da >= 1 and ridge is not None
+                    and np.isfinite(ridge) and ridge >= 0):
+                raise ValueError(f"measurement: a MeasurementCost needs an integer da >= 1 and a "
+                                 f"ridge >= 0, got da={da!r}, ridge={ridge!r}")
+        elif measurement is not None:
+            measurement = _measurement_goal(measurement, T)
         if u_init is not None:
             u = _as_array(u_init, (T, m), "u_init")
         elif self._last_u is not None:
@@ -764,7 +835,8 @@ class LatentMPC:
             u = np.zeros((T, m))
         u = np.clip(u, self.lo, self.hi)
         if cfg.line_search:
-            return self._plan_line_search(z0, z_goal, linearize, u, offset, t0, measurement)
+            return self._plan_line_search(z0, z_goal, linearize, u, offset, t0, measurement,
+                                          linearize_batch)
         deltas, statuses, times, iters = [], [], [], []
         lin_time = 0.0
         converged = False
@@ -773,8 +845,7 @@ class LatentMPC:
             A, B, off, C, seconds = self._matrices(z0, u, linearize, offset, measurement)
             lin_time += seconds
             t_solve = time.perf_counter()
-            prob = _Problem(z0, z_goal, A, B, self.Q, self.R, self.lo, self.hi, off, C,
-                            measurement)
+            prob = self._qp_problem(z0, z_goal, u, (A, B, off, C), measurement)
             sol = self._solve(prob, u, t_solve)
             delta = float(np.max(np.abs(sol.u - u)))
             if deltas and delta >= deltas[-1]:
@@ -783,12 +854,12 @@ class LatentMPC:
             times.append(sol.solve_time_s)
             iters.append(sol.solver_iters)
             if delta < cfg.tol or beta == 1.0:
-                u, z, cost = sol.u, sol.z, sol.cost
+                u, z = sol.u, sol.z
             else:
                 # a convex combination of two points in the box stays in the box
                 u = u + beta * (sol.u - u)
                 z = _rollout(z0, A, B, u, off)
-                cost = _problem_cost(prob, z, u)
+            cost = self._plan_cost(z0, z_goal, u, z, (A, B, off, C), measurement)
             deltas.append(delta)
             if delta < cfg.tol:
                 converged = True
@@ -810,6 +881,9 @@ class LatentMPC:
         out = linearize(z0.copy(), np.repeat(u, r, axis=0))
         seconds = time.perf_counter() - t
         want = 2 if measurement is None else 3
+        da = None if measurement is None else (
+            measurement.da if isinstance(measurement, MeasurementCost)
+            else measurement.a_goal.shape[-1])
         if not isinstance(out, (tuple, list)) or len(out) != want:
             raise ValueError(f"linearize() must return {'(A, B)' if want == 2 else '(A, B, C)'}"
                              + ("" if want == 2 else " for a measurement cost") + f", got "
@@ -818,13 +892,34 @@ class LatentMPC:
         A, B = _check_dynamics(out[0], out[1], T * r, self.n, self.m, "linearize() returned")
         C = None
         if measurement is not None:
-            da = measurement.a_goal.shape[0]
             C = _as_array(out[2], (T * r, da, self.n), "linearize() returned C",
                           "one (Da, Dz) measurement matrix per step")[r - 1::r]
         off = None if offset is None else compose_offset(A, offset, r)
         if r > 1:
             A, B = compose_action_repeat(A, B, r)
         return A, B, off, C, seconds
+
+    def _qp_problem(self, z0, z_goal, u, lin, measurement, z=None) -> _Problem:
+        """The QP of one round around the plan ``u`` with matrices ``lin = (A, B, off, C)``: a
+        :class:`MeasurementCost` is expanded at the plan's predicted measurements."""
+        A, B, off, C = lin
+        if isinstance(measurement, MeasurementCost):
+            z = _rollout(z0, A, B, u, off) if z is None else z
+            measurement = _measurement_goal(
+                measurement.expand(np.einsum("kij,kj->ki", C, z[1:])), A.shape[0])
+        return _Problem(z0, z_goal, A, B, self.Q, self.R, self.lo, self.hi, off, C, measurement)
+
+    def _plan_cost(self, z0, z_goal, u, z, lin, measurement) -> float:
+        """The model's cost of the plan ``u`` with latents ``z``: eq. 14, the fixed measurement
+        goal's, or a :class:`MeasurementCost`'s ``value`` plus its ridge and ``uᵀ R u``."""
+        if isinstance(measurement, MeasurementCost):
+            a = np.einsum("kij,kj->ki", lin[3], z[1:])
+            d = z[1:] - z_goal
+            return float(measurement.value(a)) + measurement.ridge * float((d * d).sum()) \
+                + float((u * (u @ self.R)).sum())
+        A, B, off, C = lin
+        return _problem_cost(_Problem(z0, z_goal, A, B, self.Q, self.R, self.lo, self.hi, off,
+                                      C, measurement), z, u)
 
     def _initial_plans(self, u_warm: np.ndarray) -> list[np.ndarray]:
         """The candidates of ``config.initial_plans``: warm start, zero, either bound, and the
@@ -835,11 +930,60 @@ class LatentMPC:
         half = np.arange(T)[:, None] < (T + 1) // 2
         plans = [u_warm, np.zeros_like(u_warm), np.broadcast_to(hi, u_warm.shape),
                  np.broadcast_to(lo, u_warm.shape), np.where(half, hi, lo), np.where(half, lo, hi)]
-        return [np.clip(p, self.lo, self.hi).astype(np.float64)
-                for p in plans[:self.config.initial_plans]]
+        plans = plans[:self.config.initial_plans]
+        t = np.arange(T)[:, None]
+        for P in self.config.switch_periods:
+            half_period = P // 2
+            for phase in range(0, P, max(1, P // 4)):
+                plans.append(np.where(((t + phase) // half_period) % 2 == 0, hi, lo)
+                             * np.ones_like(u_warm))
+        return [np.clip(p, self.lo, self.hi).astype(np.float64) for p in plans]
+
+    def _score_batch(self, z0, z_goal, plans, linearize_batch, offset, measurement):
+        """``[(u, cost, z, lin), ...]`` of the candidate ``plans`` with one ``linearize_batch``
+        call, one vectorised rollout and (a :class:`MeasurementCost`) one ``values`` call."""
+        T, r, n = self.config.horizon, self.config.action_repeat, self.n
+        U = np.stack(plans)
+        N = len(plans)
+        out = linearize_batch(z0.copy(), np.repeat(U, r, axis=1))
+        want = 2 if measurement is None else 3
+        if not isinstance(out, (tuple, list)) or len(out) != want:
+            raise ValueError(f"linearize_batch() must return {want} arrays with a leading "
+                             f"batch of {N}")
+        A = _as_array(out[0], (N, T * r, n, n), "linearize_batch() returned A")
+        B = _as_array(out[1], (N, T * r, n, self.m), "linearize_batch() returned B")
+        C = None
+        if measurement is not None:
+            da = measurement.da if isinstance(measurement, MeasurementCost) else \
+                measurement.a_goal.shape[-1]
+            C = _as_array(out[2], (N, T * r, da, n), "linearize_batch() returned C")[:, r - 1::r]
+        lins = []
+        for i in range(N):
+            off = None if offset is None else compose_offset(A[i], offset, r)
+            Ai, Bi = compose_action_repeat(A[i], B[i], r) if r > 1 else (A[i], B[i])
+            lins.append((Ai, Bi, off, None if C is None else C[i]))
+        # all candidates' rollouts at once: z_{k+1} = A_k z_k + B_k u_k (+ c_k)
+        As, Bs = np.stack([lin[0] for lin in lins]), np.stack([lin[1] for lin in lins])
+        Z = np.empty((N, T + 1, n))
+        Z[:, 0] = z0
+        for k in range(T):
+            Z[:, k + 1] = np.einsum("nij,nj->ni", As[:, k], Z[:, k]) + \
+                np.einsum("nij,nj->ni", Bs[:, k], U[:, k])
+            if offset is not None:
+                Z[:, k + 1] += np.stack([lin[2][k] for lin in lins])
+        if isinstance(measurement, MeasurementCost):
+            a = np.einsum("nkij,nkj->nki", C, Z[:, 1:])
+            d = Z[:, 1:] - z_goal
+            costs = (np.asarray(measurement.values(a), dtype=np.float64)
+                     + measurement.ridge * (d * d).sum((1, 2))
+                     + np.einsum("nki,ij,nkj->n", U, self.R, U))
+        else:
+            costs = [self._plan_cost(z0, z_goal, U[i], Z[i], lins[i], measurement)
+                     for i in range(N)]
+        return [(U[i], float(costs[i]), Z[i], lins[i]) for i in range(N)]
 
     def _plan_line_search(self, z0, z_goal, linearize: Linearize, u_warm, offset, t0,
-                          measurement=None) -> Plan:
+                          measurement=None, linearize_batch=None) -> Plan:
         """:meth:`plan` with ``config.line_search`` (see :class:`MPCConfig`)."""
         cfg = self.config
         lin_time = [0.0]
@@ -850,17 +994,23 @@ class LatentMPC:
             A, B, off, C, seconds = self._matrices(z0, u, linearize, offset, measurement)
             lin_time[0] += seconds
             z = _rollout(z0, A, B, u, off)
-            prob = _Problem(z0, z_goal, A, B, self.Q, self.R, self.lo, self.hi, off, C,
-                            measurement)
-            return _problem_cost(prob, z, u), z, prob
+            return self._plan_cost(z0, z_goal, u, z, (A, B, off, C), measurement), z, \
+                (A, B, off, C)
 
-        scored = [(u0, *model_cost(u0)) for u0 in self._initial_plans(u_warm)]
-        u, cost, z, prob = min(scored, key=lambda c: c[1])
+        candidates = self._initial_plans(u_warm)
+        if linearize_batch is not None and len(candidates) > 1:
+            t = time.perf_counter()
+            scored = self._score_batch(z0, z_goal, candidates, linearize_batch, offset,
+                                       measurement)
+            lin_time[0] += time.perf_counter() - t
+        else:
+            scored = [(u0, *model_cost(u0)) for u0 in candidates]
+        u, cost, z, lin = min(scored, key=lambda c: c[1])
         deltas, statuses, times, iters = [], [], [], []
         reason = "max_iters"
         for _ in range(cfg.max_iters):
             t_solve = time.perf_counter()
-            sol = self._solve(prob, u, t_solve)
+            sol = self._solve(self._qp_problem(z0, z_goal, u, lin, measurement, z), u, t_solve)
             statuses.append(sol.status)
             times.append(sol.solve_time_s)
             iters.append(sol.solver_iters)
@@ -873,16 +1023,16 @@ class LatentMPC:
             for _ in range(cfg.ls_steps + 1):
                 # a convex combination of two points in the box stays in the box
                 trial = u + beta * direction
-                c, zt, lin = model_cost(trial)
+                c, zt, lin_t = model_cost(trial)
                 if c < cost:
-                    step = (trial, c, zt, lin)
+                    step = (trial, c, zt, lin_t)
                     break
                 beta *= 0.5
             if step is None:
                 reason = "stationary"
                 break
             decrease = cost - step[1]
-            u, cost, z, prob = step
+            u, cost, z, lin = step
             if decrease <= cfg.cost_rtol * max(abs(cost), 1e-12):
                 reason = "converged"
                 break

@@ -25,6 +25,7 @@ from lgssm_ppl.mcap_log import (
     CLEAN_IMAGE_TOPIC,
     CORRUPTION_TOPIC,
     IMAGE_TOPIC,
+    REWARD_TOPIC,
     STATE_TOPIC,
     EpisodeWriter,
 )
@@ -75,6 +76,9 @@ class Rollout:
         states: float64 ``(T, Ds)`` ground truth.
         corrupted: bool ``(T,)``.
         sim_warnings: MuJoCo warnings raised during the episode, by name (empty when none).
+        rewards: float64 ``(T-1,)``, the task's own reward of each step
+            (:meth:`~lgssm_ppl.tasks.base.Task.step_reward`, logged on ``/reward``), or None for
+            a task without one.
     """
 
     path: str
@@ -84,6 +88,7 @@ class Rollout:
     states: np.ndarray
     corrupted: np.ndarray
     sim_warnings: dict
+    rewards: np.ndarray | None = None
 
 
 def run_episode(
@@ -136,7 +141,7 @@ def run_episode(
         "start_state": None if start_state is None else np.asarray(start_state).tolist(),
         **(metadata or {}),
     }
-    seen, clean, actions, states = [], [], [], []
+    seen, clean, actions, states, rewards = [], [], [], [], []
     dt = task.control_period
     with EpisodeWriter(path, record) as writer:
         for k in range(n_frames):
@@ -160,6 +165,10 @@ def run_episode(
                 writer.log_vector(ACTION_TOPIC, k, u, t + 0.5 * dt)
                 task.step(u)
                 actions.append(u)
+                reward = task.step_reward()
+                if reward is not None:
+                    writer.log(REWARD_TOPIC, {"step": k, "reward": float(reward)}, t + 0.5 * dt)
+                    rewards.append(float(reward))
             writer.flush()
     sim_warnings = task.warnings() if hasattr(task, "warnings") else {}
     if sim_warnings:
@@ -172,6 +181,7 @@ def run_episode(
         states=np.stack(states),
         corrupted=plan.corrupted if plan is not None else np.zeros(n_frames, bool),
         sim_warnings=sim_warnings,
+        rewards=np.array(rewards, dtype=np.float64) if len(rewards) == n_frames - 1 else None,
     )
 
 

@@ -119,6 +119,11 @@ class Task(abc.ABC):
         :class:`ActionClipWarning` (see :func:`check_action`).
         """
 
+    def step_reward(self) -> float | None:
+        """The task's own reward summed over the physics steps of the last :meth:`step` (e.g.
+        dm-control's for the pendulum), or None for a task without one."""
+        return None
+
     @abc.abstractmethod
     def render(self) -> np.ndarray:
         """The current camera image, uint8 ``(H, W)`` grayscale (``mono8``)."""

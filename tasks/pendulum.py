@@ -17,7 +17,7 @@ import numpy as np
 from lgssm_ppl.plugins import TASKS
 from lgssm_ppl.tasks.base import GrayRenderer, Task, check_action, gaussian_exploration
 
-__all__ = ["PendulumTask", "PendulumBalanceTask"]
+__all__ = ["PendulumTask", "PendulumBalanceTask", "PendulumSwingupTask"]
 
 # 3 physics steps of 0.02 s: 32 frames span 1.9 s, a bit more than one small-swing period
 # (2π·sqrt(l/g) = 1.4 s), so an episode shows the whole oscillation.
@@ -63,7 +63,11 @@ class PendulumTask(Task):
     action_dim = 1
     state_names = ("angle", "angular_velocity")
     control_period = _SUBSTEPS * 0.02
+    substeps = _SUBSTEPS  # physics steps per control step
     episode_length = 32
+    # what closed-loop control to upright is here: from any start a swing-up (the balance
+    # task's starts are the ones a controller can hold without swinging round)
+    control_kind = "swingup"
     # Latent MPC for a fast unstable system (lam ~ 4.2 1/s, 0.06 s a step): a 15-step plan
     # (0.9 s, ~4 e-foldings of the unstable mode), a cheap control weight so the plan may use
     # the full torque, and 6 initial plans of which the cheapest is kept (PC3's and PCC's iLQR
@@ -136,10 +140,24 @@ class PendulumTask(Task):
         self._data.qvel[self._qd] = state[1]
         self._data.ctrl[:] = 0.0
         mujoco.mj_forward(self._model, self._data)
+        self._reward = 0.0
 
     def step(self, u: np.ndarray) -> None:
         self._data.ctrl[:] = check_action(self, u)
-        mujoco.mj_step(self._model, self._data, nstep=_SUBSTEPS)
+        reward = 0.0
+        for _ in range(_SUBSTEPS):
+            mujoco.mj_step(self._model, self._data)
+            # dm-control's swingup reward after each physics step (it reads the pole's
+            # orientation, which mj_step leaves at the step's start: bring it up to date)
+            mujoco.mj_kinematics(self._model, self._data)
+            reward += float(self._env.task.get_reward(self._physics))
+        self._reward = reward
+
+    def step_reward(self) -> float:
+        """dm-control's ``pendulum swingup`` reward (1 per physics step with the pole within 8
+        degrees of upright) summed over the last :meth:`step`'s physics steps; its episode
+        return is the sum over 1000 physics steps (333 steps of 3 here, plus one)."""
+        return self._reward
 
     def render(self) -> np.ndarray:
         return self._renderer.render(self._data, self._camera, self._option)
@@ -244,6 +262,7 @@ class PendulumBalanceTask(PendulumTask):
 
     name = "pendulum_balance"
     episode_length = 100
+    control_kind = "balance"
 
     def __init__(self, image_size: int = 64, exploration_std: float | None = None,
                  start_fraction: float = 0.8, max_angle: float = 0.2, lead_in: int = 3,
@@ -308,3 +327,24 @@ class PendulumBalanceTask(PendulumTask):
         else:
             raise RuntimeError(f"lead-in state for {target.tolist()} did not converge")
         return x
+
+
+@TASKS.register("pendulum_swingup")
+class PendulumSwingupTask(PendulumTask):
+    """dm-control's ``pendulum swingup`` as its benchmark runs it: the pole starts at rest at an
+    angle uniform in [-π, π) (dm-control's ``SwingUp.initialize_episode``), and the return is
+    dm-control's reward, 1 per 0.02 s physics step with the pole within 8 degrees of upright,
+    summed over the 20 s episode (:meth:`PendulumTask.step_reward`; 333 control steps of 3
+    physics steps, the anchors' action repeat of 2-4). Frames, physics and controls are the
+    ``pendulum`` task's, so a pendulum model serves it.
+    """
+
+    name = "pendulum_swingup"
+    # 333 control steps of 0.06 s: dm-control's 20 s episode (999 of its 1000 physics steps)
+    episode_length = 334
+
+    def reset(self, seed: int | None = None, state: np.ndarray | None = None) -> None:
+        """A random start (``state=None``): at rest, angle uniform in [-π, π) as dm-control's."""
+        if state is None:
+            state = np.array([np.random.default_rng(seed).uniform(-np.pi, np.pi), 0.0])
+        super().reset(seed=seed, state=state)

@@ -592,7 +592,8 @@ def test_gated_novelty_in_the_loop_matches_filter_images(task, tmp_path):
 
 def test_control_rows_say_whether_the_start_could_be_balanced(checkpoint, task, tmp_path, capsys):
     """An upright goal from a start outside the recoverable set is reported as infeasible, judged
-    on the logged first state; the printed table says so."""
+    on the logged first state; the printed table says so for balance rows, and prints the
+    swing-up return instead for the plain task (a swing-up starts outside the set)."""
     from lgssm_ppl.closed_loop import run_control
     from lgssm_ppl.control_cli import format_table
 
@@ -601,7 +602,11 @@ def test_control_rows_say_whether_the_start_could_be_balanced(checkpoint, task, 
     for r in rows:
         first = read_episode(r["path"]).states[0]
         assert r["start_recoverable"] is task.recoverable(first)
+        assert r["control_kind"] == "swingup" and r["physics_steps"] == 6
     table = format_table(rows)
+    assert "swing-up: dm-control return" in table and "infeasible start" not in table
+    balance = [dict(r, control_kind="balance") for r in rows]
+    table = format_table(balance)
     n_bad = sum(not r["start_recoverable"] for r in rows)
     assert f"{n_bad} of 2 starts cannot be balanced" in table
     assert table.count("infeasible start") == n_bad

@@ -222,3 +222,57 @@ def test_upright_share_starts_that_share_of_episodes_near_upright_and_keeps_old_
         mixed.close()
     with pytest.raises(ValueError, match="upright_share"):
         TASKS.create("pendulum", image_size=16, upright_share=2.0)
+
+
+def test_step_reward_is_dm_controls_own_swingup_reward():
+    """The reward of a step is the sum of what dm-control's own environment returns for its
+    physics steps, stepped side by side from the same state with the same torques."""
+    from dm_control import suite
+
+    task = TASKS.create("pendulum_swingup", image_size=16)
+    env = suite.load("pendulum", "swingup")
+    try:
+        env.reset()
+        rng = np.random.default_rng(4)
+        start = np.array([0.45, -2.6])  # swings through upright, in and out of the 8 deg band
+        task.reset(state=start)
+        with env.physics.reset_context():
+            env.physics.named.data.qpos["hinge"] = start[0]
+            env.physics.named.data.qvel["hinge"] = start[1]
+        ours, theirs = [], []
+        for _ in range(40):
+            u = rng.uniform(-1, 1, size=1)
+            task.step(u)
+            ours.append(task.step_reward())
+            theirs.append(sum(env.step(u).reward for _ in range(task.substeps)))
+            np.testing.assert_allclose(task.state()[1], env.physics.named.data.qvel["hinge"][0],
+                                       atol=1e-9)
+        assert ours == theirs
+        assert 0 < sum(ours) < 40 * task.substeps, "the band must be both entered and left"
+    finally:
+        task.close()
+
+
+def test_swingup_task_starts_at_rest_at_a_uniform_angle_and_logs_the_return(tmp_path):
+    """pendulum_swingup starts as dm-control's SwingUp (at rest, angle uniform in [-pi, pi)),
+    and an episode's rewards are logged on /reward and come back with the rollout."""
+    from lgssm_ppl.mcap_log import REWARD_TOPIC, read_episode
+    from lgssm_ppl.rollout import ExplorationPolicy, run_episode
+
+    task = TASKS.create("pendulum_swingup", image_size=16)
+    try:
+        starts = []
+        for seed in range(200):
+            task.reset(seed=seed)
+            starts.append(task.state())
+        starts = np.array(starts)
+        np.testing.assert_array_equal(starts[:, 1], 0.0)
+        assert starts[:, 0].min() < -2.8 and starts[:, 0].max() > 2.8
+        assert abs(np.mean(np.abs(starts[:, 0])) - np.pi / 2) < 0.25  # uniform, not near 0
+        ro = run_episode(task, ExplorationPolicy(1), 6, tmp_path / "e.mcap", seed=0,
+                         start_state=np.array([0.05, 0.0]))
+        assert ro.rewards.shape == (5,) and ro.rewards[0] == 3.0  # starts inside the band
+        logged = read_episode(tmp_path / "e.mcap").topics[REWARD_TOPIC]
+        assert [p["reward"] for _, p in logged] == ro.rewards.tolist()
+    finally:
+        task.close()

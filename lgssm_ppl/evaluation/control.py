@@ -57,6 +57,12 @@ def episode_summary(rollout, task, goal: np.ndarray, plans: Sequence[dict]) -> d
         "converged": float(np.mean(converged)) if converged else float("nan"),
         "step_ms": float(np.median([p["timing_ms"]["step"] for p in plans])) if plans else
         float("nan"),
+        # "balance" (pendulum_balance), "swingup" (the pendulum's other tasks) or None
+        "control_kind": getattr(task, "control_kind", None),
+        # dm-control's return where the task has its reward (summed over the physics steps)
+        **({} if getattr(rollout, "rewards", None) is None else
+           {"return": float(np.sum(rollout.rewards)),
+            "physics_steps": int(len(rollout.rewards) * getattr(task, "substeps", 1))}),
         # balancing upright from a start no bounded torque can recover is infeasible, not a
         # controller's failure (tasks that can tell: the pendulum; None elsewhere)
         # judged where control starts: after the task's free lead-in frames, if any
