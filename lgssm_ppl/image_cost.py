@@ -27,11 +27,13 @@ __all__ = ["ImageGoalCost", "gaussian_blur", "blur_rows"]
 
 def blur_rows(n: int, sigma: float, stride: int = 1, dtype=torch.float32) -> Tensor:
     """``(ceil(n / stride), n)``: row ``i`` is a Gaussian of std ``sigma`` centred on pixel
-    ``i * stride``, normalised as the full kernel is (so zero padding darkens the borders)."""
+    ``i * stride``, cut at 4 sigma and normalised as the full kernel is (so zero padding
+    darkens the borders)."""
     centres = torch.arange(0, n, stride, dtype=torch.float64)
-    k = torch.exp(-0.5 * ((torch.arange(n, dtype=torch.float64)[None] - centres[:, None])
-                          / sigma) ** 2)
-    r = torch.arange(-int(np.ceil(4 * sigma)), int(np.ceil(4 * sigma)) + 1, dtype=torch.float64)
+    offset = torch.arange(n, dtype=torch.float64)[None] - centres[:, None]
+    reach = int(np.ceil(4 * sigma))  # the kernel is cut at 4 sigma
+    k = torch.exp(-0.5 * (offset / sigma) ** 2) * (offset.abs() <= reach)
+    r = torch.arange(-reach, reach + 1, dtype=torch.float64)
     return (k / torch.exp(-0.5 * (r / sigma) ** 2).sum()).to(dtype)
 
 

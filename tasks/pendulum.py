@@ -342,6 +342,17 @@ class PendulumSwingupTask(PendulumTask):
     name = "pendulum_swingup"
     # 333 control steps of 0.06 s: dm-control's 20 s episode (999 of its 1000 physics steps)
     episode_length = 334
+    # The swing-up's MPC: the blurred goal-image cost (lgssm_ppl.image_cost; the measurement's
+    # distance to the goal folds back 1 rad off upright, where the MPC stalled), a 3.6 s plan
+    # (2.5 small-swing periods: the gain of pumping shows within it), a control weight that
+    # leaves the torque to the cost, and bang-bang candidates switching every 8-14 steps
+    # (periods of 1.0-1.7 s around the pendulum's 1.4 s), which a local search from the six
+    # standard plans does not reach. Measured on 10 episodes of 200 steps with the shipped
+    # model: the measurement cost, horizon 60, stalled at 1.2-2.0 rad off upright in 6 of 10;
+    # with these settings 8 of 10 came within 0.05 rad of upright (none held it there).
+    control_defaults = {"horizon": 60, "R_mpc": 1e-4, "initial_plans": 6,
+                        "switch_periods": (16, 20, 24, 28)}
+    control_cost = "image"
 
     def reset(self, seed: int | None = None, state: np.ndarray | None = None) -> None:
         """A random start (``state=None``): at rest, angle uniform in [-π, π) as dm-control's."""

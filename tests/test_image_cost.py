@@ -1,0 +1,127 @@
+"""The goal-image cost of the swing-up (lgssm_ppl.image_cost) and the MPC's nonlinear
+measurement costs: checked against a convolution, finite differences and the quadratic goal."""
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from lgssm_ppl.image_cost import ImageGoalCost, gaussian_blur
+from lgssm_ppl.mpc import LatentMPC, MeasurementCost, MeasurementGoal, MPCConfig
+
+
+def conv_blur(x, sigma):
+    """The same Gaussian as a zero-padded 2-D convolution (the reference)."""
+    r = int(np.ceil(4 * sigma))
+    g = torch.exp(-0.5 * (torch.arange(-r, r + 1, dtype=x.dtype) / sigma) ** 2)
+    g = g / g.sum()
+    k = (g[:, None] * g[None, :])[None, None]
+    return F.conv2d(x, k, padding=r)
+
+
+@pytest.mark.parametrize("sigma", [1.0, 2.5, 4.8])
+def test_blur_is_the_zero_padded_gaussian_convolution_sampled_every_stride(sigma):
+    x = torch.rand(3, 1, 20, 20, dtype=torch.float64)
+    ref = conv_blur(x, sigma)
+    torch.testing.assert_close(gaussian_blur(x, sigma), ref, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(gaussian_blur(x, sigma, stride=3), ref[..., ::3, ::3],
+                               rtol=1e-10, atol=1e-12)
+
+
+def tiny_decoder(da=2, size=12, seed=0):
+    torch.manual_seed(seed)
+    net = torch.nn.Sequential(torch.nn.Linear(da, 32), torch.nn.Tanh(),
+                              torch.nn.Linear(32, size * size), torch.nn.Sigmoid()).double()
+    return lambda a: net(a).reshape(-1, 1, size, size)
+
+
+def test_gauss_newton_expansion_has_the_costs_gradient_and_values_batch():
+    """At the point it expands around, the quadratic (a - t)ᵀ W (a - t) has the gradient of
+    the cost itself (Gauss-Newton is exact to first order); values() is value() per plan."""
+    decode = tiny_decoder()
+    with torch.no_grad():
+        goal = decode(torch.tensor([[0.3, -0.2]], dtype=torch.float64))[0]  # float64 throughout
+    cost = ImageGoalCost(decode, goal, 2, blur=0.2, scale=10.0, eps=1e-4)
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(5, 2))
+    q = cost.expand(a)
+    assert q.a_goal.shape == (5, 2) and q.weight.shape == (5, 2, 2)
+    for k in range(5):
+        grad = np.empty(2)
+        for i in range(2):
+            e = np.zeros(2)
+            e[i] = 1e-5
+            grad[i] = (cost.value((a[k] + e)[None]) - cost.value((a[k] - e)[None])) / 2e-5
+        np.testing.assert_allclose(2 * q.weight[k] @ (a[k] - q.a_goal[k]), grad, rtol=1e-4,
+                                   atol=1e-7)
+        assert np.all(np.linalg.eigvalsh(q.weight[k]) >= -1e-12)
+    batch = rng.normal(size=(4, 5, 2))
+    np.testing.assert_allclose(cost.values(batch), [cost.value(b) for b in batch], rtol=1e-10)
+    # the goal frame's own measurement is (nearly) free
+    assert cost.value(np.array([[0.3, -0.2]])) < 1e-10 < cost.value(a[:1])
+    with pytest.raises(ValueError, match=r"expected finite \(T, 2\)"):
+        cost.value(np.zeros((3, 3)))
+
+
+class QuadraticCost(MeasurementCost):
+    """A MeasurementCost that is exactly a fixed measurement goal."""
+
+    def __init__(self, goal: MeasurementGoal):
+        self.goal, self.da, self.ridge = goal, goal.a_goal.shape[-1], goal.ridge
+
+    def value(self, a):
+        e = a - self.goal.a_goal
+        return float(np.einsum("ki,ij,kj->", e, self.goal.weight, e))
+
+    def expand(self, a):
+        return MeasurementGoal(np.broadcast_to(self.goal.a_goal, a.shape).copy(),
+                               np.broadcast_to(self.goal.weight, (len(a), self.da, self.da)).copy(),
+                               self.ridge)
+
+
+def smooth_model(n=3, m=1, da=2, seed=1):
+    """A nonlinear model: matrices that depend on the plan's controls (as a GRU's do)."""
+    rng = np.random.default_rng(seed)
+    A0 = np.eye(n) + 0.05 * rng.normal(size=(n, n))
+    B0, C0 = 0.3 * rng.normal(size=(n, m)), rng.normal(size=(da, n))
+
+    def linearize_batch(z0, U):
+        s = np.tanh(U.sum(-1))[..., None, None]  # (N, T, 1, 1)
+        A = A0 + 0.05 * s * np.eye(n)
+        B = np.broadcast_to(B0, U.shape[:2] + B0.shape) * (1 + 0.2 * s)
+        C = np.broadcast_to(C0, U.shape[:2] + C0.shape) * (1 + 0.1 * s)
+        return A, B, C
+
+    def linearize(z0, u):
+        return tuple(x[0] for x in linearize_batch(z0, u[None]))
+
+    return linearize, linearize_batch
+
+
+def test_a_quadratic_measurement_cost_plans_as_the_measurement_goal_and_batching_agrees():
+    linearize, linearize_batch = smooth_model()
+    goal = MeasurementGoal(np.array([0.5, -1.0]), np.diag([1.0, 2.0]), 1e-3)
+    cfg = MPCConfig(horizon=8, u_min=-1, u_max=1, R_mpc=0.05, line_search=True,
+                    initial_plans=6, switch_periods=(4, 6))
+    z0, zg = np.array([1.0, -0.5, 0.2]), np.zeros(3)
+    plans = [LatentMPC(3, 1, cfg).plan(z0, zg, linearize, measurement=m, linearize_batch=b)
+             for m in (goal, QuadraticCost(goal)) for b in (None, linearize_batch)]
+    for p in plans[1:]:
+        np.testing.assert_allclose(p.u, plans[0].u, atol=1e-9)
+        assert p.cost == pytest.approx(plans[0].cost, rel=1e-9)
+        assert p.reason == plans[0].reason
+
+
+def test_switch_period_candidates_and_their_validation():
+    mpc = LatentMPC(2, 1, MPCConfig(horizon=8, u_min=-0.5, u_max=1.0, line_search=True,
+                                    initial_plans=2, switch_periods=(4,)))
+    plans = mpc._initial_plans(np.full((8, 1), 0.3))
+    assert len(plans) == 2 + 4  # warm start, zero; 4 phases of period 4
+    np.testing.assert_array_equal(plans[2][:, 0], [1.0, 1.0, -0.5, -0.5, 1.0, 1.0, -0.5, -0.5])
+    np.testing.assert_array_equal(plans[3][:, 0], [1.0, -0.5, -0.5, 1.0, 1.0, -0.5, -0.5, 1.0])
+    for bad in ((1,), (2.5,), (True,)):
+        with pytest.raises(ValueError, match="switch_periods must be integers >= 2"):
+            MPCConfig(switch_periods=bad)
+    assert MPCConfig(switch_periods=[4, 6]).switch_periods == (4, 6)
+    assert dataclasses.asdict(MPCConfig(switch_periods=[4]))["switch_periods"] == (4,)
