@@ -29,7 +29,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator, Mapping, Optional
+from typing import Any, Iterator, Mapping, Optional, Sequence
 
 import torch
 import torch.distributed as torch_dist
@@ -210,6 +210,33 @@ def _datasets(config: RunConfig, root: Path):
             f"model.u_dim={config.model.u_dim}; point --data at episodes of the recipe's task"
         )
     return train_set, val_set
+
+
+def _extra_dataset(config: RunConfig, root: Path):
+    """Every window of the episodes in ``root`` (an ``extra_data`` folder), checked to fit the
+    model: same image shape and control size, a task with the same frames and physics."""
+    from lgssm_ppl.dataset import EpisodeDataset
+    from lgssm_ppl.plugins import observation_task
+
+    d, m = config.data, config.model
+    if not root.is_dir() or not episode_files(root):
+        raise FileNotFoundError(f"--extra-data {str(root)!r}: no folder of episode logs there")
+    dataset = EpisodeDataset(root, window=d.window, stride=d.stride, split="all",
+                             val_fraction=0.0, seed=d.split_seed)
+    meta = dataset.metadata
+    want = [m.channels, m.image_size, m.image_size]
+    task = meta.get("task")
+    if list(meta.get("image_shape", want)) != want or int(meta.get("action_dim", m.u_dim)) != m.u_dim \
+            or (task is not None and observation_task(task) != observation_task(d.task)):
+        raise ValueError(
+            f"--extra-data {str(root)!r} holds {task!r} episodes with images "
+            f"{meta.get('image_shape')} and {meta.get('action_dim')} controls; the model "
+            f"expects {d.task!r} (or a task with its frames) with images {want} and "
+            f"{m.u_dim} controls")
+    if len(dataset) == 0:
+        raise ValueError(f"--extra-data {str(root)!r}: its episodes are shorter than the "
+                         f"{d.window}-frame window")
+    return dataset
 
 
 class _MicroBatches(torch.utils.data.Sampler):
@@ -407,7 +434,8 @@ def _lock_path(out: Path) -> Path:
 
 def train_model(config: RunConfig, data_dir: str | os.PathLike | None = None,
           out_dir: str | os.PathLike | None = None, *, resume: bool = False, device: str = "cpu",
-          progress: bool = True, init_from: str | os.PathLike | None = None) -> dict[str, Any]:
+          progress: bool = True, init_from: str | os.PathLike | None = None,
+          extra_data: Sequence[str | os.PathLike] = ()) -> dict[str, Any]:
     """Train ``config`` with Pyro SVI; collect the episodes first if ``data_dir`` has none.
 
     Runs unchanged under ``torchrun --nproc_per_node N`` (DistributedDataParallel; gloo on CPU,
@@ -429,6 +457,10 @@ def train_model(config: RunConfig, data_dir: str | os.PathLike | None = None,
             pretrained name such as ``"pendulum"``) instead of a fresh initialisation. Its model
             config must equal ``config.model`` (a ``ValueError`` names what differs); the
             optimiser, the step count and the schedules start afresh. Not with ``resume``.
+        extra_data: more episode folders whose windows join the training split (all their
+            episodes), e.g. closed-loop control logs collected with the model (on-policy
+            data). Their frames and controls must fit the model (a ``ValueError`` says what
+            differs); validation and the alpha calibration stay on ``data_dir``.
 
     The run directory belongs to one run at a time (a lock, held by rank 0): a second
     ``train_model`` into it is a ``ValueError``. Resuming a run that has reached
@@ -444,7 +476,7 @@ def train_model(config: RunConfig, data_dir: str | os.PathLike | None = None,
     owner = _own_run_directory(out) if int(os.environ.get("RANK", "0")) == 0 else contextlib.nullcontext()
     with owner:
         return _train(config, data_dir, out, resume=resume, device=device, progress=progress,
-                      init_from=init_from)
+                      init_from=init_from, extra_data=tuple(extra_data or ()))
 
 
 def _init_weights(model: nn.Module, config: RunConfig, ref, device) -> tuple[list, int]:
@@ -476,7 +508,7 @@ def _init_weights(model: nn.Module, config: RunConfig, ref, device) -> tuple[lis
 
 
 def _train(config: RunConfig, data_dir, out: Path, *, resume: bool, device: str,
-           progress: bool, init_from=None) -> dict[str, Any]:
+           progress: bool, init_from=None, extra_data: tuple = ()) -> dict[str, Any]:
     from tqdm.auto import tqdm
 
     from lgssm_ppl.model import LatentDynamicsModel
@@ -500,6 +532,10 @@ def _train(config: RunConfig, data_dir, out: Path, *, resume: bool, device: str,
         _ensure_episodes(config, root, progress)
     _barrier(proc)
     train_set, val_set = _datasets(config, root)
+    extra_roots = [Path(p) for p in extra_data]
+    if extra_roots:
+        train_set = torch.utils.data.ConcatDataset(
+            [train_set, *(_extra_dataset(config, p) for p in extra_roots)])
     micro = micro_batch_size(config, proc.world_size)
     steps_per_epoch = len(train_set) // t.batch_size
 
@@ -544,11 +580,17 @@ def _train(config: RunConfig, data_dir, out: Path, *, resume: bool, device: str,
             lineage = saved["fine_tuned_from"]
             base_steps = int(saved.get("steps_total", step)) - step
     data_info = data_fingerprint(root) if proc.main else None
+    if proc.main and extra_roots:
+        data_info["extra"] = [data_fingerprint(p) for p in extra_roots]
     if saved is not None and proc.main and saved["data"]["sha256"] != data_info["sha256"]:
         raise ValueError(
             f"--resume: the episodes in {root} differ from those {ckpt_path} was trained on "
             f"({saved['data']['root']}, {saved['data']['files']} files); resume with the same data"
         )
+    if saved is not None and proc.main and [e["sha256"] for e in saved["data"].get("extra", [])] \
+            != [e["sha256"] for e in data_info.get("extra", [])]:
+        raise ValueError(f"--resume: the --extra-data folders differ from those {ckpt_path} was "
+                         "trained with; resume with the same ones, in the same order")
     if proc.main:
         if resume:
             _truncate_curves(curves_path, step)

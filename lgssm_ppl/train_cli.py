@@ -27,7 +27,8 @@ def _run_train(args: argparse.Namespace) -> int:
     config = load_recipe(args.recipe, args.overrides)
     try:
         summary = train_model(config, args.data, args.out, resume=args.resume, device=args.device,
-                        progress=not args.no_progress, init_from=args.init)
+                              progress=not args.no_progress, init_from=args.init,
+                              extra_data=args.extra_data)
     finally:
         if torch_dist.is_initialized():
             torch_dist.destroy_process_group()
@@ -102,6 +103,10 @@ def add_cli(subparsers) -> None:
                    help="config overrides, e.g. model.z_dim=4 train.lr=1e-3 train.max_steps=100")
     p.add_argument("--data", default=None, help="episodes directory (default OUT/episodes); "
                    "collected first when it holds no episodes")
+    p.add_argument("--extra-data", action="append", default=[], metavar="DIR",
+                   help="more episodes to train on, every window of them (repeatable): e.g. "
+                        "the logs of `lgssm control` with the model (on-policy data); "
+                        "validation and the alpha calibration stay on --data")
     p.add_argument("--out", default=None, help="run directory (default logs/<recipe name>)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
     p.add_argument("--init", default=None, metavar="CKPT",

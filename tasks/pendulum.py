@@ -349,9 +349,12 @@ class PendulumSwingupTask(PendulumTask):
     # (periods of 1.0-1.7 s around the pendulum's 1.4 s), which a local search from the six
     # standard plans does not reach. Measured on 10 episodes of 200 steps with the shipped
     # model: the measurement cost, horizon 60, stalled at 1.2-2.0 rad off upright in 6 of 10;
-    # with these settings 8 of 10 came within 0.05 rad of upright (none held it there).
+    # with these settings 8 of 10 came within 0.05 rad of upright (none held it there). The
+    # image cost's per-step weights span many orders of magnitude, so OSQP's tolerances are
+    # 1e-5 (at 1e-7 it reported "solved inaccurate" on many solves and hit its iteration cap
+    # on some; the line search only takes a step that lowers the model's cost either way).
     control_defaults = {"horizon": 60, "R_mpc": 1e-4, "initial_plans": 6,
-                        "switch_periods": (16, 20, 24, 28)}
+                        "switch_periods": (16, 20, 24, 28), "eps_abs": 1e-5, "eps_rel": 1e-5}
     control_cost = "image"
 
     def reset(self, seed: int | None = None, state: np.ndarray | None = None) -> None:

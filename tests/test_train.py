@@ -376,3 +376,42 @@ def test_frame_dropout_leaves_frames_out_of_the_bound(straight, tmp_path):
                       straight["data"], tmp_path / "dropout", progress=False)
     assert run["step"] == 2
     assert all(np.isfinite(r["loss"]) for r in read_curves(tmp_path / "dropout") if "loss" in r)
+
+
+def test_extra_data_joins_the_training_windows_and_is_checked(straight, tmp_path):
+    """--extra-data: every window of another collection (here swing-up episodes, a task with
+    the pendulum's frames) joins the training split; the checkpoint records the folder; a
+    folder of other images is refused with what differs."""
+    from lgssm_ppl.mcap_log import EpisodeWriter
+    from lgssm_ppl.rollout import collect
+
+    extra = tmp_path / "swingup"
+    collect("pendulum_swingup", 2, extra, seed=7, n_frames=CONFIG.data.frames,
+            task_options={"image_size": CONFIG.model.image_size}, progress=False)
+    steps = 6  # smoke: 24 training windows, batch 8: 3 steps an epoch; with 8 more, 4
+    plain = train_model(CONFIG.override(f"train.max_steps={steps}"), straight["data"],
+                        tmp_path / "plain", progress=False)
+    both = train_model(CONFIG.override(f"train.max_steps={steps}"), straight["data"],
+                       tmp_path / "both", progress=False, extra_data=[extra])
+    assert (plain["epoch"], both["epoch"]) == (2, 1)
+    (info,) = read_checkpoint(tmp_path / "both" / "checkpoint.pt")["data"]["extra"]
+    assert info["files"] == 2 and info["root"] == str(extra.resolve())
+    with pytest.raises(ValueError, match="--extra-data folders differ"):
+        train_model(CONFIG.override(f"train.max_steps={steps + 1}"), straight["data"],
+                    tmp_path / "both", resume=True, progress=False)
+    small = tmp_path / "small"
+    for i in range(2):
+        with EpisodeWriter(small / f"episode_{i:05d}.mcap",
+                           {"task": "pendulum", "seed": i, "n_frames": 8, "image_shape": [1, 32, 32],
+                            "action_dim": 1, "state_names": ["angle", "angular_velocity"]}) as w:
+            for k in range(8):
+                w.log_image("/camera/image", np.zeros((32, 32), np.uint8), k)
+                w.log_vector("/state", k, [0.0, 0.0], k)
+                if k < 7:
+                    w.log_vector("/action", k, [0.0], k + 0.5)
+    with pytest.raises(ValueError, match=r"images \[1, 32, 32\] .* expects 'pendulum' .* images "
+                                         r"\[1, 64, 64\]"):
+        train_model(CONFIG, straight["data"], tmp_path / "bad", progress=False, extra_data=[small])
+    with pytest.raises(FileNotFoundError, match="no folder of episode logs"):
+        train_model(CONFIG, straight["data"], tmp_path / "none", progress=False,
+                    extra_data=[tmp_path / "missing"])
