@@ -16,7 +16,8 @@ plugin's mean rollout, which runs in the C kernel of ``lgssm_ppl/native`` (no gr
 recorded); the row ``..., torch loops`` times the same checkpoint with the kernels off
 (``lgssm_ppl.native.disabled()``), in the same process.
 ``--task pendulum_balance --checkpoint pendulum`` times the shipped pendulum model balancing
-(the pendulum's control defaults: horizon 15, 6 initial plans; checkpoint rows only). Every row
+(the pendulum's control defaults: horizon 15, 6 initial plans; checkpoint rows only);
+``--task pendulum_swingup`` its swing-up (the image cost, horizon 60, 22 initial plans). Every row
 also gives the share of plans that converged.
 Run: ``python bench/control_step.py [--steps 40] [--repeats 2] [--checkpoint CKPT] [--task T]``.
 """
@@ -67,11 +68,12 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=2, help="runs per configuration")
     parser.add_argument("--checkpoint", default=None,
                         help="also time a trained checkpoint of --task (with alpha)")
-    parser.add_argument("--task", default="ur10", help="ur10 (default) or pendulum_balance")
+    parser.add_argument("--task", default="ur10", help="ur10 (default), pendulum_balance or pendulum_swingup")
     args = parser.parse_args()
     torch.set_num_threads(1)
 
     from lgssm_ppl.control import MPCPolicy, goal_images, mpc_config_for
+    from lgssm_ppl.control_settings import DEFAULT_COST
     from lgssm_ppl.model import LatentDynamicsModel
     from lgssm_ppl.plugins import TASKS
     from lgssm_ppl.recipes.ur10 import CONFIG
@@ -112,7 +114,8 @@ def main() -> None:
             task = TASKS.create(args.task, image_size=model.config.image_size)
             policy = MPCPolicy(model, L_train if use_alpha else None,
                                mpc_config_for(task, horizon=horizon), use_alpha=use_alpha,
-                               history=int(getattr(task, "lead_in_frames", 0)) + 1)
+                               history=int(getattr(task, "lead_in_frames", 0)) + 1,
+                               cost=getattr(task, "control_cost", DEFAULT_COST))
             policy.set_goal(goal_images(task, task.goal_state(), 3))
             from lgssm_ppl import native
 

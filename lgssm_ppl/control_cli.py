@@ -144,7 +144,8 @@ def _cli_control(args: argparse.Namespace) -> int:
             # the pendulum's experiment is balance: the plain task's starts are uniform in angle,
             # mostly outside the set any controller can recover
             print("lgssm control: --task pendulum --experiment runs balance (task "
-                  "pendulum_balance: recoverable starts); swing-up is not built yet",
+                  "pendulum_balance: recoverable starts); the occlusion experiment is not run "
+                  "on the swing-up, whose return is near 0 with or without alpha",
                   file=sys.stderr)
             args.task = "pendulum_balance"
         rows = run_control_experiment(
