@@ -148,7 +148,7 @@ def run_control(ckpt: str | os.PathLike, task_name: str, out_dir: str | os.PathL
     frames plus one (``pendulum_balance``: 4, so the first plan sees motion), else 1.
 
     Balance episodes (an upright pendulum goal) also get ``OUT/balance.png``, every episode's
-    angle against time. ``OUT/prediction_strip.png`` shows the first episode as the model
+    angle against time; swing-up episodes ``OUT/swingup.png``, their distance from upright. ``OUT/prediction_strip.png`` shows the first episode as the model
     predicted it (:func:`plot_controlled_prediction`).
 
     Returns:
@@ -187,7 +187,9 @@ def run_control(ckpt: str | os.PathLike, task_name: str, out_dir: str | os.PathL
             row = _run_one(task, recorder, goal, goal_frames, steps, episode_path(out, i),
                            seed + i, corruption, start, (os.fspath(ckpt), ckpt_hash), meta)
             rows.append({"episode": i, "start": None if start is None else start.tolist(), **row})
-        if rows and "upright_pi6" in rows[0]:
+        if rows and rows[0].get("control_kind") == "swingup" and "return" in rows[0]:
+            _plot_swingup(rows, task, os.path.join(os.fspath(out_dir), "swingup.png"))
+        elif rows and "upright_pi6" in rows[0]:
             _plot_balance(rows, task, os.path.join(os.fspath(out_dir), "balance.png"))
         if rows and steps + 1 > history:  # the first episode as the model predicted it
             from lgssm_ppl.mcap_log import read_episode
@@ -244,6 +246,17 @@ def plot_controlled_prediction(model, episode, path: str, n_init: int, horizon: 
         truth, {"model": frames}, n_init, path,
         title=f"{os.path.basename(episode.path)}: the first {n_init} frames (red) filtered, then "
               f"{horizon} predicted under the controls the MPC applied; top: what happened")
+
+
+def _plot_swingup(rows: list, task, path: str) -> None:
+    """``OUT/swingup.png``: every episode's distance from upright against time, and the mean
+    return."""
+    from lgssm_ppl.mcap_log import read_episode
+    from lgssm_ppl.plots import plot_swingup
+
+    angles = [read_episode(r["path"]).states[:, 0] for r in rows]
+    plot_swingup(angles, task.control_period, path, [r["return"] for r in rows],
+                 rows[0].get("physics_steps"), title=task.name)
 
 
 def _plot_balance(rows: list, task, path: str) -> None:

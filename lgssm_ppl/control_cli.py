@@ -172,7 +172,8 @@ def _cli_control(args: argparse.Namespace) -> int:
         history=args.history, cost=args.cost, goal_frames=args.goal_frames,
         mpc_overrides=overrides, offset_free=args.offset_free, task_options=task_options)
     print(format_table(rows))
-    figures = [os.path.join(out, name) for name in ("balance.png", "prediction_strip.png")
+    figures = [os.path.join(out, name) for name in ("balance.png", "swingup.png",
+                                                      "prediction_strip.png")
                if os.path.isfile(os.path.join(out, name))]
     print(f"logs: {os.path.join(out, 'control')} (open the .mcap files in Foxglove)"
           + (f"; figures: {', '.join(figures)}" if figures else ""), file=sys.stderr)

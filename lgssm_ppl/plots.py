@@ -397,3 +397,28 @@ def plot_balance(angles: Sequence[np.ndarray], period: float, path, lead_in: int
     ax.legend(loc="lower right", fontsize=8)
     fig.tight_layout()
     return _save(fig, path)
+
+
+def plot_swingup(angles: Sequence[np.ndarray], period: float, path,
+                 returns: Sequence[float] | None = None, physics_steps: int | None = None,
+                 title: str = "pendulum swing-up") -> Path:
+    """Distance from upright ``|theta|`` (0 upright, pi hanging) against time for every
+    swing-up episode, with the 8 degree band of dm-control's reward and pi/6; the title gives
+    the mean return (physics steps within 8 degrees) when ``returns`` are known."""
+    fig, ax = plt.subplots(figsize=(7, 3.6))
+    for th in angles:
+        th = np.abs(np.asarray(th, dtype=float))
+        ax.plot(np.arange(th.size) * period, th, color="tab:blue", alpha=0.5, lw=1)
+    for bound, label, colour in ((np.pi / 6, "π/6", "0.85"), (np.radians(8), "8°", "0.7")):
+        ax.axhspan(0, bound, color=colour, zorder=0, label=label)
+    ax.set_ylim(0, np.pi)
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("|angle| off upright (rad)")
+    head = f"{title}: {len(angles)} episodes"
+    if returns is not None and len(returns):
+        head += (f", dm-control return mean {np.mean(returns):.1f}"
+                 + (f" of {physics_steps}" if physics_steps else ""))
+    ax.set_title(head)
+    ax.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    return _save(fig, path)

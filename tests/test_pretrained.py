@@ -166,3 +166,34 @@ def test_the_shipped_ur10_model_predicts_the_joints(tmp_path):
     s = run_skill(model, eps, probe, mean_frame, SkillConfig(n_init=4, horizon=9, n_boot=200)).summary()
     # a 24-episode probe reads the true frames to ~0.03 rad; the model's error stays near it
     assert s["model"]["mean"][8] < 0.1 and s["model"]["mean"][8] < 0.4 * s["last frame"]["mean"][8]
+
+
+def test_swingup_with_the_shipped_model_reports_dm_controls_return(tmp_path):
+    """The pendulum swing-up through run_control: its return is what dm-control's own
+    environment gives for the logged torques from the logged start, and swingup.png is drawn."""
+    import numpy as np
+    from dm_control import suite
+
+    from lgssm_ppl.closed_loop import run_control
+    from lgssm_ppl.mcap_log import read_episode
+
+    rows = run_control("pendulum", "pendulum_swingup", tmp_path, episodes=1, steps=5, seed=3,
+                       mpc_overrides={"horizon": 12, "switch_periods": (8,)}, progress=False)
+    (row,) = rows
+    assert row["control_kind"] == "swingup" and row["physics_steps"] == 15
+    ep = read_episode(row["path"])
+    assert ep.metadata["cost"] == "image"
+    env = suite.load("pendulum", "swingup")
+    env.reset()
+    with env.physics.reset_context():
+        env.physics.named.data.qpos["hinge"] = ep.states[0, 0]
+        env.physics.named.data.qvel["hinge"] = ep.states[0, 1]
+    assert ep.states[0, 1] == 0.0  # dm-control's start: at rest
+    expected = 0.0
+    for k, u in enumerate(ep.actions):
+        expected += sum(env.step(u).reward for _ in range(3))
+        # the same physics: the logged trajectory comes back
+        np.testing.assert_allclose(env.physics.named.data.qvel["hinge"][0], ep.states[k + 1, 1],
+                                   atol=1e-9)
+    assert row["return"] == expected
+    assert (tmp_path / "swingup.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
