@@ -332,9 +332,14 @@ class MPCPolicy:
             return tuple(x[0] for x in out)
 
         def linearize_batch(z0_: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, ...]:
-            # N plans from the one filtered state: (1, Dz) broadcasts against u (N, T, Du)
-            out = self.model.linearize(torch.as_tensor(z0_, dtype=dtype)[None], state,
-                                       torch.as_tensor(u, dtype=dtype), measurement=with_C)
+            # N plans from the one filtered state (the GRU plugins' torch loop needs the state
+            # expanded to the plans' batch; the C kernel would broadcast it)
+            n = u.shape[0]
+            batch = DynamicsState(*(None if x is None else x.expand(n, *x.shape[1:])
+                                    for x in state))
+            out = self.model.linearize(torch.as_tensor(z0_, dtype=dtype)[None].expand(n, -1),
+                                       batch, torch.as_tensor(u, dtype=dtype),
+                                       measurement=with_C)
             return tuple(x.double().numpy() for x in out)
 
         T = self.config.horizon
