@@ -197,3 +197,19 @@ def test_swingup_with_the_shipped_model_reports_dm_controls_return(tmp_path):
                                    atol=1e-9)
     assert row["return"] == expected
     assert (tmp_path / "swingup.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_control_cli_runs_the_pendulum_task_as_the_swing_up(tmp_path, capsys):
+    """`lgssm control pendulum --task pendulum` (the issue's swing-up command) runs
+    pendulum_swingup, says so, and prints the return line."""
+    from lgssm_ppl.cli import main as cli_main
+    from lgssm_ppl.mcap_log import read_episode
+
+    assert cli_main(["control", "pendulum", "--task", "pendulum", "--episodes", "1", "--steps",
+                     "3", "--horizon", "6", "--out", str(tmp_path)]) == 0
+    out, err = capsys.readouterr()
+    assert "runs the swing-up (task pendulum_swingup" in err
+    assert "swing-up: dm-control return" in out and "of 9 physics steps" in out
+    ep = read_episode(tmp_path / "control" / "episode_00000.mcap")
+    assert ep.metadata["task"] == "pendulum_swingup" and ep.metadata["cost"] == "image"
+    assert len(ep.topics["/reward"]) == 3
