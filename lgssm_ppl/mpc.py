@@ -122,6 +122,10 @@ class MPCConfig:
             steps). A system that must be pumped (a pendulum swinging up under a weak torque)
             gains from no plan a local search reaches from the six above; the cheapest by the
             model's cost is kept, as for the others.
+        score_stride: rank the initial plans of a :class:`MeasurementCost` on every
+            ``score_stride``-th plan step only (its cost times ``score_stride``; the kept plan's
+            cost is then taken in full; with ``linearize_batch``): fewer frames to decode for
+            many candidates.
         ls_steps: halvings of ``beta`` tried per round (``line_search``).
         cost_rtol: relative cost decrease below which a ``line_search`` plan has converged.
     """
@@ -143,13 +147,15 @@ class MPCConfig:
     line_search: bool = False
     initial_plans: int = 1
     switch_periods: tuple = ()
+    score_stride: int = 1
     ls_steps: int = 5
     cost_rtol: float = 1e-6
 
     def __post_init__(self):
         for name in ("Q_mpc", "R_mpc", "u_min", "u_max"):
             object.__setattr__(self, name, _freeze(getattr(self, name)))
-        for name in ("horizon", "max_iters", "action_repeat", "solver_max_iter", "ls_steps"):
+        for name in ("horizon", "max_iters", "action_repeat", "solver_max_iter", "ls_steps",
+                     "score_stride"):
             value = getattr(self, name)
             if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"MPCConfig.{name} must be an integer >= 1, got {value!r}")
@@ -974,9 +980,17 @@ class LatentMPC:
         if isinstance(measurement, MeasurementCost):
             a = np.einsum("nkij,nkj->nki", C, Z[:, 1:])
             d = Z[:, 1:] - z_goal
-            costs = (np.asarray(measurement.values(a), dtype=np.float64)
+            s = self.config.score_stride
+            # ranked on every s-th plan step (the last one included), then the kept one in full
+            costs = (s * np.asarray(measurement.values(a[:, ::-1][:, ::s][:, ::-1]),
+                                    dtype=np.float64)
                      + measurement.ridge * (d * d).sum((1, 2))
                      + np.einsum("nki,ij,nkj->n", U, self.R, U))
+            if s > 1:
+                best = int(np.argmin(costs))
+                costs = np.full(N, np.inf)
+                costs[best] = self._plan_cost(z0, z_goal, U[best], Z[best], lins[best],
+                                              measurement)
         else:
             costs = [self._plan_cost(z0, z_goal, U[i], Z[i], lins[i], measurement)
                      for i in range(N)]

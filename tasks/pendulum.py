@@ -353,8 +353,13 @@ class PendulumSwingupTask(PendulumTask):
     # image cost's per-step weights span many orders of magnitude, so OSQP's tolerances are
     # 1e-5 (at 1e-7 it reported "solved inaccurate" on many solves and hit its iteration cap
     # on some; the line search only takes a step that lowers the model's cost either way).
+    # Two halvings in the line search and the initial plans ranked on every third plan step
+    # take the step from 47.0 to 26.9 ms (median, one thread, idle, interleaved in one process;
+    # 36.5 ms with the halvings alone), under the 60 ms period, at the same return on the 10
+    # episodes of 200 steps (12.8 against 12.3 of 600).
     control_defaults = {"horizon": 60, "R_mpc": 1e-4, "initial_plans": 6,
-                        "switch_periods": (16, 20, 24, 28), "eps_abs": 1e-5, "eps_rel": 1e-5}
+                        "switch_periods": (16, 20, 24, 28), "eps_abs": 1e-5, "eps_rel": 1e-5,
+                        "ls_steps": 2, "score_stride": 3}
     control_cost = "image"
 
     def reset(self, seed: int | None = None, state: np.ndarray | None = None) -> None:

@@ -125,3 +125,27 @@ def test_switch_period_candidates_and_their_validation():
             MPCConfig(switch_periods=bad)
     assert MPCConfig(switch_periods=[4, 6]).switch_periods == (4, 6)
     assert dataclasses.asdict(MPCConfig(switch_periods=[4]))["switch_periods"] == (4,)
+
+
+def test_strided_ranking_keeps_the_full_cost_of_the_kept_plan():
+    """score_stride ranks the batched candidates on every s-th plan step; the plan returned
+    still carries its full cost (the model's own cost of its rollout), and the stride is
+    validated."""
+    linearize, linearize_batch = smooth_model()
+    goal = MeasurementGoal(np.array([0.5, -1.0]), np.diag([1.0, 2.0]), 1e-3)
+    cost = QuadraticCost(goal)
+    z0, zg = np.array([1.0, -0.5, 0.2]), np.zeros(3)
+    cfg = MPCConfig(horizon=9, u_min=-1, u_max=1, R_mpc=0.05, line_search=True,
+                    initial_plans=6, switch_periods=(4, 6), score_stride=3)
+    mpc = LatentMPC(3, 1, cfg)
+    plan = mpc.plan(z0, zg, linearize, measurement=cost, linearize_batch=linearize_batch)
+    A, B, C = linearize(z0, plan.u)
+    z = [z0]
+    for k in range(9):
+        z.append(A[k] @ z[-1] + B[k] @ plan.u[k])
+    z = np.stack(z)
+    full = cost.value(np.einsum("kij,kj->ki", C, z[1:])) + 1e-3 * (z[1:] ** 2).sum() \
+        + 0.05 * (plan.u ** 2).sum()
+    assert plan.cost == pytest.approx(full, rel=1e-9)
+    with pytest.raises(ValueError, match="score_stride must be an integer >= 1"):
+        MPCConfig(score_stride=0)
