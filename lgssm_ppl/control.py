@@ -34,7 +34,8 @@ from lgssm_ppl.control_settings import (COSTS, DEFAULT_COST, DEFAULT_GOAL_FRAMES
 # FilterState and filter_step are re-exported: control.py was their home
 from lgssm_ppl.dynamics import DynamicsState, FilterState, filter_step
 from lgssm_ppl.mcap_log import ALPHA_TOPIC, LATENT_TOPIC, PLAN_TOPIC
-from lgssm_ppl.mpc import LatentMPC, MeasurementGoal, MPCConfig, MPCSolveError, OffsetEstimator
+from lgssm_ppl.mpc import (LatentMPC, MeasurementCost, MeasurementGoal, MPCConfig, MPCSolveError,
+                           OffsetEstimator)
 from lgssm_ppl.novelty import FrameStatistics, NoveltyCalibration, as_novelty
 
 __all__ = ["FilterState", "filter_step", "MPCPolicy", "goal_images", "mpc_config_for"]
@@ -147,7 +148,8 @@ class MPCPolicy:
         self.mpc = LatentMPC(c.z_dim, c.u_dim, mpc_config)
         self.config = mpc_config
         self.z_goal: Optional[np.ndarray] = None
-        self._measurement: Optional[MeasurementGoal] = None
+        # a per-step measurement goal or cost (the costs other than "latent" and "measurement")
+        self._measurement: Optional[MeasurementGoal | MeasurementCost] = None
         self._dtype = next(model.parameters()).dtype
         self._state: Optional[FilterState] = None
         self._u_prev: Optional[Tensor] = None
@@ -207,40 +209,36 @@ class MPCPolicy:
         u = torch.zeros(1, x.shape[0] - 1, self.model.config.u_dim, dtype=a.dtype)
         post = self.model.filter(a[None], u, weight[None])
         self.z_goal = post.means[0, -1].double().numpy().copy()
-        if self.cost in ("measurement", "measurement_per_step", "image"):
-            C = post.C[0, -1].double().numpy()  # (Da, Dz)
-            Qa = np.asarray(self.config.Q_mpc, float)
-            Qa = Qa * np.eye(C.shape[0]) if Qa.ndim == 0 else np.diag(Qa) if Qa.ndim == 1 else Qa
-            if Qa.shape != (C.shape[0], C.shape[0]):
-                raise ValueError(f"cost={self.cost!r} weighs a ({C.shape[0]} dims): Q_mpc must "
-                                 f"be a scalar, ({C.shape[0]},) or {C.shape[0]}x{C.shape[0]}, "
-                                 f"got shape {Qa.shape}")
+        if self.cost == "latent":
+            return self.z_goal
+        C = post.C[0, -1].double().numpy()  # (Da, Dz)
+        q = np.asarray(self.config.Q_mpc, float)
+        Q = 1.0  # the latent weight of the costs on a C_k-weighted measurement: only the ridge
         if self.cost == "image":
             from lgssm_ppl.image_cost import ImageGoalCost
 
-            q = np.asarray(self.config.Q_mpc, float)
             if q.ndim:
                 raise ValueError(f"cost='image' scales the image distance by a scalar Q_mpc, got "
                                  f"shape {q.shape}")
             self._measurement = ImageGoalCost(self.model.decode, x[-1], C.shape[0],
                                               scale=1000.0 * float(q))
-            self.mpc = LatentMPC(C.shape[1], self.model.config.u_dim,
-                                 dataclasses.replace(self.config, Q_mpc=1.0))
-            return self.z_goal
-        if self.cost == "measurement_per_step":
-            # the goal images' own measurement (weighted as observations are), and C_k along
-            # each plan from the model; the latent weight only anchors the ridge
-            w = weight.double().clamp_min(0)
-            a_goal = ((a.double() * w[:, None]).sum(0) / w.sum().clamp_min(1e-12)).numpy()
-            self._measurement = MeasurementGoal(a_goal, Qa, 1e-3)
-            self.mpc = LatentMPC(C.shape[1], self.model.config.u_dim,
-                                 dataclasses.replace(self.config, Q_mpc=1.0))
-            return self.z_goal
-        if self.cost == "measurement":
-            # a small ridge keeps the QP strictly convex in the directions C_g does not see
-            Q = C.T @ Qa @ C + 1e-3 * np.eye(C.shape[1])
-            self.mpc = LatentMPC(C.shape[1], self.model.config.u_dim,
-                                 dataclasses.replace(self.config, Q_mpc=Q))
+        else:
+            Qa = q * np.eye(C.shape[0]) if q.ndim == 0 else np.diag(q) if q.ndim == 1 else q
+            if Qa.shape != (C.shape[0], C.shape[0]):
+                raise ValueError(f"cost={self.cost!r} weighs a ({C.shape[0]} dims): Q_mpc must "
+                                 f"be a scalar, ({C.shape[0]},) or {C.shape[0]}x{C.shape[0]}, "
+                                 f"got shape {Qa.shape}")
+            if self.cost == "measurement_per_step":
+                # the goal images' own measurement (weighted as observations are), and C_k
+                # along each plan from the model
+                w = weight.double().clamp_min(0)
+                a_goal = ((a.double() * w[:, None]).sum(0) / w.sum().clamp_min(1e-12)).numpy()
+                self._measurement = MeasurementGoal(a_goal, Qa, 1e-3)
+            else:
+                # a small ridge keeps the QP strictly convex in the directions C_g does not see
+                Q = C.T @ Qa @ C + 1e-3 * np.eye(C.shape[1])
+        self.mpc = LatentMPC(C.shape[1], self.model.config.u_dim,
+                             dataclasses.replace(self.config, Q_mpc=Q))
         return self.z_goal
 
     def reset(self, task) -> None:

@@ -51,6 +51,7 @@ import scipy.sparse as sp
 __all__ = [
     "MPCConfig",
     "MeasurementGoal",
+    "MeasurementCost",
     "MPCSolveError",
     "OffsetEstimator",
     "QPSolution",
@@ -203,7 +204,7 @@ class MeasurementCost:
     at the plan it linearises around (Gauss-Newton, as iLQR does for a nonlinear cost).
 
     Subclasses set ``da`` (the measurement size) and ``ridge`` (``ρ >= 0``) and implement
-    :meth:`value` and :meth:`expand`; :class:`lgssm_ppl.control.ImageGoalCost` is one.
+    :meth:`value` and :meth:`expand`; :class:`lgssm_ppl.image_cost.ImageGoalCost` is one.
     """
 
     da: int
@@ -222,6 +223,13 @@ class MeasurementCost:
         """A per-step quadratic ``(a_k - t_k)ᵀ W_k (a_k - t_k)`` of ``c`` around ``a (T, Da)``:
         ``MeasurementGoal(t (T, Da), W (T, Da, Da), ridge)``."""
         raise NotImplementedError
+
+
+def _measurement_dim(measurement) -> int:
+    """``Da`` of a :class:`MeasurementCost` or a checked :class:`MeasurementGoal`."""
+    if isinstance(measurement, MeasurementCost):
+        return int(measurement.da)
+    return measurement.a_goal.shape[-1]
 
 
 def _measurement_goal(goal, T: Optional[int] = None) -> MeasurementGoal:
@@ -887,9 +895,7 @@ class LatentMPC:
         out = linearize(z0.copy(), np.repeat(u, r, axis=0))
         seconds = time.perf_counter() - t
         want = 2 if measurement is None else 3
-        da = None if measurement is None else (
-            measurement.da if isinstance(measurement, MeasurementCost)
-            else measurement.a_goal.shape[-1])
+        da = None if measurement is None else _measurement_dim(measurement)
         if not isinstance(out, (tuple, list)) or len(out) != want:
             raise ValueError(f"linearize() must return {'(A, B)' if want == 2 else '(A, B, C)'}"
                              + ("" if want == 2 else " for a measurement cost") + f", got "
@@ -960,9 +966,8 @@ class LatentMPC:
         B = _as_array(out[1], (N, T * r, n, self.m), "linearize_batch() returned B")
         C = None
         if measurement is not None:
-            da = measurement.da if isinstance(measurement, MeasurementCost) else \
-                measurement.a_goal.shape[-1]
-            C = _as_array(out[2], (N, T * r, da, n), "linearize_batch() returned C")[:, r - 1::r]
+            C = _as_array(out[2], (N, T * r, _measurement_dim(measurement), n),
+                          "linearize_batch() returned C")[:, r - 1::r]
         lins = []
         for i in range(N):
             off = None if offset is None else compose_offset(A[i], offset, r)
