@@ -83,6 +83,11 @@ class ModelConfig:
     novelty: str = "combined"  # NOVELTY plugin of filter_images: "combined" (measured best, bench/novelty.py), "innovation", "scale", "recon", "paper" (eq. 13), "released"
     recon_weight: float = 1.0
     kl_weight: float = 1.0
+    # filter_images' passes that re-linearise the dynamics at down-weighted frames (the GRU
+    # reads alpha * filtered + (1 - alpha) * smoothed means; dynamics.filter_relinearized);
+    # 0 = the plain filter. Measured on the shipped pendulum model: frames 2 and 4 of 4
+    # corrupted, step-20 angle error 0.48 -> 0.25 rad with 1 pass; clean windows unchanged
+    relinearize_passes: int = 1
     # bf16 autocast for the conv nets during training (module.train()): "auto" (measured per
     # CPU, lgssm_ppl.precision; bf16 only where it is faster), "true" or "false"; in eval mode
     # they run fp32 (more accurate, and faster for the few frames of control); the Kalman part
@@ -98,6 +103,9 @@ class ModelConfig:
             _check(getattr(self, name) >= 1,
                    f"model.{name} must be a positive size (>= 1), got {getattr(self, name)}")
         _check(self.u_dim >= 0, f"model.u_dim must be >= 0, got {self.u_dim}")
+        _check(type(self.relinearize_passes) is int and self.relinearize_passes >= 0,
+               f"model.relinearize_passes must be an int >= 0 (0 = the plain filter), got "
+               f"{self.relinearize_passes!r}")
         for name in ("encoder_channels", "decoder_channels"):
             value = getattr(self, name)
             _check(
@@ -204,6 +212,9 @@ class TrainConfig:
             window (``mask = False``: neither reconstructed nor used as a measurement), so the
             dynamics learn to carry the state across missing frames, as they must when alpha
             rejects a corrupted one. Drawn per window and step from the run's seed. 0: off.
+        frame_dropout_span: drop only among frames ``1 .. span - 1`` of each window, where
+            the filter starts (the case of corrupted initial frames); the later frames train
+            as without dropout. 0: every frame after the first.
         log_every: steps between training-curve records (and progress-bar ELBO terms).
         eval_every: steps between validation ELBOs.
         val_size: validation windows evaluated each time (a fixed subset).
@@ -226,6 +237,7 @@ class TrainConfig:
     kl_anneal_steps: int = 0
     kl_anneal_start: float = 1.0
     frame_dropout: float = 0.0
+    frame_dropout_span: int = 0
     log_every: int = 10
     eval_every: int = 500
     val_size: int = 256
@@ -250,6 +262,9 @@ class TrainConfig:
                f"train.clip_norm must be finite and > 0, got {self.clip_norm}")
         _check(_finite(self.frame_dropout) and 0.0 <= self.frame_dropout < 1.0,
                f"train.frame_dropout must be in [0, 1), got {self.frame_dropout}")
+        _check(type(self.frame_dropout_span) is int and self.frame_dropout_span >= 0,
+               f"train.frame_dropout_span must be an int >= 0 (0: every frame), got "
+               f"{self.frame_dropout_span!r}")
         _check(
             0.0 <= self.kl_anneal_start <= 1.0,
             f"train.kl_anneal_start must be in [0, 1], got {self.kl_anneal_start}",

@@ -52,6 +52,7 @@ __all__ = [
     "FilterState",
     "filter_step",
     "filter_sequential",
+    "filter_relinearized",
     "smooth_sequential",
     "rollout",
     "fused_rollout",
@@ -124,6 +125,9 @@ class LinearGaussianDynamics(nn.Module):
     """
 
     parallel = False
+    # whether step()'s matrices depend on the latent it is given (filter_relinearized skips
+    # the re-filtering where they do not)
+    reads_latent = True
 
     def __init__(self, config, num_bases: Optional[int] = None):
         super().__init__()
@@ -224,6 +228,7 @@ class GRUMeasurementDynamics(_GRUDynamics):
 
     parallel = True
     reads_measurement = True
+    reads_latent = False
 
     def __init__(self, config):
         super().__init__(config, config.a_dim)
@@ -246,6 +251,7 @@ class ConstantDynamics(LinearGaussianDynamics):
     """One ``A, B, C`` for all time: a plain LGSSM with learned matrices."""
 
     parallel = True
+    reads_latent = False
 
     def __init__(self, config):
         super().__init__(config, num_bases=1)
@@ -331,7 +337,8 @@ from the prediction it is about to update (innovation gating), given the weight 
 
 def filter_step(dynamics, state: Optional[FilterState], a: Tensor, u_prev: Optional[Tensor],
                 alpha: Optional[Tensor], noise: Optional[tuple[Tensor, Tensor]] = None,
-                alpha_fn: Optional[AlphaFn] = None) -> FilterState:
+                alpha_fn: Optional[AlphaFn] = None,
+                lin_prev: Optional[Tensor] = None) -> FilterState:
     """One frame of the sequential filter: :func:`filter_sequential` loops over it, and the
     controller runs it once per image.
 
@@ -350,6 +357,8 @@ def filter_step(dynamics, state: Optional[FilterState], a: Tensor, u_prev: Optio
         state: the previous :class:`FilterState`, or ``None`` at frame 0.
         a: ``(*b, Da)`` measurement ``a_k``; u_prev: ``(*b, Du)`` control applied after the
             previous frame (ignored at frame 0); alpha: ``(*b,)`` weight, ``None`` for 1.
+        lin_prev: ``(*b, Dz)``, the point the dynamics network reads for frame k-1 instead of
+            the filtered mean ``z_{k-1|k-1}`` (:func:`filter_relinearized`); ``None`` for it.
     Returns:
         the :class:`FilterState` after frame k.
     """
@@ -364,7 +373,8 @@ def filter_step(dynamics, state: Optional[FilterState], a: Tensor, u_prev: Optio
         if u_prev is None:
             raise ValueError("filter_step: frames after the first need the control u_prev "
                              "applied since the previous frame")
-        A, B, C, h = dynamics.step(state.mean, state.a, u_prev, state.h)
+        A, B, C, h = dynamics.step(state.mean if lin_prev is None else lin_prev, state.a, u_prev,
+                                   state.h)
         # z_{k|k-1} = N(A m + B u, A P A^T + Q)
         mean, cov = kalman.predict_step(state.mean, state.cov, A, B, u_prev, Q)
         pred, pred_cov = mean, cov
@@ -377,7 +387,8 @@ def filter_step(dynamics, state: Optional[FilterState], a: Tensor, u_prev: Optio
 
 def filter_sequential(dynamics: LinearGaussianDynamics, a: Tensor, u: Tensor,
                       alpha: Optional[Tensor] = None,
-                      alpha_fn: Optional[AlphaFn] = None) -> SequentialFiltered:
+                      alpha_fn: Optional[AlphaFn] = None,
+                      lin_means: Optional[Tensor] = None) -> SequentialFiltered:
     """Kalman filter with the dynamics network in the loop (eqs. 3, 4, 7, 9, 12): :func:`filter_step`
     over the frames.
 
@@ -385,8 +396,13 @@ def filter_sequential(dynamics: LinearGaussianDynamics, a: Tensor, u: Tensor,
     measurement exactly). Works for every plugin; for ``gru_filtered`` it is the only way.
     ``alpha_fn`` (:data:`AlphaFn`) re-weights each frame from its one-step prediction, e.g. the
     innovation gate of :mod:`lgssm_ppl.novelty`; the weights it chose are returned in ``alpha``.
+    ``lin_means (*b, T, Dz)``: the points the dynamics network reads instead of the filtered
+    means (frame k's matrices from ``lin_means[..., k-1, :]``; :func:`filter_relinearized`).
     """
     batch = check_sequence(dynamics, a, u, alpha)
+    if lin_means is not None and lin_means.shape[-2:] != (a.shape[-2], dynamics.z_dim):
+        raise ValueError(f"filter_sequential: lin_means must be (*b, T={a.shape[-2]}, "
+                         f"Dz={dynamics.z_dim}), got {tuple(lin_means.shape)}")
     Dz = dynamics.z_dim
     a = a.expand(*batch, *a.shape[-2:])
     u = u.expand(*batch, *u.shape[-2:])
@@ -402,7 +418,8 @@ def filter_sequential(dynamics: LinearGaussianDynamics, a: Tensor, u: Tensor,
 
     for k, a_k in enumerate(a_steps):
         state = filter_step(dynamics, state, a_k, u_steps[k - 1] if k else None, alphas[k], noise,
-                            None if alpha_fn is None else record)
+                            None if alpha_fn is None else record,
+                            None if lin_means is None or not k else lin_means[..., k - 1, :])
         if k:
             out["A"].append(state.A.expand(*batch, Dz, Dz))
             out["B"].append(state.B.expand(*batch, *state.B.shape[-2:]))
@@ -427,6 +444,43 @@ def filter_sequential(dynamics: LinearGaussianDynamics, a: Tensor, u: Tensor,
                               stack("B", -3, (*batch, 0, Dz, Du)), stack("C", -3, ()),
                               DynamicsState(state.h, a_steps[-1]),
                               torch.stack(used, -1) if used else None)
+
+
+def filter_relinearized(dynamics: LinearGaussianDynamics, a: Tensor, u: Tensor,
+                        alpha: Optional[Tensor] = None, alpha_fn: Optional[AlphaFn] = None,
+                        passes: int = 1) -> SequentialFiltered:
+    """:func:`filter_sequential`, then ``passes`` re-filterings in which the dynamics network
+    reads, at each down-weighted frame, the smoothed mean instead of the filtered one.
+
+    The matrices of ``gru_filtered`` dynamics (eq. 7) come from the filtered mean
+    ``z_{k|k}``. Where ``alpha_k`` is small that mean is only the prediction from the frames
+    before, e.g. a pendulum's velocity unknown after one frame, so the network picks the
+    matrices of the wrong place and the whole start goes astray, though later frames tell where
+    the system was. Each pass smooths the last one (RTS, :func:`smooth_sequential`) and filters
+    again from the points ``alpha_k z_{k|k} + (1 - alpha_k) z_{k|1:T}`` (re-linearising
+    where a frame was skipped, as an iterated Kalman smoother does; clamped to [0, 1]). Frames
+    with ``alpha = 1`` keep the point the model was trained with, so a window with every
+    ``alpha = 1`` filters exactly as :func:`filter_sequential`. The weights are the first
+    pass's (an ``alpha_fn`` gates once) and are returned in ``alpha``. Dynamics whose matrices
+    do not read the latent (``constant``, ``gru_measurement``) give the plain filter.
+    """
+    if type(passes) is not int or passes < 0:
+        raise ValueError(f"filter_relinearized: passes must be an int >= 0, got {passes!r}")
+    post = filter_sequential(dynamics, a, u, alpha, alpha_fn)
+    used = post.alpha if post.alpha is not None else alpha
+    if used is None or not passes or not dynamics.reads_latent:
+        return post
+    batch = post.means.shape[:-2]
+    used = used.expand(*batch, a.shape[-2])
+    w = used.clamp(0.0, 1.0).unsqueeze(-1).to(post.means.dtype)
+    if bool((w == 1).all()):
+        return post
+    u = u.expand(*batch, *u.shape[-2:])
+    for _ in range(passes):
+        smoothed = smooth_sequential(dynamics, post, u)
+        lin = w * post.means + (1.0 - w) * smoothed.means
+        post = filter_sequential(dynamics, a, u, used, None, lin)
+    return post._replace(alpha=used)
 
 
 def smooth_sequential(dynamics: LinearGaussianDynamics, filtered: SequentialFiltered,

@@ -33,7 +33,7 @@ from torch import Tensor, nn
 
 from lgssm_ppl.distributions import CollapsedLGSSM
 from lgssm_ppl.dynamics import (DynamicsState, LinearGaussianDynamics, SequentialFiltered,
-                                filter_sequential, rollout)
+                                filter_relinearized, filter_sequential, rollout)
 from lgssm_ppl.config import ModelConfig  # re-exported: its old home
 from lgssm_ppl.networks import build_decoder, build_encoder, check_images
 from lgssm_ppl.novelty import FrameStatistics, Novelty, NoveltyCalibration, as_novelty
@@ -210,7 +210,8 @@ class LatentDynamicsModel(nn.Module):
         return a, scale, FrameStatistics(L, scale.log())
 
     def filter_images(self, x: Tensor, u: Tensor, use_alpha: bool = True,
-                      novelty: Optional[str] = None) -> tuple[Posterior, Tensor]:
+                      novelty: Optional[str] = None,
+                      relinearize_passes: Optional[int] = None) -> tuple[Posterior, Tensor]:
         """The robust pipeline: encode ``x (*b, T, C, H, W)``, weigh each frame by the novelty
         plugin (eqs. 11-13) and filter with ``u (*b, T-1, Du)``.
 
@@ -218,9 +219,14 @@ class LatentDynamicsModel(nn.Module):
         the filter, against the prediction from frames ``< k``. The calibration is
         ``self.novelty_calibration`` (set by :func:`lgssm_ppl.load_checkpoint`).
 
+        Down-weighted frames are then re-linearised
+        (:func:`~lgssm_ppl.dynamics.filter_relinearized`: the dynamics network reads the
+        smoothed mean where ``alpha < 1``), ``config.relinearize_passes`` times.
+
         Args:
             use_alpha: False filters every frame with ``alpha = 1``.
             novelty: a NOVELTY plugin name instead of ``config.novelty``.
+            relinearize_passes: instead of ``config.relinearize_passes`` (0: the plain filter).
         Returns:
             ``(posterior, alpha)``: the :class:`Posterior` (continue with :meth:`predict`) and
             the weight ``alpha (*b, T)`` each frame was filtered with.
@@ -235,7 +241,8 @@ class LatentDynamicsModel(nn.Module):
                              "lgssm_ppl.load_checkpoint from a calibrated checkpoint (`lgssm "
                              "calibrate CKPT`), or set model.novelty_calibration")
         alpha = plugin.frame_alpha(stats, cal)
-        post = filter_sequential(self.dynamics, a, u, alpha, plugin.alpha_fn(cal))
+        passes = self.config.relinearize_passes if relinearize_passes is None else relinearize_passes
+        post = filter_relinearized(self.dynamics, a, u, alpha, plugin.alpha_fn(cal), passes)
         used = post.alpha if post.alpha is not None else alpha
         return post, used.expand_as(stats.L)
 

@@ -119,13 +119,16 @@ class _Process:
 def dropout_mask(t, batch: int, frames: int, *seed_parts) -> Optional[torch.Tensor]:
     """The training mask ``(batch, frames)`` bool of ``t.frame_dropout`` (a :class:`TrainConfig`;
     None when it is 0): frame 0 always kept, each later frame dropped with probability
-    ``frame_dropout``, from a generator seeded by ``(t.seed, "dropout", *seed_parts)`` so that a
-    resumed run draws the same masks."""
+    ``frame_dropout`` (only frames ``< frame_dropout_span`` where that is > 0), from a
+    generator seeded by ``(t.seed, "dropout", *seed_parts)`` so that a resumed run draws the
+    same masks."""
     if t.frame_dropout == 0.0:
         return None
     g = torch.Generator().manual_seed(_derived_seed(t.seed, "dropout", *seed_parts))
     keep = torch.rand(batch, frames, generator=g) >= t.frame_dropout
     keep[:, 0] = True
+    if t.frame_dropout_span:
+        keep[:, t.frame_dropout_span:] = True
     return keep
 
 

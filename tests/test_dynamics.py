@@ -196,3 +196,100 @@ def test_native_disabled_runs_the_torch_loop():
                                                   torch.randn(2, 4, 2)) is None
             assert "disabled()" in native.unavailable_reason()
         assert native.library() is not None and native.unavailable_reason() is None
+
+
+# ---------------------------------------------------------------- re-linearised filtering
+
+
+def _filterpy_means(A, B, C, Q, R, init_mean, init_cov, a, u, alpha):
+    """filterpy's KalmanFilter over one sequence with the given per-step matrices and
+    ``R / alpha_k`` (``alpha_k = 0``: predict only)."""
+    import numpy as np
+    from filterpy.kalman import KalmanFilter
+
+    Dz, Da = A.shape[-1], C.shape[-2]
+    kf = KalmanFilter(dim_x=Dz, dim_z=Da, dim_u=B.shape[-1])
+    kf.x, kf.P, kf.Q = init_mean.copy(), init_cov.copy(), Q
+    means = []
+    for k in range(a.shape[0]):
+        if k:
+            kf.F, kf.B = A[k - 1], B[k - 1]
+            kf.predict(u=u[k - 1])
+        if alpha[k] > 0:
+            kf.H = C[k]
+            kf.update(a[k], R=R / alpha[k])
+        means.append(np.array(kf.x, dtype=np.float64).reshape(-1))
+    return np.stack(means)
+
+
+def test_relinearized_filter_is_a_kalman_filter_on_the_smoothed_points():
+    """One pass: the dynamics network reads alpha * filtered + (1 - alpha) * smoothed means of
+    the plain filter; with the matrices it then gives, the result is filterpy's filter."""
+    from lgssm_ppl.dynamics import filter_relinearized, smooth_sequential
+
+    torch.manual_seed(3)
+    dyn = DYNAMICS.create("gru_filtered", CFG).double()
+    a = torch.randn(2, 6, 2, dtype=torch.float64)
+    u = torch.randn(2, 5, 2, dtype=torch.float64)
+    alpha = torch.tensor([[1.0, 0.0, 1.0, 0.3, 1.0, 0.0], [1.0, 1.0, 0.0, 0.0, 0.6, 1.0]],
+                         dtype=torch.float64)
+    with torch.no_grad():
+        plain = filter_sequential(dyn, a, u, alpha)
+        sm = smooth_sequential(dyn, plain, u)
+        w = alpha.unsqueeze(-1)
+        lin = w * plain.means + (1 - w) * sm.means
+        post = filter_relinearized(dyn, a, u, alpha, passes=1)
+    # the matrices are step() on the blended points, frame by frame
+    with torch.no_grad():
+        C, h = dyn.initial((2,))
+        for k in range(5):
+            A, B, C, h = dyn.step(lin[:, k], a[:, k], u[:, k], h)
+            torch.testing.assert_close(post.A[:, k], A)
+            torch.testing.assert_close(post.C[:, k + 1], C)
+    torch.testing.assert_close(post.state.h, h)
+    torch.testing.assert_close(post.alpha, alpha)
+    for b in range(2):
+        ref = _filterpy_means(post.A[b].numpy(), post.B[b].numpy(), post.C[b].numpy(),
+                              dyn.Q.detach().numpy(), dyn.R.detach().numpy(), dyn.init_mean.numpy(),
+                              dyn.init_cov.numpy(), a[b].numpy(), u[b].numpy(), alpha[b].numpy())
+        torch.testing.assert_close(post.means[b], torch.from_numpy(ref))
+    # where a frame was down-weighted the point moved, so the matrices differ from the plain run
+    assert not torch.allclose(post.C[0, 2], plain.C[0, 2])
+
+
+@pytest.mark.parametrize("name", ["gru_filtered", "gru_measurement", "constant"])
+def test_relinearized_filter_is_the_plain_filter_where_nothing_is_skipped(name):
+    from lgssm_ppl.dynamics import filter_relinearized
+
+    torch.manual_seed(4)
+    dyn = DYNAMICS.create(name, CFG).double()
+    a = torch.randn(3, 5, 2, dtype=torch.float64)
+    u = torch.randn(3, 4, 2, dtype=torch.float64)
+    plain = filter_sequential(dyn, a, u, torch.ones(3, 5, dtype=torch.float64))
+    for alpha in (None, torch.ones(3, 5, dtype=torch.float64)):
+        post = filter_relinearized(dyn, a, u, alpha, passes=2)
+        torch.testing.assert_close(post.means, plain.means, rtol=0, atol=0)
+    # dynamics whose matrices ignore the latent: re-linearising changes nothing
+    alpha = torch.tensor([1.0, 0.0, 1.0, 0.5, 0.0], dtype=torch.float64).expand(3, 5)
+    post = filter_relinearized(dyn, a, u, alpha, passes=2)
+    plain = filter_sequential(dyn, a, u, alpha)
+    if name == "gru_filtered":
+        assert not torch.allclose(post.means, plain.means)
+    else:
+        torch.testing.assert_close(post.means, plain.means, rtol=0, atol=0)
+    assert filter_relinearized(dyn, a, u, alpha, passes=0).means.equal(plain.means)
+
+
+def test_relinearized_filter_rejects_bad_passes_and_points():
+    from lgssm_ppl.dynamics import filter_relinearized
+
+    dyn = DYNAMICS.create("gru_filtered", CFG).double()
+    a = torch.randn(4, 2, dtype=torch.float64)
+    u = torch.randn(3, 2, dtype=torch.float64)
+    for bad in (-1, 1.5, "2"):
+        with pytest.raises(ValueError, match="passes must be an int >= 0"):
+            filter_relinearized(dyn, a, u, torch.zeros(4, dtype=torch.float64), passes=bad)
+    with pytest.raises(ValueError, match="lin_means must be"):
+        filter_sequential(dyn, a, u, lin_means=torch.zeros(3, 3, dtype=torch.float64))
+    with pytest.raises(ValueError, match="relinearize_passes must be an int >= 0"):
+        ModelConfig(relinearize_passes=-1)

@@ -5,7 +5,7 @@ import torch
 from filterpy.kalman import KalmanFilter
 
 from lgssm_ppl.config import RunConfig
-from lgssm_ppl.dynamics import filter_sequential
+from lgssm_ppl.dynamics import filter_relinearized, filter_sequential
 from lgssm_ppl.novelty import (ALPHA_FLOOR, NoveltyCalibration, measure_novelty_calibration,
                                scale_statistic)
 from lgssm_ppl.plugins import NOVELTY
@@ -162,10 +162,16 @@ def test_per_frame_plugins_and_no_alpha_match_the_plain_filter():
         L_train = float(model.reconstruction_error(x).mean())
         model.novelty_calibration = NoveltyCalibration(L_train=L_train)
         a, _ = model.encode(x)
-        post, alpha = model.filter_images(x, u, novelty="paper")
+        post, alpha = model.filter_images(x, u, novelty="paper", relinearize_passes=0)
         want = model.filter(a, u, model.alpha(x, L_train))
         torch.testing.assert_close(alpha, model.alpha(x, L_train))
         torch.testing.assert_close(post.means, want.means)
+        # by default the down-weighted frames are re-linearised (config.relinearize_passes)
+        relin, alpha1 = model.filter_images(x, u, novelty="paper")
+        want = filter_relinearized(model.dynamics, a, u, alpha, passes=model.config.relinearize_passes)
+        torch.testing.assert_close(alpha1, alpha)
+        torch.testing.assert_close(relin.means, want.means)
+        assert model.config.relinearize_passes == 1 and (alpha < 1).any()
         plain, ones = model.filter_images(x, u, use_alpha=False)
         torch.testing.assert_close(plain.means, model.filter(a, u).means)
         assert (ones == 1).all()

@@ -355,6 +355,11 @@ def test_frame_dropout_leaves_frames_out_of_the_bound(straight, tmp_path):
     assert abs(float((~m[:, 1:]).float().mean()) - 0.3) < 0.02
     assert torch.equal(m, dropout_mask(t, 2000, 10, 7, 1))  # a resumed run draws the same
     assert not torch.equal(m, dropout_mask(t, 2000, 10, 8, 1))
+    head = dropout_mask(TrainConfig(frame_dropout=0.3, frame_dropout_span=4, seed=5), 2000, 10, 7, 1)
+    assert head[:, 0].all() and head[:, 4:].all()  # only frames 1-3 are dropped
+    assert abs(float((~head[:, 1:4]).float().mean()) - 0.3) < 0.03
+    with pytest.raises(ValueError, match="frame_dropout_span must be an int >= 0"):
+        CONFIG.override("train.frame_dropout_span=-2")
     with pytest.raises(ValueError, match=r"frame_dropout must be in \[0, 1\)"):
         CONFIG.override("train.frame_dropout=1.0")
     # a dropped frame neither is reconstructed nor measures: changing it leaves the loss alone
