@@ -16,6 +16,7 @@ For a trained run (``lgssm train``, e.g. ``logs/pendulum/run3/checkpoint.pt``) i
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -221,7 +222,8 @@ def evaluate(checkpoint, data_dir=None, out_dir=None, *, episodes: int | None = 
              latent: bool = True, split: str = "val", n_init: int = 4, horizon: int | None = None,
              corruptions: tuple = ((2, "noise"), (4, "obstruction")), ci: str = "t",
              L_train: float | None = None, probe_data=None, skill: bool = True,
-             robustness: bool = False, progress: bool = True) -> dict:
+             robustness: bool = False, progress: bool = True,
+             relinearize_passes: int | None = None) -> dict:
     """Run section IV's prediction, latent and OOD experiments on a trained checkpoint.
 
     Args:
@@ -244,10 +246,13 @@ def evaluate(checkpoint, data_dir=None, out_dir=None, *, episodes: int | None = 
         skill: run the predictive-skill experiment (state error against trivial baselines).
         robustness: add the per-corruption-kind table of every novelty plugin
             (:mod:`lgssm_ppl.evaluation.robustness`; minutes; needs ``probe_data``'s episodes).
+        relinearize_passes: instead of the checkpoint's ``model.relinearize_passes`` (0: the
+            plain filter, as before it existed).
 
     Returns:
         ``{"checkpoint", "step", "L_train", "calibrated", "data_dir", "split", "episodes",
-        "horizon", "skipped_short", "prediction": summary, "auc", "out_dir", "seconds"}``; the same dict is
+        "horizon", "skipped_short", "relinearize_passes", "prediction": summary, "auc", "out_dir",
+        "seconds"}``; the same dict is
         ``results/evaluate.json``'s ``data``.
     """
     from lgssm_ppl.checkpoint import is_pretrained, load_checkpoint, measure_calibration, resolve_checkpoint
@@ -258,6 +263,8 @@ def evaluate(checkpoint, data_dir=None, out_dir=None, *, episodes: int | None = 
     t0 = time.perf_counter()
     ckpt = resolve_checkpoint(checkpoint)
     model, meta = load_checkpoint(ckpt)
+    if relinearize_passes is not None:
+        model.config = dataclasses.replace(model.config, relinearize_passes=relinearize_passes)
     run_config = meta["config"]
     trained = meta.get("data") or {}
     if data_dir is None and not trained.get("root"):
@@ -341,7 +348,7 @@ def evaluate(checkpoint, data_dir=None, out_dir=None, *, episodes: int | None = 
         "split": split,
         "episodes": len(eligible),
         "horizon": horizon,
-        "skipped_short": skipped,
+        "skipped_short": skipped, "relinearize_passes": model.config.relinearize_passes,
         "prediction": prediction.summary(),
         "auc": ood.auc,
         "skill": skill_results,
@@ -378,7 +385,7 @@ def _run(args: argparse.Namespace) -> int:
                       latent=not args.no_latent, split=args.split, n_init=args.n_init, horizon=args.horizon,
                       corruptions=PredictionConfig.parse_corruptions(args.corruptions), ci=args.ci,
                       L_train=args.L_train, probe_data=args.probe_data, skill=not args.no_skill,
-                      robustness=args.robustness)
+                      robustness=args.robustness, relinearize_passes=args.relinearize_passes)
     print_table(headline_table(result))
     out = Path(result["out_dir"])
     print(f"\nevaluated {result['episodes']} episodes in {result['seconds']:.0f} s; report: {out / 'report.md'}")
@@ -418,4 +425,7 @@ def add_cli(subparsers) -> None:
                    help="skip the skill section (state error of predicted frames against trivial baselines)")
     p.add_argument("--L-train", dest="L_train", type=float, default=None,
                    help="use this L̄_train instead of the checkpoint's (no calibration)")
+    p.add_argument("--relinearize-passes", type=int, default=None, metavar="N",
+                   help="passes re-linearising the dynamics at down-weighted frames (default: the "
+                        "model's, 1; 0: the plain filter)")
     p.set_defaults(func=_run)

@@ -108,8 +108,9 @@ def replay_episode(model, L_train: float | None, episode, use_alpha: bool = True
         L = model.reconstruction_error(seen)[0].double().numpy()
         novelty = calibrated_plugin(model)
         if novelty is not None:
-            # the robust pipeline, as the controller ran it online (gates inside the filter)
-            post_alpha, alpha_all = model.filter_images(seen, u, True, novelty)
+            # the robust pipeline, as the controller ran it online (gates inside the filter;
+            # causal, so without the re-linearisation that reads later frames)
+            post_alpha, alpha_all = model.filter_images(seen, u, True, novelty, relinearize_passes=0)
             alpha_all = alpha_all[0]
             post = post_alpha if use_alpha else model.filter(a, u)
         else:  # calibrated with L̄_train alone: eq. 13
