@@ -4,7 +4,8 @@ import torch
 
 from lgssm_ppl import kalman
 from lgssm_ppl.dynamics import (ConstantDynamics, GRUFilteredDynamics, GRUMeasurementDynamics,
-                                filter_sequential, rollout)
+                                filter_relinearized, filter_sequential, rollout,
+                                smooth_sequential)
 from lgssm_ppl.config import ModelConfig
 from lgssm_ppl.plugins import DYNAMICS, UnknownPluginError
 
@@ -225,8 +226,6 @@ def _filterpy_means(A, B, C, Q, R, init_mean, init_cov, a, u, alpha):
 def test_relinearized_filter_is_a_kalman_filter_on_the_smoothed_points():
     """One pass: the dynamics network reads alpha * filtered + (1 - alpha) * smoothed means of
     the plain filter; with the matrices it then gives, the result is filterpy's filter."""
-    from lgssm_ppl.dynamics import filter_relinearized, smooth_sequential
-
     torch.manual_seed(3)
     dyn = DYNAMICS.create("gru_filtered", CFG).double()
     a = torch.randn(2, 6, 2, dtype=torch.float64)
@@ -259,8 +258,6 @@ def test_relinearized_filter_is_a_kalman_filter_on_the_smoothed_points():
 
 @pytest.mark.parametrize("name", ["gru_filtered", "gru_measurement", "constant"])
 def test_relinearized_filter_is_the_plain_filter_where_nothing_is_skipped(name):
-    from lgssm_ppl.dynamics import filter_relinearized
-
     torch.manual_seed(4)
     dyn = DYNAMICS.create(name, CFG).double()
     a = torch.randn(3, 5, 2, dtype=torch.float64)
@@ -281,8 +278,6 @@ def test_relinearized_filter_is_the_plain_filter_where_nothing_is_skipped(name):
 
 
 def test_relinearized_filter_rejects_bad_passes_and_points():
-    from lgssm_ppl.dynamics import filter_relinearized
-
     dyn = DYNAMICS.create("gru_filtered", CFG).double()
     a = torch.randn(4, 2, dtype=torch.float64)
     u = torch.randn(3, 2, dtype=torch.float64)
