@@ -87,13 +87,18 @@ def file_sha256(path: str | os.PathLike) -> str:
 
 
 def data_fingerprint(root: Path) -> dict[str, Any]:
-    """SHA-256 over the episode files' names and bytes, so a checkpoint names its data."""
+    """SHA-256 over the episode files' names and bytes, so a checkpoint names its data, and the
+    task options its first episode was collected with (e.g. a pendulum's ``torque_limit``)."""
+    from lgssm_ppl.mcap_log import read_metadata
+
     h = hashlib.sha256()
     files = episode_files(root)
     for path in files:
         h.update(path.name.encode())
         _hash_file(h, path)
-    return {"root": str(root.resolve()), "files": len(files), "sha256": h.hexdigest()}
+    options = read_metadata(files[0]).get("task_options") if files else None
+    return {"root": str(root.resolve()), "files": len(files), "sha256": h.hexdigest(),
+            "task_options": dict(options or {})}
 
 
 def rng_state() -> dict[str, Any]:

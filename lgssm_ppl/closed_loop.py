@@ -43,8 +43,9 @@ def _load(ckpt: str | os.PathLike, task_name: str):
     return model, (None if L_train is None else float(L_train)), meta
 
 
-def _create_task(name: str, model, options: Optional[dict]):
-    """The task ``name`` rendering at the model's image size, with ``options``."""
+def _create_task(name: str, model, options: Optional[dict], meta: Optional[dict] = None):
+    """The task ``name`` rendering at the model's image size, with ``options``; with the
+    checkpoint's ``meta``, a task whose torque range is not the training data's is an error."""
     from lgssm_ppl.plugins import TASKS
 
     options = dict(options or {})
@@ -53,7 +54,21 @@ def _create_task(name: str, model, options: Optional[dict]):
                          f"{model.config.image_size}x{model.config.image_size} frames; drop the "
                          "option (the task renders at the model's size)")
     options.pop("image_size", None)
-    return TASKS.create(name, image_size=model.config.image_size, **options)
+    task = TASKS.create(name, image_size=model.config.image_size, **options)
+    limit = getattr(task, "torque_limit", None)
+    if meta is not None and limit is not None:
+        # data recorded before the option existed was collected with the task's default
+        trained = (meta.get("data") or {}).get("task_options", {}).get("torque_limit")
+        default = getattr(type(task), "default_torque_limit", None)
+        trained = default if trained is None else float(trained)
+        if trained is not None and abs(trained - limit) > 1e-9:
+            task.close()
+            raise ValueError(
+                f"the checkpoint was trained on data collected with torque_limit={trained:g} N m, "
+                f"but this task has {limit:g} N m: the model has never seen controls beyond "
+                f"±{trained:g}. Collect with the same option (lgssm collect pendulum --option "
+                f"torque_limit={limit:g}) and train on it, or drop the option")
+    return task
 
 
 def _checkpoint_task(meta: dict) -> Optional[str]:
@@ -160,9 +175,9 @@ def run_control(ckpt: str | os.PathLike, task_name: str, out_dir: str | os.PathL
     from lgssm_ppl.rollout import episode_path
 
     ckpt = resolve_checkpoint(ckpt)  # a path, or a shipped model's name
-    model, L_train, _ = _load(ckpt, task_name)
+    model, L_train, ckpt_meta = _load(ckpt, task_name)
     ckpt_hash = file_sha256(ckpt)
-    task = _create_task(task_name, model, task_options)
+    task = _create_task(task_name, model, task_options, ckpt_meta)
     try:
         starts = task.start_configurations() if hasattr(task, "start_configurations") else None
         if episodes is None:
@@ -309,12 +324,12 @@ def run_control_experiment(ckpt: str | os.PathLike, task: str = "ur10",
     if repeats < 1:
         raise ValueError(f"repeats: expected >= 1, got {repeats}")
     ckpt = resolve_checkpoint(ckpt)
-    model, L_train, _ = _load(ckpt, task)
+    model, L_train, ckpt_meta = _load(ckpt, task)
     if L_train is None:
         raise ValueError(f"checkpoint {os.fspath(ckpt)} has no alpha calibration (L_train); the "
                          "experiment compares with and without alpha and needs it")
     ckpt_hash = file_sha256(ckpt)
-    env = _create_task(task, model, task_options)
+    env = _create_task(task, model, task_options, ckpt_meta)
     out = os.path.join(os.fspath(out_dir), "control")
     rows = []
     try:

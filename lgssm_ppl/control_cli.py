@@ -139,6 +139,10 @@ def _cli_control(args: argparse.Namespace) -> int:
     from lgssm_ppl.rollout import _parse_options
 
     task_options = _parse_options(args.option)
+    if task_options.get("torque_limit") not in (None, 1, 1.0):
+        print(f"lgssm control: torque_limit={task_options['torque_limit']} N m is not "
+              "dm-control's pendulum (1 N m): report these results apart from the benchmark's",
+              file=sys.stderr)
     if args.experiment:
         if args.task == "pendulum":
             # the pendulum's experiment is balance: the plain task's starts are uniform in angle,

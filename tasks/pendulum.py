@@ -55,6 +55,14 @@ class PendulumTask(Task):
         upright_share: share of random starts drawn near upright inside the recoverable set
             (:meth:`balance_start`) instead of uniformly; e.g. ``lgssm collect pendulum
             --option upright_share=0.5`` for data that covers balancing.
+        torque_limit: the actuator's bound in N m (default: dm-control's 1). ``torque_limit=2``
+            reproduces the released code's setting: Gym's pendulum (±2 N m, g = 10, m = l = 1)
+            holds ~0.4 rad at rest, twice dm-control's ~0.2, and so does this pendulum at ±2 N m
+            (the recoverable set of :meth:`balance_linearisation` doubles). Only the control's
+            range changes (gear, mass, damping stay dm-control's), and the exploration std
+            follows it. It is **not** the benchmark's physics: results with it are reported
+            apart, and a model is trained on data collected with the same limit (the option is
+            recorded in every episode's metadata).
     """
 
     name = "pendulum"
@@ -76,9 +84,17 @@ class PendulumTask(Task):
     # 45 / 33 % of steps within pi/6; R_mpc 0.001 / 0.01 / 0.1 at horizon 10: 46 / 47 / 43 %;
     # one initial plan instead of 6: 38 %.
     control_defaults = {"horizon": 15, "R_mpc": 0.01, "initial_plans": 6}
+    # dm-control's actuator bound in N m (the ``torque_limit`` option changes it)
+    default_torque_limit = 1.0
 
     def __init__(self, image_size: int = 64, exploration_std: float | None = None,
-                 upright_share: float = 0.0, **options):
+                 upright_share: float = 0.0, torque_limit: float | None = None, **options):
+        if torque_limit is not None and not (
+                isinstance(torque_limit, (int, float, np.integer, np.floating))
+                and not isinstance(torque_limit, bool) and 0.0 < float(torque_limit) <= 10.0):
+            raise ValueError(f"torque_limit must be a number of N m in (0, 10] (dm-control's "
+                             f"pendulum has 1; the released code's Gym setting is 2), got "
+                             f"{torque_limit!r}")
         if not 0.0 <= upright_share <= 1.0:
             raise ValueError(f"upright_share must be in [0, 1] (the share of random starts drawn "
                              f"near upright, inside the recoverable set), got {upright_share}")
@@ -94,6 +110,10 @@ class PendulumTask(Task):
         self._model, self._data = model, data
         joint = model.joint(_HINGE).id
         self._q, self._qd = int(model.jnt_qposadr[joint]), int(model.jnt_dofadr[joint])
+        if torque_limit is not None:
+            # the motor's gear is 1: its ctrlrange is the torque's range in N m
+            model.actuator_ctrlrange[:] = [-float(torque_limit), float(torque_limit)]
+        self.torque_limit = float(model.actuator_ctrlrange[0, 1] * model.actuator_gear[0, 0])
         self._low = model.actuator_ctrlrange[:, 0].astype(np.float64).copy()
         self._high = model.actuator_ctrlrange[:, 1].astype(np.float64).copy()
         half_range = 0.5 * (self._high - self._low)

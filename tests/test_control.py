@@ -659,3 +659,37 @@ def test_a_tasks_control_defaults_sit_between_the_papers_and_the_callers():
     finally:
         pend.close()
         ur10.close()
+
+
+def test_a_torque_limit_the_model_was_not_trained_with_is_rejected(checkpoint, tmp_path, capsys):
+    """The training data's torque limit is recorded in the checkpoint (from its episodes'
+    metadata); controlling a task with another limit is a clear error (the model has never seen
+    those controls), the same limit runs, and the CLI says the setting is not the benchmark's."""
+    from lgssm_ppl.checkpoint import data_fingerprint
+    from lgssm_ppl.closed_loop import run_control
+    from lgssm_ppl.rollout import collect
+
+    collect("pendulum", 1, tmp_path / "strong", n_frames=3, workers=1,
+            task_options={"image_size": 16, "torque_limit": 2})
+    record = data_fingerprint(tmp_path / "strong")
+    assert record["task_options"] == {"image_size": 16, "torque_limit": 2} and record["files"] == 1
+    # a checkpoint with no data record (trained before the option existed) counts as 1 N m
+    with pytest.raises(ValueError, match="trained on data collected with torque_limit=1 N m, but "
+                                         "this task has 2 N m"):
+        run_control(checkpoint, "pendulum_balance", tmp_path / "a", episodes=1, steps=1,
+                    task_options={"torque_limit": 2}, progress=False)
+    strong = tmp_path / "strong.pt"
+    paper = dataclasses.replace(SMOKE, model=dataclasses.replace(SMOKE.model, novelty="paper"))
+    save_checkpoint(strong, _model(), paper, step=0, epoch=0, L_train=L_TRAIN, data=record)
+    rows = run_control(strong, "pendulum_balance", tmp_path / "b", episodes=1, steps=2,
+                       mpc_overrides={"horizon": 3, "initial_plans": 1},
+                       task_options={"torque_limit": 2}, progress=False)
+    assert read_episode(rows[0]["path"]).metadata["task_options"] == {"torque_limit": 2}
+    assert main(["control", str(strong), "--task", "pendulum_balance", "--episodes", "1",
+                 "--steps", "1", "--out", str(tmp_path / "c")]) == 2
+    assert "trained on data collected with torque_limit=2 N m, but this task has 1 N m" in \
+        capsys.readouterr().err
+    assert main(["control", str(strong), "--task", "pendulum_balance", "--episodes", "1",
+                 "--steps", "1", "--horizon", "3", "--option", "torque_limit=2",
+                 "--out", str(tmp_path / "d")]) == 0
+    assert "not dm-control's pendulum" in capsys.readouterr().err

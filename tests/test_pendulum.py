@@ -276,3 +276,43 @@ def test_swingup_task_starts_at_rest_at_a_uniform_angle_and_logs_the_return(tmp_
         assert [p["reward"] for _, p in logged] == ro.rewards.tolist()
     finally:
         task.close()
+
+
+def test_torque_limit_widens_the_actuator_and_doubles_the_recoverable_set():
+    """``torque_limit=2`` (the released code's Gym-equivalent setting) changes only the control's
+    range: the simulator's gain is dm-control's, the bound and the recoverable set double, a
+    start at rest 0.3 rad off upright (infeasible at 1 N m) is balanced by saturated feedback on
+    the true state in the real simulator, and 2 N m acts twice as hard as 1 N m."""
+    plain = TASKS.create("pendulum", image_size=16)
+    strong = TASKS.create("pendulum_balance", image_size=16, torque_limit=2)
+    try:
+        assert plain.torque_limit == 1.0 and strong.torque_limit == 2.0
+        np.testing.assert_array_equal(strong.action_low, [-2.0])
+        np.testing.assert_array_equal(strong.action_high, [2.0])
+        lin0, lin2 = plain.balance_linearisation(), strong.balance_linearisation()
+        assert lin2["gain"] == pytest.approx(lin0["gain"], rel=1e-6)
+        assert lin2["u_max"] == 2.0 and lin2["s_max"] == pytest.approx(2 * lin0["s_max"], rel=1e-6)
+        at_rest = np.array([0.3, 0.0])
+        assert strong.recoverable(at_rest) and not plain.recoverable(at_rest)
+        assert _balance(strong, at_rest)[-10:].max() < 0.02
+        assert _balance(plain, at_rest).max() > 1.0
+        # the torque is linear in the control: the speed gained from rest at the bottom (where
+        # gravity's torque vanishes) at 2 N m is twice that at 1 N m
+        gained = []
+        for u in (1.0, 2.0):
+            strong.reset(state=np.array([np.pi, 0.0]))
+            with warnings.catch_warnings():
+                warnings.simplefilter("error")  # 2 N m is inside the bounds: no clip warning
+                strong.step(np.array([u]))
+            gained.append(strong.state()[1])
+        assert gained[1] == pytest.approx(2 * gained[0], rel=1e-3)
+        plain.reset(state=np.array([np.pi, 0.0]))
+        with pytest.warns(UserWarning, match="clipped"):  # the default stays dm-control's 1 N m
+            plain.step(np.array([2.0]))
+        assert plain.state()[1] == pytest.approx(gained[0], rel=1e-9)
+    finally:
+        plain.close()
+        strong.close()
+    for bad in (0, -1.0, 11.0, float("nan"), "strong", True):
+        with pytest.raises(ValueError, match="torque_limit must be"):
+            TASKS.create("pendulum", image_size=16, torque_limit=bad)
