@@ -27,6 +27,8 @@ def _floats(text: str, what: str) -> list[float]:
 
 def format_table(rows: Sequence[dict]) -> str:
     """The per-episode table ``lgssm control`` prints."""
+    from lgssm_ppl.metrics import mean_ci, proportion_ci  # scipy: not at ``lgssm --help``
+
     head = (f"{'episode':>7}  {'tracking cost':>13}  {'holding start':>13}  "
             f"{'final |q_g-q|':>13}  {'closest (frame)':>15}  {'converged':>9}  "
             f"{'step ms':>7}  file")
@@ -46,19 +48,31 @@ def format_table(rows: Sequence[dict]) -> str:
     swingup = [r for r in rows if "return" in r and r.get("control_kind") == "swingup"]
     if swingup:
         returns = np.array([r["return"] for r in swingup])
+        ci = (f" [95 % CI {mean_ci(returns).low:.1f}, {mean_ci(returns).high:.1f}]"
+              if len(returns) > 1 else "")
         lines.append(f"swing-up: dm-control return (physics steps within 8 deg of upright) mean "
-                     f"{returns.mean():.1f}, median {np.median(returns):.1f}, min {returns.min():.0f}"
-                     f", max {returns.max():.0f} of {swingup[0]['physics_steps']} physics steps; "
+                     f"{returns.mean():.1f}{ci}, median {np.median(returns):.1f}, min "
+                     f"{returns.min():.0f}, max {returns.max():.0f} of "
+                     f"{swingup[0]['physics_steps']} physics steps; "
                      f"{100 * np.mean([r['upright_pi6'] for r in swingup]):.1f} % of frames within "
                      "pi/6")
     if balance:
-        mean = lambda key: 100 * np.mean([r[key] for r in balance])  # noqa: E731
-        fell = sum(r["fell"] for r in balance)
-        lines.append(f"upright: {mean('upright_pi6'):.1f} % of frames within pi/6, "
-                     f"{mean('upright_8deg'):.1f} % within 8 deg; dm-control reward (frames within "
+        def share(key):  # % of frames, with a 95 % interval over episodes (bootstrap)
+            v = 100 * np.array([r[key] for r in balance], dtype=np.float64)
+            if len(v) < 2:
+                return f"{v.mean():.1f} %"
+            ci = mean_ci(v, method="bootstrap")
+            return f"{v.mean():.1f} % [{ci.low:.1f}, {ci.high:.1f}]"
+
+        fell = int(sum(bool(r["fell"]) for r in balance))
+        falls = proportion_ci(fell, len(balance))
+        lines.append(f"upright: {share('upright_pi6')} of frames within pi/6, "
+                     f"{share('upright_8deg')} within 8 deg; dm-control reward (frames within "
                      f"8 deg) mean {np.mean([r['reward'] for r in balance]):.1f} of "
                      f"{balance[0]['frames']} frames; "
-                     f"{fell} of {len(balance)} episodes fell (|theta| > pi/2)")
+                     f"{fell} of {len(balance)} episodes fell (|theta| > pi/2; "
+                     f"{100 * falls.mean:.0f} %, 95 % CI {100 * falls.low:.0f}-"
+                     f"{100 * falls.high:.0f} %)")
     judged = [r["start_recoverable"] for r in rows if r.get("start_recoverable") is not None
               and r.get("control_kind") != "swingup"]
     if judged:

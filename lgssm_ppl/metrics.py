@@ -6,6 +6,7 @@ The ground floor of the evaluation: numpy and scipy only, no torch, nothing else
   which says which ground-truth entries are the positions ``q``.
 * :func:`roc_auc` of a score separating two classes (α: clean vs corrupted frames).
 * :func:`mean_ci`: a sample mean with a Student-t or bootstrap interval.
+* :func:`proportion_ci`: a count of successes (falls of 50 episodes) with its Wilson interval.
 """
 from __future__ import annotations
 
@@ -15,7 +16,8 @@ from typing import NamedTuple, Optional, Sequence
 import numpy as np
 from scipy import stats as _sps
 
-__all__ = ["ConfidenceInterval", "roc_auc", "mean_ci", "PERIODIC_STATES", "cost_spec", "tracking_cost"]
+__all__ = ["ConfidenceInterval", "roc_auc", "mean_ci", "proportion_ci", "PERIODIC_STATES",
+           "cost_spec", "tracking_cost"]
 
 # Ground-truth entries that are angles of an unlimited hinge, reported wrapped to [-pi, pi): a
 # tracking error across the wrap is the short way round, not 2 pi minus it.
@@ -102,6 +104,28 @@ def mean_ci(
         low, high = np.quantile(means, [0.5 - level / 2.0, 0.5 + level / 2.0], axis=0)
         return ConfidenceInterval(mean, low, high)
     raise ValueError(f"unknown confidence-interval method {method!r}; use 't' or 'bootstrap'")
+
+
+def proportion_ci(successes: int, trials: int, level: float = 0.95) -> ConfidenceInterval:
+    """The share ``successes / trials`` with its Wilson score interval.
+
+    ``(p̂ + z²/2n ± z √(p̂(1 − p̂)/n + z²/4n²)) / (1 + z²/n)``, ``z`` the normal quantile at
+    ``(1 + level)/2``. Unlike the normal approximation it stays inside [0, 1] and is not empty
+    at 0 of n (no episode fell: the interval still says how many could have), which is what a
+    count such as "5 of 50 episodes fell" needs.
+    """
+    if not (isinstance(trials, (int, np.integer)) and trials >= 1):
+        raise ValueError(f"proportion_ci needs trials >= 1, got {trials!r}")
+    if not (isinstance(successes, (int, np.integer)) and 0 <= successes <= trials):
+        raise ValueError(f"proportion_ci needs 0 <= successes <= trials ({trials}), got {successes!r}")
+    if not 0.0 < level < 1.0:
+        raise ValueError(f"level must be in (0, 1), got {level}")
+    n, p = float(trials), successes / float(trials)
+    z = float(_sps.norm.ppf(0.5 + level / 2.0))
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return ConfidenceInterval(np.float64(p), np.float64(max(0.0, centre - half)),
+                              np.float64(min(1.0, centre + half)))
 
 
 # --------------------------------------------------------------------------- tracking cost

@@ -610,6 +610,13 @@ def test_control_rows_say_whether_the_start_could_be_balanced(checkpoint, task, 
     n_bad = sum(not r["start_recoverable"] for r in rows)
     assert f"{n_bad} of 2 starts cannot be balanced" in table
     assert table.count("infeasible start") == n_bad
+    # the falls come with their Wilson interval, the time upright with a bootstrap one
+    from lgssm_ppl.metrics import proportion_ci
+
+    fell = sum(bool(r["fell"]) for r in balance)
+    ci = proportion_ci(fell, 2)
+    assert (f"{fell} of 2 episodes fell (|theta| > pi/2; {100 * ci.mean:.0f} %, 95 % CI "
+            f"{100 * ci.low:.0f}-{100 * ci.high:.0f} %)") in table
 
 
 def test_controlled_prediction_filters_what_was_seen_and_predicts_under_the_applied_controls(

@@ -73,3 +73,25 @@ def test_mean_ci_rejects_bad_input():
         mean_ci([1.0])
     with pytest.raises(ValueError, match="unknown confidence-interval method"):
         mean_ci([1.0, 2.0], method="wald")
+
+
+def test_proportion_ci_is_the_wilson_interval_of_scipy():
+    """Against scipy's own Wilson interval (``binomtest(...).proportion_ci``), at 0, some and
+    all successes, and for two levels."""
+    from scipy.stats import binomtest
+
+    from lgssm_ppl.metrics import proportion_ci
+
+    for k, n in [(0, 50), (5, 50), (16, 100), (50, 50), (1, 1)]:
+        for level in (0.95, 0.8):
+            ours = proportion_ci(k, n, level)
+            ref = binomtest(k, n).proportion_ci(confidence_level=level, method="wilson")
+            assert ours.mean == pytest.approx(k / n)
+            assert ours.low == pytest.approx(ref.low, abs=1e-12)
+            assert ours.high == pytest.approx(ref.high, abs=1e-12)
+    assert proportion_ci(0, 50).high > 0.05  # no falls in 50 still allows ~7 %
+    for bad in [(6, 5), (-1, 5), (1, 0), (1.5, 5)]:
+        with pytest.raises(ValueError, match="proportion_ci needs"):
+            proportion_ci(*bad)
+    with pytest.raises(ValueError, match="level"):
+        proportion_ci(1, 5, level=1.0)
