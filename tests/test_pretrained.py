@@ -213,3 +213,25 @@ def test_control_cli_runs_the_pendulum_task_as_the_swing_up(tmp_path, capsys):
     ep = read_episode(tmp_path / "control" / "episode_00000.mcap")
     assert ep.metadata["task"] == "pendulum_swingup" and ep.metadata["cost"] == "image"
     assert len(ep.topics["/reward"]) == 3
+
+
+def test_the_shipped_2nm_pendulum_model_runs_only_at_its_torque_limit(tmp_path, capsys):
+    """`pendulum_2nm` (fine-tuned on data collected at torque_limit=2) records that limit,
+    controls the task at it by name, and refuses dm-control's 1 N m with a clear error."""
+    from lgssm_ppl.checkpoint import load_checkpoint
+    from lgssm_ppl.cli import main as cli_main
+    from lgssm_ppl.mcap_log import read_episode
+
+    assert "pendulum_2nm" in pretrained_names()
+    _, meta = load_checkpoint(resolve_checkpoint("pendulum_2nm"))
+    assert meta["data"]["task_options"]["torque_limit"] == 2
+    assert cli_main(["control", "pendulum_2nm", "--task", "pendulum_balance", "--option",
+                     "torque_limit=2", "--episodes", "1", "--steps", "3", "--horizon", "6",
+                     "--out", str(tmp_path / "ok")]) == 0
+    ep = read_episode(tmp_path / "ok" / "control" / "episode_00000.mcap")
+    assert ep.metadata["task_options"] == {"torque_limit": 2}
+    assert ep.metadata["action_high"] == [2.0]
+    capsys.readouterr()
+    assert cli_main(["control", "pendulum_2nm", "--task", "pendulum_balance", "--episodes", "1",
+                     "--steps", "3", "--out", str(tmp_path / "bad")]) == 2
+    assert "torque_limit=2 N m, but this task has 1 N m" in capsys.readouterr().err
