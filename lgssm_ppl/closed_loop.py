@@ -67,7 +67,8 @@ def _create_task(name: str, model, options: Optional[dict], meta: Optional[dict]
                 f"the checkpoint was trained on data collected with torque_limit={trained:g} N m, "
                 f"but this task has {limit:g} N m: the model has never seen controls beyond "
                 f"±{trained:g}. Collect with the same option (lgssm collect pendulum --option "
-                f"torque_limit={limit:g}) and train on it, or drop the option")
+                f"torque_limit={limit:g}) and train on it (the shipped pendulum_2nm is trained at "
+                f"2 N m), or drop the option")
     return task
 
 
