@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import os
+import stat
 import tempfile
 from pathlib import Path
 from typing import Callable, IO, Iterator
@@ -37,6 +38,9 @@ def atomic_write(path, write: Callable[[IO], object], *, binary: bool = True,
             f.flush()
             if fsync:
                 os.fsync(f.fileno())
+        # mkstemp makes the temp file 0600: give it the mode the file would have had if written
+        # in place (the old file's, or the umask's default), so a shared model stays readable
+        os.chmod(tmp, _target_mode(path))
         os.replace(tmp, path)
     except BaseException as err:
         with contextlib.suppress(OSError):
@@ -45,6 +49,16 @@ def atomic_write(path, write: Callable[[IO], object], *, binary: bool = True,
             raise _naming(err, path) from None
         raise
     return path
+
+
+def _target_mode(path: Path) -> int:
+    """The permission bits of ``path`` if it exists, else ``0o666`` less the process umask."""
+    try:
+        return stat.S_IMODE(os.stat(path).st_mode)
+    except FileNotFoundError:
+        mask = os.umask(0)  # the umask can only be read by setting it: put it straight back
+        os.umask(mask)
+        return 0o666 & ~mask
 
 
 def _naming(err: OSError, path: Path) -> OSError:

@@ -104,3 +104,19 @@ def test_a_folder_lock_leaves_no_file(tmp_path):
             with file_lock(tmp_path, blocking=False):
                 pass
     assert list(tmp_path.iterdir()) == []
+
+
+def test_an_atomic_write_gets_the_mode_an_in_place_write_would(tmp_path):
+    """Not mkstemp's 0600: a new file gets 0666 less the umask (readable by the group and
+    others under the usual 022), and a rewritten file keeps its own mode."""
+    old = os.umask(0o022)
+    try:
+        new = atomic_write_text(tmp_path / "new.txt", "a")
+        assert new.stat().st_mode & 0o777 == 0o644
+        kept = tmp_path / "kept.txt"
+        kept.write_text("old")
+        os.chmod(kept, 0o640)
+        atomic_write_text(kept, "new")
+        assert kept.stat().st_mode & 0o777 == 0o640 and kept.read_text() == "new"
+    finally:
+        os.umask(old)
