@@ -14,6 +14,12 @@ state), the model filters the frames it would see before its first plan, then:
    it could not hold the pole.
 3. **Prediction error** of those predictions per step, against the simulator.
 
+With ``--control-dir OUT`` (the output of ``lgssm control CKPT --task pendulum_balance --out
+OUT``) it also reads which episodes fell and splits them by the state at the first plan
+(approach speed ``|theta_dot|`` and direction ``sign(theta_dot)``), with the model's zero-torque
+prediction from the very frames the controller filtered, against the simulator's from the
+logged state: it shows whether the falls are the starts whose free motion the model gets wrong.
+
 Prints one table per link. Nothing here trains or writes.
 """
 from __future__ import annotations
@@ -41,6 +47,9 @@ def main(argv=None) -> int:
     p.add_argument("--starts", type=int, default=30)
     p.add_argument("--horizon", type=int, default=6)
     p.add_argument("--frames", type=int, default=8, help="frames filtered for the velocity read-out")
+    p.add_argument("--control-dir", default=None,
+                   help="output of `lgssm control CKPT --task pendulum_balance --out DIR`: "
+                        "split its falls by the state at the first plan")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     model, _ = load_checkpoint(args.checkpoint)
@@ -103,7 +112,67 @@ def main(argv=None) -> int:
         ratio = np.median(gm[:, h]) / max(np.median(gt[:, h]), 1e-9)
         print(f"| {h + 1} | {np.median(gt[:, h]):.3f} | {np.median(gm[:, h]):.3f} | {ratio:.2f} | "
               f"{np.mean(np.sign(gm[:, h]) == np.sign(gt[:, h])):.0%} | {np.median(err[:, :, h]):.3f} |")
+    if args.control_dir is not None:
+        falls_by_start(model, probe, task_lead=lead, control_dir=args.control_dir, horizon=H)
     return 0
+
+
+def falls_by_start(model, probe, task_lead: int, control_dir, horizon: int) -> None:
+    """The falls of a balance run split by the state at the first plan, with the model's
+    zero-torque prediction (from the frames the controller filtered) against the simulator's."""
+    import numpy as np
+    import torch
+
+    from lgssm_ppl.evaluation.episodes import load_episodes
+    from lgssm_ppl.plugins import TASKS
+
+    root = Path(control_dir)
+    episodes = load_episodes([root / "control" if (root / "control").is_dir() else root],
+                             progress=False)
+    if not episodes:
+        raise SystemExit(f"{control_dir}: no episode_*.mcap files (give the --out of "
+                         f"`lgssm control ... --task pendulum_balance`)")
+    task = TASKS.create("pendulum_balance", image_size=model.config.image_size)
+    rows = []
+    try:
+        for ep in episodes:
+            states = np.asarray(ep.states, dtype=np.float64)
+            n = int(ep.metadata.get("history", task_lead + 1))
+            theta = np.abs(np.arctan2(np.sin(states[:, 0]), np.cos(states[:, 0])))
+            fell = bool((theta[task_lead:] > np.pi / 2).any())
+            x = torch.from_numpy(ep.images[:n].astype(np.float32) / 255.0)[None, :, None]
+            u = torch.from_numpy(ep.actions[:n - 1].astype(np.float32)).reshape(1, n - 1, -1)
+            with torch.inference_mode():
+                post, _ = model.filter_images(x, u, use_alpha=False, relinearize_passes=0)
+                out = model.predict(post, torch.zeros(1, horizon, 1))
+            img = (out.images[0, :, 0].clamp(0, 1).numpy() * 255).round().astype(np.uint8)
+            pred = probe(img)[:, 0]
+            task.reset(state=states[n - 1])
+            true = []
+            for _ in range(horizon):
+                task.step(np.zeros(1))
+                true.append(task.state()[0])
+            err = np.abs(np.angle(np.exp(1j * (pred - np.array(true))))).max()
+            rows.append((fell, states[n - 1, 0], states[n - 1, 1], err))
+    finally:
+        task.close()
+    r = np.array(rows, dtype=np.float64)
+    fell, th, thd, err = r[:, 0] > 0, r[:, 1], r[:, 2], r[:, 3]
+    print(f"\n{len(r)} episodes of {control_dir}: {int(fell.sum())} fell. By the state at the "
+          f"first plan (frame {int(np.median([e.metadata.get('history', task_lead + 1) for e in episodes])) - 1}):")
+    print("\n| |theta_dot| at the first plan (rad/s) | direction | episodes | fell | "
+          f"zero-torque prediction, worst angle error over {horizon} steps, median (rad) |")
+    print("|---|---|---:|---:|---:|")
+    for lo, hi in ((0.0, 0.3), (0.3, 0.6), (0.6, 1.0), (1.0, np.inf)):
+        for name, sign in (("theta_dot > 0", 1.0), ("theta_dot < 0", -1.0)):
+            m = (np.abs(thd) >= lo) & (np.abs(thd) < hi) & (np.sign(thd) == sign)
+            if m.any():
+                print(f"| [{lo:.1f}, {hi:.1f}) | {name} | {int(m.sum())} | {int(fell[m].sum())} | "
+                      f"{np.median(err[m]):.3f} |")
+    for name, m in (("fell", fell), ("held", ~fell)):
+        if m.any():
+            print(f"{name}: zero-torque prediction worst error median {np.median(err[m]):.3f} rad, "
+                  f"> 1 rad in {int((err[m] > 1.0).sum())} of {int(m.sum())}")
 
 
 if __name__ == "__main__":
