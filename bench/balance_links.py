@@ -50,6 +50,9 @@ def main(argv=None) -> int:
     p.add_argument("--control-dir", default=None,
                    help="output of `lgssm control CKPT --task pendulum_balance --out DIR`: "
                         "split its falls by the state at the first plan")
+    p.add_argument("--figure", default=None,
+                   help="with --control-dir: PNG of the zero-torque prediction from the first "
+                        "plan's frames of a typical fall (median error), and of its mirror image")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     model, _ = load_checkpoint(args.checkpoint)
@@ -113,13 +116,17 @@ def main(argv=None) -> int:
         print(f"| {h + 1} | {np.median(gt[:, h]):.3f} | {np.median(gm[:, h]):.3f} | {ratio:.2f} | "
               f"{np.mean(np.sign(gm[:, h]) == np.sign(gt[:, h])):.0%} | {np.median(err[:, :, h]):.3f} |")
     if args.control_dir is not None:
-        falls_by_start(model, probe, task_lead=lead, control_dir=args.control_dir, horizon=H)
+        falls_by_start(model, probe, task_lead=lead, control_dir=args.control_dir, horizon=H,
+                       figure=args.figure)
     return 0
 
 
-def falls_by_start(model, probe, task_lead: int, control_dir, horizon: int) -> None:
+def falls_by_start(model, probe, task_lead: int, control_dir, horizon: int,
+                   figure=None) -> None:
     """The falls of a balance run split by the state at the first plan, with the model's
-    zero-torque prediction (from the frames the controller filtered) against the simulator's."""
+    zero-torque prediction (from the frames the controller filtered) against the simulator's;
+    ``figure``: that prediction for the worst-predicted fall beside its mirror image (the
+    physics is symmetric, so a model should predict both alike)."""
     import numpy as np
     import torch
 
@@ -154,6 +161,14 @@ def falls_by_start(model, probe, task_lead: int, control_dir, horizon: int) -> N
                 true.append(task.state()[0])
             err = np.abs(np.angle(np.exp(1j * (pred - np.array(true))))).max()
             rows.append((fell, states[n - 1, 0], states[n - 1, 1], err))
+        if figure is not None:
+            # the fall of median zero-torque error: a typical fall, not the most extreme start
+            falls = sorted((i for i, r in enumerate(rows) if r[0]), key=lambda i: rows[i][3])
+            worst = falls[len(falls) // 2] if falls else None
+            if worst is None:
+                print(f"no episode of {control_dir} fell: no figure")
+            else:
+                _mirror_figure(model, task, episodes[worst], task_lead, figure)
     finally:
         task.close()
     r = np.array(rows, dtype=np.float64)
@@ -173,6 +188,39 @@ def falls_by_start(model, probe, task_lead: int, control_dir, horizon: int) -> N
         if m.any():
             print(f"{name}: zero-torque prediction worst error median {np.median(err[m]):.3f} rad, "
                   f"> 1 rad in {int((err[m] > 1.0).sum())} of {int(m.sum())}")
+
+
+def _mirror_figure(model, task, episode, lead: int, path, n_init: int = 4, horizon: int = 8):
+    """Zero-torque prediction from an episode's free lead-in frames (re-rendered from its
+    logged first state) and from the mirrored start ``-state``: truth and model for each."""
+    import numpy as np
+    import torch
+
+    from lgssm_ppl.plots import plot_prediction_strip
+
+    start = np.asarray(episode.states[0], dtype=np.float64)
+    rows = {}
+    for label, s in (("", start), (", mirrored", -start)):
+        task.reset(state=s)
+        frames = [task.observe()[0]]
+        for _ in range(n_init - 1 + horizon):
+            task.step(np.zeros(1))
+            frames.append(task.observe()[0])
+        frames = np.stack(frames).astype(np.float64)
+        x = torch.from_numpy(frames[:n_init].astype(np.float32))[None, :, None]
+        with torch.inference_mode():
+            post, _ = model.filter_images(x, torch.zeros(1, n_init - 1, 1), use_alpha=False,
+                                          relinearize_passes=0)
+            out = model.predict(post, torch.zeros(1, horizon, 1))
+        pred = out.images[0, :, 0].clamp(0, 1).numpy().astype(np.float64)
+        rows[f"truth{label}"] = frames
+        rows[f"model{label}"] = np.concatenate([frames[:n_init], pred])
+    truth = rows.pop("truth")
+    plot_prediction_strip(truth, rows, n_init, path,
+                          title=f"{n_init} free frames filtered, then {horizon} predicted at zero "
+                                f"torque: start {np.round(start, 2).tolist()} (a fall) and its "
+                                f"mirror image")
+    print(f"figure: {path} ({Path(episode.path).name})")
 
 
 if __name__ == "__main__":
