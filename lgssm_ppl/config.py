@@ -215,6 +215,11 @@ class TrainConfig:
         frame_dropout_span: drop only among frames ``1 .. span - 1`` of each window, where
             the filter starts (the case of corrupted initial frames); the later frames train
             as without dropout. 0: every frame after the first.
+        mirror: train on each window or its left-right mirror image (frames flipped along
+            their width, controls negated), chosen with probability 1/2 per window and step
+            from the run's seed, so that the model learns both directions of a symmetric
+            system alike. Only for tasks whose ``mirror_symmetric`` is true (the pendulum);
+            false: the windows as collected.
         log_every: steps between training-curve records (and progress-bar ELBO terms).
         eval_every: steps between validation ELBOs.
         val_size: validation windows evaluated each time (a fixed subset).
@@ -238,6 +243,7 @@ class TrainConfig:
     kl_anneal_start: float = 1.0
     frame_dropout: float = 0.0
     frame_dropout_span: int = 0
+    mirror: bool = False
     log_every: int = 10
     eval_every: int = 500
     val_size: int = 256
@@ -262,6 +268,8 @@ class TrainConfig:
                f"train.clip_norm must be finite and > 0, got {self.clip_norm}")
         _check(_finite(self.frame_dropout) and 0.0 <= self.frame_dropout < 1.0,
                f"train.frame_dropout must be in [0, 1), got {self.frame_dropout}")
+        _check(type(self.mirror) is bool,
+               f"train.mirror must be true or false, got {self.mirror!r}")
         _check(type(self.frame_dropout_span) is int and self.frame_dropout_span >= 0,
                f"train.frame_dropout_span must be an int >= 0 (0: every frame), got "
                f"{self.frame_dropout_span!r}")

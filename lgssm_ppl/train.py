@@ -132,6 +132,34 @@ def dropout_mask(t, batch: int, frames: int, *seed_parts) -> Optional[torch.Tens
     return keep
 
 
+def mirror_windows(t, x: torch.Tensor, u: torch.Tensor, *seed_parts):
+    """``train.mirror``: each window of ``x (B, T, C, H, W)``, ``u (B, T - 1, Du)`` replaced by
+    its left-right mirror image (frames flipped along the width, controls negated) with
+    probability 1/2, from a generator seeded by ``(t.seed, "mirror", *seed_parts)`` so that a
+    resumed run draws the same. Returns ``(x, u)``, unchanged when ``t.mirror`` is false."""
+    if not t.mirror:
+        return x, u
+    g = torch.Generator().manual_seed(_derived_seed(t.seed, "mirror", *seed_parts))
+    flip = (torch.rand(x.shape[0], generator=g) < 0.5).to(x.device)
+    x = torch.where(flip.view(-1, *([1] * (x.dim() - 1))), x.flip(-1), x)
+    u = torch.where(flip.view(-1, *([1] * (u.dim() - 1))), -u, u)
+    return x, u
+
+
+def _check_mirror(config) -> None:
+    """``train.mirror`` only where the task says its mirror image is an episode of it."""
+    if not config.train.mirror:
+        return
+    from lgssm_ppl.plugins import TASKS
+
+    cls = TASKS.get(config.data.task)
+    if not getattr(cls, "mirror_symmetric", False):
+        raise ValueError(f"train.mirror=true needs a task whose mirrored episode (frames flipped "
+                         f"left-right, controls negated) is an episode of it; "
+                         f"{config.data.task!r} does not say so (mirror_symmetric is false). "
+                         f"Leave train.mirror=false for this task")
+
+
 def _setup_process(device: str) -> _Process:
     """This process's rank and device; joins the ``torchrun`` process group when launched by it."""
     if device not in ("cpu", "cuda") and not device.startswith("cuda:"):
@@ -519,6 +547,7 @@ def _train(config: RunConfig, data_dir, out: Path, *, resume: bool, device: str,
     import pyro
 
     t0 = time.perf_counter()
+    _check_mirror(config)
     # The model registers its parameters with pyro.module; a fresh store keeps a previous
     # run's tensors in this process from lingering there.
     pyro.clear_param_store()
@@ -663,6 +692,7 @@ def _train(config: RunConfig, data_dir, out: Path, *, resume: bool, device: str,
                 x, u = next(batches)
                 x, u = x.to(proc.device, non_blocking=True), u.to(proc.device, non_blocking=True)
                 m = proc.rank + j * proc.world_size  # this micro-batch's index in the global batch
+                x, u = mirror_windows(t, x, u, step, m)
                 torch.manual_seed(_derived_seed(t.seed, "elbo", step, m))
                 mask = dropout_mask(t, x.shape[0], x.shape[1], step, m)
                 mask = None if mask is None else mask.to(proc.device)

@@ -75,12 +75,18 @@ class Task(abc.ABC):
             empty: the paper's settings.
         evaluation_horizon: frames ``lgssm evaluate`` predicts by default (the pendulum's 20,
             as in the paper's fig. 4; a task with short episodes sets less).
+        mirror_symmetric: whether the left-right mirror image of an episode (every frame
+            flipped along its width, every control negated) is itself an episode of the task:
+            physics and camera symmetric about the image's middle column. It lets training
+            mirror windows (``train.mirror``); false unless a task shows it (a test renders
+            and simulates the mirrored state).
     """
 
     name: str
     image_shape: tuple[int, int, int] = (1, 64, 64)
     control_defaults: dict = {}
     evaluation_horizon: int = 20
+    mirror_symmetric: bool = False
     action_dim: int
     state_names: tuple[str, ...]
     control_period: float

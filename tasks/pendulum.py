@@ -86,6 +86,13 @@ class PendulumTask(Task):
     control_defaults = {"horizon": 15, "R_mpc": 0.01, "initial_plans": 6}
     # dm-control's actuator bound in N m (the ``torque_limit`` option changes it)
     default_torque_limit = 1.0
+    # The hinge sits on the image's middle column and gravity, damping and the symmetric
+    # torque range do not tell left from right: the mirrored episode (frames flipped, torques
+    # negated) is the episode of the mirrored start (tests/test_pendulum.py renders and
+    # simulates it). Measured reason to use it (train.mirror): the shipped model predicted a
+    # fast approach through upright from the left to within 0.06 rad over 6 steps, and the same
+    # approach from the right 2.4 rad off, and 28 of its 29 balance falls in 200 were the latter.
+    mirror_symmetric = True
 
     def __init__(self, image_size: int = 64, exploration_std: float | None = None,
                  upright_share: float = 0.0, torque_limit: float | None = None, **options):
