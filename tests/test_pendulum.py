@@ -316,3 +316,31 @@ def test_torque_limit_widens_the_actuator_and_doubles_the_recoverable_set():
     for bad in (0, -1.0, 11.0, float("nan"), "strong", True):
         with pytest.raises(ValueError, match="torque_limit must be"):
             TASKS.create("pendulum", image_size=16, torque_limit=bad)
+
+
+def test_the_mirror_image_of_an_episode_is_the_episode_of_the_mirrored_start():
+    """``mirror_symmetric`` (what ``train.mirror`` relies on), in the real simulator and
+    renderer: from ``-state`` under ``-u`` the states are the negated ones, and every frame is
+    the left-right flip of the original's (up to the light's shading)."""
+    assert TASKS.get("pendulum").mirror_symmetric and TASKS.get("pendulum_balance").mirror_symmetric
+    assert not TASKS.get("ur10").mirror_symmetric
+    task = TASKS.create("pendulum", image_size=32)
+    rng = np.random.default_rng(4)
+    try:
+        for start in ([0.3, 1.5], [-2.0, 0.5], [0.05, -0.8]):
+            controls = rng.uniform(-1.0, 1.0, 12)
+            runs = []
+            for sign in (1.0, -1.0):
+                task.reset(state=sign * np.array(start))
+                frames, states = [task.observe()[0]], [task.state()]
+                for u in controls:
+                    task.step(np.array([sign * u]))
+                    frames.append(task.observe()[0])
+                    states.append(task.state())
+                runs.append((np.stack(frames), np.stack(states)))
+            (f, s), (fm, sm) = runs
+            np.testing.assert_allclose(sm, -s, atol=1e-9)
+            assert np.abs(fm - f[:, :, ::-1]).max() < 0.02  # shading; the pole is ~0.7
+            assert np.abs(fm - f).max() > 0.3  # the pictures differ: a real mirror image
+    finally:
+        task.close()

@@ -383,6 +383,33 @@ def test_frame_dropout_leaves_frames_out_of_the_bound(straight, tmp_path):
     assert all(np.isfinite(r["loss"]) for r in read_curves(tmp_path / "dropout") if "loss" in r)
 
 
+def test_mirror_trains_on_each_window_or_its_mirror_image(straight, tmp_path):
+    """train.mirror: a window is either itself or flipped left-right with its controls
+    negated, half of them flipped, drawn from the seed and step; refused for the UR10."""
+    from lgssm_ppl.config import TrainConfig
+    from lgssm_ppl.train import mirror_windows
+
+    x, u = collate(EpisodeDataset(straight["data"], window=6, stride=6), list(range(14)))
+    assert mirror_windows(TrainConfig(), x, u, 5, 0) == (x, u)  # off by default
+    t = TrainConfig(mirror=True, seed=3)
+    xm, um = mirror_windows(t, x, u, 5, 0)
+    flipped = [torch.equal(xm[i], x[i].flip(-1)) and torch.equal(um[i], -u[i]) for i in range(14)]
+    kept = [torch.equal(xm[i], x[i]) and torch.equal(um[i], u[i]) for i in range(14)]
+    assert all(a != b for a, b in zip(flipped, kept)) and any(flipped) and any(kept)
+    again = mirror_windows(t, x, u, 5, 0)  # a resumed run draws the same
+    assert torch.equal(again[0], xm) and torch.equal(again[1], um)
+    ones = torch.ones(4000, 1, 1)
+    share = float((mirror_windows(t, torch.zeros(4000, 2, 1, 2, 2), ones, 6, 0)[1] < 0).float().mean())
+    assert abs(share - 0.5) < 0.03
+    run = train_model(CONFIG.override("train.max_steps=2", "train.mirror=true"),
+                      straight["data"], tmp_path / "mirror", progress=False)
+    assert run["step"] == 2
+    assert all(np.isfinite(r["loss"]) for r in read_curves(tmp_path / "mirror") if "loss" in r)
+    with pytest.raises(ValueError, match="train.mirror=true needs a task .* 'ur10' does not"):
+        train_model(CONFIG.override("data.task=ur10", "train.mirror=true"), tmp_path / "none",
+                    tmp_path / "ur10", progress=False)
+
+
 def test_extra_data_joins_the_training_windows_and_is_checked(straight, tmp_path):
     """--extra-data: every window of another collection (here swing-up episodes, a task with
     the pendulum's frames) joins the training split; the checkpoint records the folder; a
