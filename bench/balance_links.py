@@ -20,6 +20,11 @@ OUT``) it also reads which episodes fell and splits them by the state at the fir
 prediction from the very frames the controller filtered, against the simulator's from the
 logged state: it shows whether the falls are the starts whose free motion the model gets wrong.
 
+With ``--approaches N`` it predicts N fast approaches through upright (angle in [-0.2, 0],
+speed 0.8-1.6 rad/s at the first plan, after the free lead-in) and their mirror images under
+constant braking, zero and pushing torque, against the simulator: the physics is symmetric,
+so a model should get both directions alike.
+
 Prints one table per link. Nothing here trains or writes.
 """
 from __future__ import annotations
@@ -53,6 +58,9 @@ def main(argv=None) -> int:
     p.add_argument("--figure", default=None,
                    help="with --control-dir: PNG of the zero-torque prediction from the first "
                         "plan's frames of a typical fall (median error), and of its mirror image")
+    p.add_argument("--approaches", type=int, default=0,
+                   help="fast approaches through upright (and their mirror images) to predict "
+                        "under constant braking, zero and pushing torque")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     model, _ = load_checkpoint(args.checkpoint)
@@ -115,6 +123,8 @@ def main(argv=None) -> int:
         ratio = np.median(gm[:, h]) / max(np.median(gt[:, h]), 1e-9)
         print(f"| {h + 1} | {np.median(gt[:, h]):.3f} | {np.median(gm[:, h]):.3f} | {ratio:.2f} | "
               f"{np.mean(np.sign(gm[:, h]) == np.sign(gt[:, h])):.0%} | {np.median(err[:, :, h]):.3f} |")
+    if args.approaches:
+        mirrored_approaches(model, probe, args.approaches, lead=lead, horizon=H)
     if args.control_dir is not None:
         falls_by_start(model, probe, task_lead=lead, control_dir=args.control_dir, horizon=H,
                        figure=args.figure)
@@ -188,6 +198,62 @@ def falls_by_start(model, probe, task_lead: int, control_dir, horizon: int,
         if m.any():
             print(f"{name}: zero-torque prediction worst error median {np.median(err[m]):.3f} rad, "
                   f"> 1 rad in {int((err[m] > 1.0).sum())} of {int(m.sum())}")
+
+
+def mirrored_approaches(model, probe, n: int, lead: int, horizon: int, seed: int = 0) -> None:
+    """Zero, braking and pushing torque from fast approaches through upright and from their
+    mirror images: the model's predicted angle (probe) against the simulator's, both with the
+    direction of motion taken as positive."""
+    import numpy as np
+    import torch
+
+    from lgssm_ppl.plugins import TASKS
+
+    task = TASKS.create("pendulum_balance", image_size=model.config.image_size)
+    rng = np.random.default_rng(seed)
+    names = ("brake", "zero", "push")
+    pred = {(d, k): [] for d in (1, -1) for k in names}
+    true = {(d, k): [] for d in (1, -1) for k in names}
+    try:
+        for _ in range(n):
+            target = np.array([rng.uniform(-0.2, 0.0), rng.uniform(0.8, 1.6)])
+            start = task.lead_in_state(target)
+            for d in (1, -1):
+                task.reset(state=d * start)
+                frames = [task.observe()[0]]
+                for _ in range(lead):
+                    task.step(np.zeros(1))
+                    frames.append(task.observe()[0])
+                plan_state = task.state()
+                x = torch.from_numpy(np.stack(frames).astype(np.float32))[None, :, None]
+                with torch.inference_mode():
+                    post, _ = model.filter_images(x, torch.zeros(1, lead, 1), use_alpha=False,
+                                                  relinearize_passes=0)
+                for k, u in zip(names, (-1.0, 0.0, 1.0)):
+                    with torch.inference_mode():
+                        out = model.predict(post, torch.full((1, horizon, 1), d * u))
+                    img = (out.images[0, :, 0].clamp(0, 1).numpy() * 255).round().astype(np.uint8)
+                    pred[d, k].append(d * probe(img)[:, 0])
+                    task.reset(state=plan_state)
+                    th = []
+                    for _ in range(horizon):
+                        task.step(np.array([d * u]))
+                        th.append(d * task.state()[0])
+                    true[d, k].append(np.array(th))
+    finally:
+        task.close()
+    print(f"\n{n} fast approaches through upright and their mirror images, constant torque for "
+          f"{horizon} steps (angles with the motion positive; step {horizon}):")
+    print("\n| torque | simulator, mean angle (rad) | model, approach from theta < 0: median "
+          "angle / median error | model, mirrored: median angle / median error |")
+    print("|---|---:|---|---|")
+    for k in names:
+        cells = []
+        for d in (1, -1):
+            P, T = np.stack(pred[d, k]), np.stack(true[d, k])
+            err = np.abs(np.angle(np.exp(1j * (P - T))))
+            cells.append(f"{np.median(P[:, -1]):.2f} / {np.median(err[:, -1]):.2f}")
+        print(f"| {k} | {np.stack(true[1, k])[:, -1].mean():.2f} | {cells[0]} | {cells[1]} |")
 
 
 def _mirror_figure(model, task, episode, lead: int, path, n_init: int = 4, horizon: int = 8):
