@@ -105,6 +105,7 @@ def _episode_metadata(policy: MPCPolicy, ckpt_hash: str, ckpt_path: str, goal: n
         "L_train": policy.L_train,
         "history": policy.history,
         "cost": policy.cost,
+        "mirror": policy.mirror,
         "goal_state": goal.tolist(),
         "goal_frames": int(goal_frames),
         "z_goal": policy.z_goal.tolist(),
@@ -153,7 +154,7 @@ def run_control(ckpt: str | os.PathLike, task_name: str, out_dir: str | os.PathL
                 history: Optional[int] = None, cost: Optional[str] = None,
                 goal_frames: int = DEFAULT_GOAL_FRAMES, mpc_overrides: Optional[dict] = None,
                 task_options: Optional[dict] = None, progress: bool = True,
-                offset_free: float = 0.0) -> list[dict]:
+                offset_free: float = 0.0, mirror: bool = False) -> list[dict]:
     """Closed-loop episodes logged to ``out_dir/control/episode_NNNNN.mcap``.
 
     Episode ``i`` has seed ``seed + i`` (corruption schedule; random start for tasks without
@@ -162,6 +163,8 @@ def run_control(ckpt: str | os.PathLike, task_name: str, out_dir: str | os.PathL
 
     ``history`` (frames filtered before the first plan) defaults to the task's free lead-in
     frames plus one (``pendulum_balance``: 4, so the first plan sees motion), else 1.
+    ``mirror``: plan in the frames' view or their mirror image's, whichever the model explains
+    better (:class:`~lgssm_ppl.control.MPCPolicy`; mirror-symmetric tasks only).
 
     Balance episodes (an upright pendulum goal) also get ``OUT/balance.png``, every episode's
     angle against time; swing-up episodes ``OUT/swingup.png``, their distance from upright. ``OUT/prediction_strip.png`` shows the first episode as the model
@@ -191,7 +194,7 @@ def run_control(ckpt: str | os.PathLike, task_name: str, out_dir: str | os.PathL
         cost = getattr(task, "control_cost", DEFAULT_COST) if cost is None else cost
         policy = MPCPolicy(model, L_train, mpc_config_for(task, **(mpc_overrides or {})),
                            use_alpha=use_alpha, history=history, cost=cost,
-                           offset_free=offset_free)
+                           offset_free=offset_free, mirror=mirror)
         recorder = _Recorder(policy)
         out = os.path.join(os.fspath(out_dir), "control")
         rows = []
@@ -295,7 +298,8 @@ def run_control_experiment(ckpt: str | os.PathLike, task: str = "ur10",
                            goal_frames: int = DEFAULT_GOAL_FRAMES,
                            mpc_overrides: Optional[dict] = None, progress: bool = True,
                            offset_free: float = 0.0, n_trials: int = 10,
-                           task_options: Optional[dict] = None) -> list[dict]:
+                           task_options: Optional[dict] = None,
+                           mirror: bool = False) -> list[dict]:
     """The ablation of section IV-B: every trial x occlusion class x repeat, with and without
     alpha, under the same seed (so the same corruption schedule and rectangles).
 
@@ -314,6 +318,8 @@ def run_control_experiment(ckpt: str | os.PathLike, task: str = "ur10",
         seed: base seed; run ``(t, class, r)`` uses a seed derived from ``(seed, t, class, r)``.
         kind: corruption kind (:data:`lgssm_ppl.tasks.corruptions.KINDS`).
         task_options: options of the task (``lgssm control --option``, e.g. ``lead_in=6``).
+        mirror: both controllers (with and without alpha) choose between the frames' view and
+            their mirror image's (:class:`~lgssm_ppl.control.MPCPolicy`).
 
     Returns:
         one row per run: ``trial, N_o, D, repeat, seed, use_alpha, cost, final_error, path, ...``.
@@ -355,7 +361,7 @@ def run_control_experiment(ckpt: str | os.PathLike, task: str = "ur10",
         cost = getattr(env, "control_cost", DEFAULT_COST) if cost is None else cost
         recorders = {flag: _Recorder(MPCPolicy(model, L_train, config, use_alpha=flag,
                                                history=history, cost=cost,
-                                               offset_free=offset_free))
+                                               offset_free=offset_free, mirror=mirror))
                      for flag in (True, False)}
         jobs = [(t, c, r) for t in range(len(trials)) for c in range(len(occlusion_classes))
                 for r in range(repeats)]

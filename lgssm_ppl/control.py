@@ -96,14 +96,26 @@ class MPCPolicy:
             and with each frame's ``alpha``, are added to the plan's model, so a drift the
             model predicts and the system does not show is not steered against. 0 (default)
             plans with the model as learned, as the paper does.
+        mirror: for a task whose mirror image is an episode of it (``mirror_symmetric``: the
+            pendulum), also filter the mirrored frames (flipped left-right) with the negated
+            controls, and plan in whichever of the two views the model explains better: the
+            larger sum of the filter's log-likelihood terms (eq. 9) over the last
+            ``max(history, 4)`` frames. A plan made in the mirrored view is applied negated.
+            Both filters run on every frame, so a switch of view starts from a filter that has
+            seen the whole episode. A learned model need not be symmetric where the system is:
+            the shipped pendulum model explains a fast approach through upright from one side
+            far worse than its mirror image (log-evidence -31.5 against -21.3 over the first 4
+            frames, median of 30), and predicts it wrongly. Not with ``offset_free``.
 
     Call :meth:`set_goal` before the first episode (the goal latent stays until set again).
 
     ``act`` returns ``extra`` topics: ``/latent`` (filtered mean, covariance diagonal),
     ``/alpha`` (weight used, novelty score, reconstruction error) and, on planning frames,
     ``/mpc/plan`` (planned controls ``(T, Du)``, predicted latents ``(T+1, Dz)``, cost,
-    iterations, converged, reason, per-solve statuses, QP and model times, step timings, and
-    the latent ``offset (Dz,)`` the plan's model carried: zeros without ``offset_free``).
+    iterations, converged, reason, per-solve statuses, QP and model times, step timings, the
+    latent ``offset (Dz,)`` the plan's model carried: zeros without ``offset_free``, and the
+    ``view`` it was planned in: 1, or -1 for the mirrored frames with ``mirror``, whose
+    planned controls are applied negated).
     A QP the solver fails on is logged with ``reason = "solver_error"`` and an ``error``
     message (no ``cost``), and the previous plan, shifted, is used instead (zero control if
     there is none): never an unchecked control.
@@ -113,8 +125,13 @@ class MPCPolicy:
 
     def __init__(self, model, L_train: Optional[float], mpc_config: MPCConfig,
                  use_alpha: bool = True, history: int = 1, cost: str = DEFAULT_COST,
-                 offset_free: float = 0.0):
+                 offset_free: float = 0.0, mirror: bool = False):
         c = model.config
+        if not isinstance(mirror, bool):
+            raise ValueError(f"mirror: expected true or false, got {mirror!r}")
+        if mirror and offset_free:
+            raise ValueError("mirror=True plans in either of two views; offset_free's estimate "
+                             "belongs to one of them: use one or the other")
         if cost not in COSTS:
             raise ValueError(f"cost: expected one of {COSTS}, got {cost!r}")
         if not isinstance(mpc_config, MPCConfig):
@@ -156,6 +173,12 @@ class MPCPolicy:
         self._u_held = np.zeros(c.u_dim)
         self._plan_u: Optional[np.ndarray] = None
         self._plan_z: Optional[np.ndarray] = None
+        self.mirror = mirror
+        # the mirrored view's filter and each view's recent log-likelihood terms
+        self._state_m: Optional[FilterState] = None
+        self._gate_m = None
+        self._evidence: list[list[float]] = [[], []]
+        self._view = 1.0  # +1: the frames as seen; -1: their mirror image (controls negated)
 
     # ------------------------------------------------------------------ inputs
 
@@ -252,6 +275,13 @@ class MPCPolicy:
                 f"({c.channels}, {c.image_size}, {c.image_size}); use a checkpoint trained on "
                 "this task")
         lo, hi = self.mpc.lo, self.mpc.hi
+        if self.mirror and not getattr(task, "mirror_symmetric", False):
+            raise ValueError(f"mirror=True needs a task whose mirror image (frames flipped "
+                             f"left-right, controls negated) is an episode of it; task "
+                             f"{task.name!r} does not say so (mirror_symmetric is false)")
+        if self.mirror and not np.allclose(lo, -hi):
+            raise ValueError(f"mirror=True negates planned controls: the MPC bounds must be "
+                             f"symmetric, got [{lo.tolist()}, {hi.tolist()}]")
         if np.any(lo < task.action_low - 1e-12) or np.any(hi > task.action_high + 1e-12):
             raise ValueError(
                 f"MPC bounds [{lo.tolist()}, {hi.tolist()}] exceed the task's "
@@ -266,6 +296,9 @@ class MPCPolicy:
         self._u_prev = None
         self._u_held = np.clip(np.zeros(c.u_dim), lo, hi)
         self._plan_u = self._plan_z = None
+        self._state_m = None
+        self._evidence = [[], []]
+        self._view = 1.0
 
     @torch.inference_mode()
     def act(self, k: int, image_seen: np.ndarray, clean_image: np.ndarray
@@ -293,6 +326,8 @@ class MPCPolicy:
                                   self._u_prev, weight, alpha_fn=gate if self._gate else None)
         if used:
             weight = used[0].reshape(weight.shape)
+        if self.mirror:
+            self._filter_mirror(k, x)
         if self.offset is not None and self._state.pred_mean is not None:
             self.offset.update((self._state.mean - self._state.pred_mean)[0].double().numpy(),
                                float(weight[0]))
@@ -307,7 +342,8 @@ class MPCPolicy:
         r = self.config.action_repeat
         if k + 1 >= self.history and (k + 1 - self.history) % r == 0:
             extra[PLAN_TOPIC] = self._plan(k)
-            self._u_held = self._plan_u[0].copy()
+            # the plan is made (and kept for the warm start) in its view's controls
+            self._u_held = self._view * self._plan_u[0]
             t3 = time.perf_counter()
             extra[PLAN_TOPIC]["timing_ms"] = {
                 "measure": 1e3 * (t1 - t0), "filter": 1e3 * (t2 - t1),
@@ -316,9 +352,33 @@ class MPCPolicy:
         self._u_prev = torch.as_tensor(u, dtype=self._dtype)[None]
         return u, extra
 
+    def _filter_mirror(self, k: int, x: Tensor) -> None:
+        """``mirror``: filter frame ``k`` flipped left-right with the negated last control, and
+        keep both views' recent log-likelihood terms."""
+        a, weight, _, _ = self._measure(x.flip(-1))
+        if k == 0:
+            self._gate_m = self._novelty.alpha_fn(self._calibration) if self.use_alpha else None
+        u_prev = None if self._u_prev is None else -self._u_prev
+        self._state_m = filter_step(self.model.dynamics, None if k == 0 else self._state_m, a,
+                                    u_prev, weight, alpha_fn=self._gate_m)
+        window = max(self.history, 4)
+        for view, state in enumerate((self._state, self._state_m)):
+            self._evidence[view] = (self._evidence[view] + [float(state.log_lik[0])])[-window:]
+
+    def _choose_view(self) -> float:
+        """``mirror``: +1 to plan on the frames as seen, -1 on their mirror image, whichever
+        the model explains better over the recent frames; the warm start follows the view."""
+        view = 1.0 if sum(self._evidence[0]) >= sum(self._evidence[1]) else -1.0
+        if view != self._view and self._plan_u is not None:
+            self._plan_u = -self._plan_u  # the previous plan in the new view's controls
+            self._plan_z = None
+        self._view = view
+        return view
+
     def _plan(self, k: int) -> dict:
         """Plan eq. 14 from the current filtered mean; the ``/mpc/plan`` payload."""
-        s = self._state
+        view = self._choose_view() if self.mirror else 1.0
+        s = self._state if view > 0 else self._state_m
         z0 = s.mean[0].double().numpy()
         state = DynamicsState(s.h, s.a)
         dtype = self._dtype
@@ -346,7 +406,8 @@ class MPCPolicy:
         else:
             # warm start: the previous plan (solved or fallback) shifted by one plan step
             u_init = np.concatenate([self._plan_u[1:], self._plan_u[-1:]])
-            z_shifted = np.concatenate([z0[None], self._plan_z[2:], self._plan_z[-1:]])
+            z_shifted = (np.repeat(z0[None], T + 1, 0) if self._plan_z is None else
+                         np.concatenate([z0[None], self._plan_z[2:], self._plan_z[-1:]]))
         offset = None if self.offset is None else self.offset.d.copy()
         logged = np.zeros(self.mpc.n) if offset is None else offset
         try:
@@ -360,19 +421,19 @@ class MPCPolicy:
             self._plan_z = z_shifted
             # no "cost" key here and no "error" key on success: a topic's JSON schema is
             # inferred from its first message, so a key keeps one type throughout
-            return {"step": k, "u": self._plan_u, "z": self._plan_z, "converged": False,
+            return {"step": k, "u": view * self._plan_u, "z": self._plan_z, "converged": False,
                     "iterations": 0, "reason": "solver_error", "error": str(err),
                     "delta_u": [], "statuses": [], "solver_iters": [],
                     "qp_time_s": 0.0, "linearize_time_s": 0.0, "total_time_s": 0.0,
-                    "offset": logged.tolist()}
+                    "offset": logged.tolist(), "view": view}
         self._plan_u, self._plan_z = plan.u, plan.z
-        return {"step": k, "u": plan.u, "z": plan.z, "cost": plan.cost,
+        return {"step": k, "u": view * plan.u, "z": plan.z, "cost": plan.cost,
                 "converged": plan.converged, "iterations": plan.iterations,
                 "reason": plan.reason, "delta_u": list(plan.delta_u),
                 "statuses": list(plan.statuses), "solver_iters": list(plan.solver_iters),
                 "qp_time_s": float(sum(plan.solve_times_s)),
                 "linearize_time_s": plan.linearize_time_s, "total_time_s": plan.total_time_s,
-                "offset": logged.tolist()}
+                "offset": logged.tolist(), "view": view}
 
 
 def goal_images(task, goal_state: np.ndarray, frames: int = DEFAULT_GOAL_FRAMES) -> np.ndarray:

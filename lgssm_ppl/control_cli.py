@@ -171,7 +171,8 @@ def _cli_control(args: argparse.Namespace) -> int:
             repeats=args.repeats, out_dir=out, seed=args.seed, steps=args.steps, goal=goal,
             kind=corruption.kind if corruption else "obstruction", history=args.history,
             cost=args.cost, goal_frames=args.goal_frames, mpc_overrides=overrides,
-            offset_free=args.offset_free, n_trials=args.trials, task_options=task_options)
+            offset_free=args.offset_free, n_trials=args.trials, task_options=task_options,
+            mirror=args.mirror)
         print(format_experiment(rows))
         print(f"logs: {os.path.join(out, 'control')}; box plots: "
               f"{os.path.join(out, 'figures', 'tracking_costs.png')}; report section: "
@@ -188,7 +189,8 @@ def _cli_control(args: argparse.Namespace) -> int:
         args.checkpoint, args.task, out, episodes=args.episodes, steps=args.steps,
         seed=args.seed, goal=goal, corruption=corruption, use_alpha=not args.no_alpha,
         history=args.history, cost=args.cost, goal_frames=args.goal_frames,
-        mpc_overrides=overrides, offset_free=args.offset_free, task_options=task_options)
+        mpc_overrides=overrides, offset_free=args.offset_free, task_options=task_options,
+        mirror=args.mirror)
     print(format_table(rows))
     figures = [os.path.join(out, name) for name in ("balance.png", "swingup.png",
                                                       "prediction_strip.png")
@@ -257,6 +259,11 @@ def add_cli(subparsers) -> None:
                         "in (0, 1], each frame's also by its alpha) to the plan's model, so a "
                         "drift the model predicts at rest is not steered against (default 0: "
                         "off, the paper's controller)")
+    p.add_argument("--mirror", action="store_true",
+                   help="mirror-symmetric tasks (the pendulum): also filter the frames flipped "
+                        "left-right with negated controls, and plan in whichever view the model "
+                        "explains better (log-likelihood of the last frames); a plan made in "
+                        "the mirrored view is applied negated")
     p.add_argument("--history", type=int, default=None,
                    help="frames filtered before the first plan, T_i (default 1; for "
                         "pendulum_balance its 3 free lead-in frames + 1)")
