@@ -700,3 +700,62 @@ def test_a_torque_limit_the_model_was_not_trained_with_is_rejected(checkpoint, t
                  "--steps", "1", "--horizon", "3", "--option", "torque_limit=2",
                  "--out", str(tmp_path / "d")]) == 0
     assert "not dm-control's pendulum" in capsys.readouterr().err
+
+
+def test_mirror_policy_is_equivariant_and_plans_in_the_view_the_model_explains_better(task):
+    """--mirror: fed the mirrored frames, the policy applies exactly the negated controls (each
+    view's filter sees what the other view's saw before); it plans in the view whose last 4
+    log-likelihood terms (eq. 9, from model.filter on the whole prefix) sum higher; it is
+    refused for a task that is not mirror-symmetric and together with offset_free."""
+    from lgssm_ppl.mcap_log import PLAN_TOPIC
+
+    model = _model()
+    policies = [_policy(task, model=model, history=2, mirror=True, use_alpha=False)
+                for _ in range(2)]
+    rng = np.random.default_rng(0)
+    task.reset(state=np.array([0.4, 1.0]))
+    frames, pushes = [], rng.uniform(-1.0, 1.0, 9)
+    for p in pushes:
+        frames.append(task.observe())
+        task.step(np.array([p]))
+    runs = []
+    for flip, policy in zip((False, True), policies):
+        policy.reset(task)
+        us, views = [], []
+        for k, f in enumerate(frames):
+            x = np.ascontiguousarray(f[..., ::-1]) if flip else f
+            u, extra = policy.act(k, x, x)
+            us.append(u)
+            if PLAN_TOPIC in extra:
+                views.append(extra[PLAN_TOPIC]["view"])
+        runs.append((np.array(us), views))
+    np.testing.assert_array_equal(runs[1][0], -runs[0][0])
+    assert runs[1][1] == [-v for v in runs[0][1]] and len(runs[0][1]) == len(frames) - 1
+    assert set(runs[0][1]) == {1.0, -1.0}  # this sequence switches view: the warm start follows
+
+    # the view of each plan of the first run, from the batch filter's log-marginals
+    x = torch.as_tensor(np.stack(frames))
+    u = torch.as_tensor(runs[0][0][:-1, None, :].astype(np.float32)).squeeze(1)[None]
+
+    def log_marginal(view, n):
+        if n <= 0:
+            return 0.0
+        xs = x[:n].flip(-1) if view < 0 else x[:n]
+        with torch.no_grad():
+            a = model.encode(xs)[0]
+            return float(model.filter(a[None], view * u[:, :n - 1]).log_marginal[0])
+
+    for k in range(1, len(frames)):
+        recent = {v: log_marginal(v, k + 1) - log_marginal(v, k + 1 - 4) for v in (1.0, -1.0)}
+        assert runs[0][1][k - 1] == (1.0 if recent[1.0] >= recent[-1.0] else -1.0), k
+
+    ur10 = TASKS.create("ur10", image_size=SMOKE.model.image_size)
+    try:
+        with pytest.raises(ValueError, match="mirror=True needs a task whose mirror image"):
+            arm = LatentDynamicsModel(dataclasses.replace(SMOKE.model, u_dim=ur10.action_dim,
+                                                          novelty="paper"))
+            _policy(ur10, model=arm, mirror=True).reset(ur10)
+    finally:
+        ur10.close()
+    with pytest.raises(ValueError, match="use one or the other"):
+        MPCPolicy(model, L_TRAIN, mpc_config_for(task), mirror=True, offset_free=0.5)
