@@ -759,3 +759,20 @@ def test_mirror_policy_is_equivariant_and_plans_in_the_view_the_model_explains_b
         ur10.close()
     with pytest.raises(ValueError, match="use one or the other"):
         MPCPolicy(model, L_TRAIN, mpc_config_for(task), mirror=True, offset_free=0.5)
+
+
+def test_cli_mirror_logs_the_view_and_applies_what_it_logs(checkpoint, tmp_path):
+    """``lgssm control --mirror``: the episode says so, every plan carries its view, and the
+    logged plan is in the applied controls' frame (its first control is the one applied)."""
+    threads = torch.get_num_threads()
+    try:
+        assert main(["control", str(checkpoint), "--task", "pendulum", "--steps", "6",
+                     "--horizon", "3", "--mirror", "--out", str(tmp_path)]) == 0
+    finally:
+        torch.set_num_threads(threads)
+    ep = read_episode(tmp_path / "control" / "episode_00000.mcap")
+    assert ep.metadata["mirror"] is True
+    plans = _payloads(ep, "/mpc/plan")
+    assert len(plans) == 6 and all(p["view"] in (1.0, -1.0) for p in plans)
+    for p in plans:
+        np.testing.assert_allclose(ep.actions[p["step"]], np.asarray(p["u"])[0], atol=1e-6)
