@@ -17,7 +17,9 @@ recorded); the row ``..., torch loops`` times the same checkpoint with the kerne
 (``lgssm_ppl.native.disabled()``), in the same process.
 ``--task pendulum_balance --checkpoint pendulum`` times the shipped pendulum model balancing
 (the pendulum's control defaults: horizon 15, 6 initial plans; checkpoint rows only);
-``--task pendulum_swingup`` its swing-up (the image cost, horizon 60, 22 initial plans). Every row
+``--task pendulum_swingup`` its swing-up (the image cost, horizon 60, 22 initial plans). On a
+mirror-symmetric task the row ``checkpoint, alpha, mirror`` times ``lgssm control --mirror`` (a
+second encoder, decoder and filter pass on the flipped frame, in ``filter``). Every row
 also gives the share of plans that converged.
 Run: ``python bench/control_step.py [--steps 40] [--repeats 2] [--checkpoint CKPT] [--task T]``.
 """
@@ -87,6 +89,10 @@ def main() -> None:
         configs, horizon = [], None  # the task's own control defaults
     if args.checkpoint:
         configs += [("checkpoint, alpha", True, None), ("checkpoint, torch loops", True, "torch")]
+        from lgssm_ppl.plugins import TASKS as _TASKS
+
+        if getattr(_TASKS.get(args.task), "mirror_symmetric", False):
+            configs += [("checkpoint, alpha, mirror", True, "mirror")]
     task = None
     print(f"{args.task}: random-init rows of the UR10 shape Dz={CONFIG.model.z_dim} Da={CONFIG.model.a_dim} "
           f"Du={CONFIG.model.u_dim}, T=9; osqp backend, {args.steps - 3} timed steps x {args.repeats} runs, "
@@ -99,7 +105,7 @@ def main() -> None:
         for label, use_alpha, bf16 in configs:
             torch.manual_seed(0)
             L_train = 100.0
-            if bf16 in (None, "torch"):
+            if bf16 in (None, "torch", "mirror"):
                 from lgssm_ppl.checkpoint import load_checkpoint
 
                 model, meta = load_checkpoint(args.checkpoint)
@@ -115,7 +121,8 @@ def main() -> None:
             policy = MPCPolicy(model, L_train if use_alpha else None,
                                mpc_config_for(task, horizon=horizon), use_alpha=use_alpha,
                                history=int(getattr(task, "lead_in_frames", 0)) + 1,
-                               cost=getattr(task, "control_cost", DEFAULT_COST))
+                               cost=getattr(task, "control_cost", DEFAULT_COST),
+                               mirror=bf16 == "mirror")
             policy.set_goal(goal_images(task, task.goal_state(), 3))
             from lgssm_ppl import native
 

@@ -72,6 +72,15 @@ def _create_task(name: str, model, options: Optional[dict], meta: Optional[dict]
     return task
 
 
+def _mirror_for(task, mirror: Optional[bool], offset_free: float = 0.0) -> bool:
+    """``mirror``, or when it is None the task's ``control_mirror`` default (off with
+    ``offset_free``, whose estimate belongs to one view)."""
+    if mirror is None:
+        return bool(getattr(task, "control_mirror", False)
+                    and getattr(task, "mirror_symmetric", False) and not offset_free)
+    return bool(mirror)
+
+
 def _checkpoint_task(meta: dict) -> Optional[str]:
     """The task a checkpoint's run config collected its data from (``meta["config"]`` is a
     :class:`lgssm_ppl.config.RunConfig`)."""
@@ -154,7 +163,7 @@ def run_control(ckpt: str | os.PathLike, task_name: str, out_dir: str | os.PathL
                 history: Optional[int] = None, cost: Optional[str] = None,
                 goal_frames: int = DEFAULT_GOAL_FRAMES, mpc_overrides: Optional[dict] = None,
                 task_options: Optional[dict] = None, progress: bool = True,
-                offset_free: float = 0.0, mirror: bool = False) -> list[dict]:
+                offset_free: float = 0.0, mirror: Optional[bool] = None) -> list[dict]:
     """Closed-loop episodes logged to ``out_dir/control/episode_NNNNN.mcap``.
 
     Episode ``i`` has seed ``seed + i`` (corruption schedule; random start for tasks without
@@ -164,7 +173,8 @@ def run_control(ckpt: str | os.PathLike, task_name: str, out_dir: str | os.PathL
     ``history`` (frames filtered before the first plan) defaults to the task's free lead-in
     frames plus one (``pendulum_balance``: 4, so the first plan sees motion), else 1.
     ``mirror``: plan in the frames' view or their mirror image's, whichever the model explains
-    better (:class:`~lgssm_ppl.control.MPCPolicy`; mirror-symmetric tasks only).
+    better (:class:`~lgssm_ppl.control.MPCPolicy`; mirror-symmetric tasks only); default the
+    task's ``control_mirror`` (the pendulum's tasks: on).
 
     Balance episodes (an upright pendulum goal) also get ``OUT/balance.png``, every episode's
     angle against time; swing-up episodes ``OUT/swingup.png``, their distance from upright. ``OUT/prediction_strip.png`` shows the first episode as the model
@@ -192,6 +202,7 @@ def run_control(ckpt: str | os.PathLike, task_name: str, out_dir: str | os.PathL
         if history is None:
             history = int(getattr(task, "lead_in_frames", 0)) + 1
         cost = getattr(task, "control_cost", DEFAULT_COST) if cost is None else cost
+        mirror = _mirror_for(task, mirror, offset_free)
         policy = MPCPolicy(model, L_train, mpc_config_for(task, **(mpc_overrides or {})),
                            use_alpha=use_alpha, history=history, cost=cost,
                            offset_free=offset_free, mirror=mirror)
@@ -299,7 +310,7 @@ def run_control_experiment(ckpt: str | os.PathLike, task: str = "ur10",
                            mpc_overrides: Optional[dict] = None, progress: bool = True,
                            offset_free: float = 0.0, n_trials: int = 10,
                            task_options: Optional[dict] = None,
-                           mirror: bool = False) -> list[dict]:
+                           mirror: Optional[bool] = None) -> list[dict]:
     """The ablation of section IV-B: every trial x occlusion class x repeat, with and without
     alpha, under the same seed (so the same corruption schedule and rectangles).
 
@@ -319,7 +330,8 @@ def run_control_experiment(ckpt: str | os.PathLike, task: str = "ur10",
         kind: corruption kind (:data:`lgssm_ppl.tasks.corruptions.KINDS`).
         task_options: options of the task (``lgssm control --option``, e.g. ``lead_in=6``).
         mirror: both controllers (with and without alpha) choose between the frames' view and
-            their mirror image's (:class:`~lgssm_ppl.control.MPCPolicy`).
+            their mirror image's (:class:`~lgssm_ppl.control.MPCPolicy`); default the task's
+            ``control_mirror``.
 
     Returns:
         one row per run: ``trial, N_o, D, repeat, seed, use_alpha, cost, final_error, path, ...``.
@@ -359,6 +371,7 @@ def run_control_experiment(ckpt: str | os.PathLike, task: str = "ur10",
             history = int(getattr(env, "lead_in_frames", 0)) + 1
         config = mpc_config_for(env, **(mpc_overrides or {}))
         cost = getattr(env, "control_cost", DEFAULT_COST) if cost is None else cost
+        mirror = _mirror_for(env, mirror, offset_free)
         recorders = {flag: _Recorder(MPCPolicy(model, L_train, config, use_alpha=flag,
                                                history=history, cost=cost,
                                                offset_free=offset_free, mirror=mirror))

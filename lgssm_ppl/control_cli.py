@@ -259,11 +259,12 @@ def add_cli(subparsers) -> None:
                         "in (0, 1], each frame's also by its alpha) to the plan's model, so a "
                         "drift the model predicts at rest is not steered against (default 0: "
                         "off, the paper's controller)")
-    p.add_argument("--mirror", action="store_true",
+    p.add_argument("--mirror", action=argparse.BooleanOptionalAction, default=None,
                    help="mirror-symmetric tasks (the pendulum): also filter the frames flipped "
                         "left-right with negated controls, and plan in whichever view the model "
-                        "explains better (log-likelihood of the last frames); a plan made in "
-                        "the mirrored view is applied negated")
+                        "explains better (log-likelihood of the last 4 frames); a plan made in "
+                        "the mirrored view is applied negated (default: on for the pendulum's "
+                        "tasks, off elsewhere; --no-mirror plans on the frames as seen)")
     p.add_argument("--history", type=int, default=None,
                    help="frames filtered before the first plan, T_i (default 1; for "
                         "pendulum_balance its 3 free lead-in frames + 1)")

@@ -80,6 +80,9 @@ class Task(abc.ABC):
             physics and camera symmetric about the image's middle column. It lets training
             mirror windows (``train.mirror``); false unless a task shows it (a test renders
             and simulates the mirrored state).
+        control_mirror: whether ``lgssm control`` plans in the better-explained of the frames'
+            view and their mirror image's by default (``--mirror``/``--no-mirror`` choose);
+            only where ``mirror_symmetric`` holds.
     """
 
     name: str
@@ -87,6 +90,7 @@ class Task(abc.ABC):
     control_defaults: dict = {}
     evaluation_horizon: int = 20
     mirror_symmetric: bool = False
+    control_mirror: bool = False
     action_dim: int
     state_names: tuple[str, ...]
     control_period: float

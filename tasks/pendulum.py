@@ -93,6 +93,9 @@ class PendulumTask(Task):
     # fast approach through upright from the left to within 0.06 rad over 6 steps, and the same
     # approach from the right 2.4 rad off, and 28 of its 29 balance falls in 200 were the latter.
     mirror_symmetric = True
+    # lgssm control --mirror by default (MPCPolicy(mirror=True)): measured on the shipped model,
+    # 200 pendulum_balance starts (seeds 0-199), 29 falls without it and 7 with it
+    control_mirror = True
 
     def __init__(self, image_size: int = 64, exploration_std: float | None = None,
                  upright_share: float = 0.0, torque_limit: float | None = None, **options):
