@@ -174,7 +174,7 @@ def run_control(ckpt: str | os.PathLike, task_name: str, out_dir: str | os.PathL
     frames plus one (``pendulum_balance``: 4, so the first plan sees motion), else 1.
     ``mirror``: plan in the frames' view or their mirror image's, whichever the model explains
     better (:class:`~lgssm_ppl.control.MPCPolicy`; mirror-symmetric tasks only); default the
-    task's ``control_mirror`` (the pendulum's tasks: on).
+    task's ``control_mirror`` (``pendulum_balance``: on).
 
     Balance episodes (an upright pendulum goal) also get ``OUT/balance.png``, every episode's
     angle against time; swing-up episodes ``OUT/swingup.png``, their distance from upright. ``OUT/prediction_strip.png`` shows the first episode as the model

@@ -263,8 +263,9 @@ def add_cli(subparsers) -> None:
                    help="mirror-symmetric tasks (the pendulum): also filter the frames flipped "
                         "left-right with negated controls, and plan in whichever view the model "
                         "explains better (log-likelihood of the last 4 frames); a plan made in "
-                        "the mirrored view is applied negated (default: on for the pendulum's "
-                        "tasks, off elsewhere; --no-mirror plans on the frames as seen)")
+                        "the mirrored view is applied negated (default: on for "
+                        "pendulum_balance and its occlusion experiment, off elsewhere; "
+                        "--no-mirror plans on the frames as seen)")
     p.add_argument("--history", type=int, default=None,
                    help="frames filtered before the first plan, T_i (default 1; for "
                         "pendulum_balance its 3 free lead-in frames + 1)")

@@ -82,7 +82,7 @@ class Task(abc.ABC):
             and simulates the mirrored state).
         control_mirror: whether ``lgssm control`` plans in the better-explained of the frames'
             view and their mirror image's by default (``--mirror``/``--no-mirror`` choose);
-            only where ``mirror_symmetric`` holds.
+            only where ``mirror_symmetric`` holds (``pendulum_balance``).
     """
 
     name: str

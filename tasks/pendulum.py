@@ -93,9 +93,6 @@ class PendulumTask(Task):
     # fast approach through upright from the left to within 0.06 rad over 6 steps, and the same
     # approach from the right 2.4 rad off, and 28 of its 29 balance falls in 200 were the latter.
     mirror_symmetric = True
-    # lgssm control --mirror by default (MPCPolicy(mirror=True)): measured on the shipped model,
-    # 200 pendulum_balance starts (seeds 0-199), 29 falls without it and 7 with it
-    control_mirror = True
 
     def __init__(self, image_size: int = 64, exploration_std: float | None = None,
                  upright_share: float = 0.0, torque_limit: float | None = None, **options):
@@ -293,6 +290,12 @@ class PendulumBalanceTask(PendulumTask):
     name = "pendulum_balance"
     episode_length = 100
     control_kind = "balance"
+
+    # lgssm control plans with the mirror policy here by default (MPCPolicy(mirror=True)):
+    # measured with the shipped model on seeds 0-199, 29 falls without it and 7 with it. Not on
+    # the swing-up: its return fell from 30.3 to 17.1 (10 episodes), so the swing-up keeps the
+    # frames' own view unless --mirror asks.
+    control_mirror = True
 
     def __init__(self, image_size: int = 64, exploration_std: float | None = None,
                  start_fraction: float = 0.8, max_angle: float = 0.2, lead_in: int = 3,

@@ -762,26 +762,31 @@ def test_mirror_policy_is_equivariant_and_plans_in_the_view_the_model_explains_b
 
 
 def test_cli_mirror_logs_the_view_and_applies_what_it_logs(checkpoint, tmp_path):
-    """``lgssm control``: on the pendulum the mirror policy is the default (``--no-mirror``
-    turns it off, ``offset_free`` too); the episode says which; every plan carries its view, and
-    the logged plan is in the applied controls' frame (its first control is the one applied)."""
+    """``lgssm control``: on pendulum_balance the mirror policy is the default (``--no-mirror``
+    turns it off, ``offset_free`` too; the swing-up's default is off, ``--mirror`` turns it on);
+    the episode says which; every plan carries its view, and the logged plan is in the applied
+    controls' frame (its first control is the one applied)."""
     threads = torch.get_num_threads()
+    balance = ["control", str(checkpoint), "--task", "pendulum_balance", "--horizon", "3"]
     try:
-        assert main(["control", str(checkpoint), "--task", "pendulum", "--steps", "6",
-                     "--horizon", "3", "--out", str(tmp_path)]) == 0
+        assert main([*balance, "--steps", "8", "--out", str(tmp_path)]) == 0
+        assert main([*balance, "--steps", "4", "--no-mirror", "--out", str(tmp_path / "plain")]) == 0
+        assert main([*balance, "--steps", "4", "--offset-free", "0.5",
+                     "--out", str(tmp_path / "off")]) == 0
         assert main(["control", str(checkpoint), "--task", "pendulum", "--steps", "2",
-                     "--horizon", "3", "--no-mirror", "--out", str(tmp_path / "plain")]) == 0
+                     "--horizon", "3", "--out", str(tmp_path / "swing")]) == 0
         assert main(["control", str(checkpoint), "--task", "pendulum", "--steps", "2",
-                     "--horizon", "3", "--offset-free", "0.5", "--out", str(tmp_path / "off")]) == 0
+                     "--horizon", "3", "--mirror", "--out", str(tmp_path / "swing_m")]) == 0
     finally:
         torch.set_num_threads(threads)
-    for sub in ("plain", "off"):
+    assert read_episode(tmp_path / "swing_m" / "control" / "episode_00000.mcap").metadata["mirror"]
+    for sub in ("plain", "off", "swing"):
         plain = read_episode(tmp_path / sub / "control" / "episode_00000.mcap")
         assert plain.metadata["mirror"] is False
         assert all(p["view"] == 1.0 for p in _payloads(plain, "/mpc/plan"))
     ep = read_episode(tmp_path / "control" / "episode_00000.mcap")
     assert ep.metadata["mirror"] is True
     plans = _payloads(ep, "/mpc/plan")
-    assert len(plans) == 6 and all(p["view"] in (1.0, -1.0) for p in plans)
+    assert len(plans) == 8 - 3 and all(p["view"] in (1.0, -1.0) for p in plans)  # lead-in 3
     for p in plans:
         np.testing.assert_allclose(ep.actions[p["step"]], np.asarray(p["u"])[0], atol=1e-6)
