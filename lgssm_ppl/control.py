@@ -122,6 +122,8 @@ class MPCPolicy:
     """
 
     name = "latent_mpc"
+    # ``mirror``: frames whose log-likelihood terms choose the view (at least ``history``)
+    mirror_window = 4
 
     def __init__(self, model, L_train: Optional[float], mpc_config: MPCConfig,
                  use_alpha: bool = True, history: int = 1, cost: str = DEFAULT_COST,
@@ -361,7 +363,7 @@ class MPCPolicy:
         u_prev = None if self._u_prev is None else -self._u_prev
         self._state_m = filter_step(self.model.dynamics, None if k == 0 else self._state_m, a,
                                     u_prev, weight, alpha_fn=self._gate_m)
-        window = max(self.history, 4)
+        window = max(self.history, self.mirror_window)
         for view, state in enumerate((self._state, self._state_m)):
             self._evidence[view] = (self._evidence[view] + [float(state.log_lik[0])])[-window:]
 
