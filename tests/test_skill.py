@@ -96,3 +96,48 @@ def test_run_skill_baselines_match_direct_computation(pendulum_bank, tmp_path):
     for k in range(5):
         lo, m, hi = s["model"]["mean_low"][k], s["model"]["mean"][k], s["model"]["mean_high"][k]
         assert lo <= m <= hi
+
+
+def test_run_skill_mirror_keeps_the_better_explained_view_and_ignores_mirroring_the_data(
+        pendulum_bank, tmp_path):
+    """SkillConfig(mirror=True): each sequence's prediction is the plain one or the flipped
+    prediction from the mirrored inputs, whichever filter has the larger log-marginal (checked
+    against model.filter directly); so mirroring the episodes themselves (frames flipped,
+    controls and states negated) leaves every pixel error unchanged, which the plain
+    prediction of this untrained, asymmetric model does not. The UR10 is refused."""
+    import dataclasses
+
+    from lgssm_ppl.evaluation.episodes import frames_tensor
+
+    task, frames, states = pendulum_bank
+    probe = StateProbe(frames, states, "pendulum")
+    torch.manual_seed(1)
+    model = LatentDynamicsModel(ModelConfig(image_size=32, encoder="mlp", decoder="mlp",
+                                            num_bases=2, rnn_hidden=8))
+    collect("pendulum", 6, tmp_path, seed=11, n_frames=8, task_options={"image_size": 32},
+            progress=False)
+    eps = load_episodes([tmp_path], progress=False)
+    flipped = [dataclasses.replace(e, images=np.ascontiguousarray(e.images[..., ::-1]),
+                                   clean_images=None, actions=-e.actions, states=-e.states)
+               for e in eps]
+    mean_frame = frames.astype(np.float32).mean(0) / 255.0
+    plain_cfg = SkillConfig(n_init=3, horizon=5, n_boot=50)
+    cfg = dataclasses.replace(plain_cfg, mirror=True)
+    res, res_f = (run_skill(model, e, probe, mean_frame, cfg) for e in (eps, flipped))
+    np.testing.assert_allclose(res_f.mse["model"], res.mse["model"], rtol=1e-5, atol=1e-9)
+    plain, plain_f = (run_skill(model, e, probe, mean_frame, plain_cfg) for e in (eps, flipped))
+    assert not np.allclose(plain_f.mse["model"], plain.mse["model"], rtol=1e-3)
+    # the chosen view, sequence by sequence, from the batch filter's evidence
+    x = frames_tensor(np.stack([e.images[:3] for e in eps]))
+    u = torch.from_numpy(np.stack([e.actions[:2] for e in eps]).astype(np.float32))
+    with torch.no_grad():
+        lm = model.filter(model.encode(x)[0], u).log_marginal
+        lm_m = model.filter(model.encode(x.flip(-1))[0], -u).log_marginal
+    chosen = (lm_m > lm).numpy()
+    expect = np.where(chosen[:, None], plain_f.mse["model"], plain.mse["model"])
+    np.testing.assert_allclose(res.mse["model"], expect, rtol=1e-5, atol=1e-9)
+    assert res.mirrored == pytest.approx(chosen.mean()) and 0 < chosen.mean() < 1
+    assert plain.mirrored is None and res.summary()["mirrored"] == res.mirrored
+    ur10_bank = np.zeros((4, 32, 32), np.uint8), np.zeros((4, 6))
+    with pytest.raises(ValueError, match="mirror=True needs a task .* 'ur10'"):
+        run_skill(model, eps, StateProbe(*ur10_bank, "ur10"), mean_frame, cfg)

@@ -100,18 +100,20 @@ def run_experiments(model, L_train: float, episodes: Sequence, run_dir, config, 
 
 
 def run_skill_section(model, L_train: float, probe_episodes: Sequence, episodes: Sequence, run_dir, config,
-                      task: str) -> dict:
+                      task: str, mirror: bool = False) -> dict:
     """The predictive-skill experiment (:mod:`lgssm_ppl.evaluation.skill`): the state read from
     predicted frames by a probe fitted on ``probe_episodes`` (training episodes, never the
     evaluated ones), against the black, mean-frame, last-frame and reconstruction baselines, from
     clean initial frames and from ``config.corruptions`` with and without α. Writes
     ``figures/skill.png`` and the ``skill`` report section; returns condition ->
-    :class:`~lgssm_ppl.evaluation.skill.SkillResult`."""
+    :class:`~lgssm_ppl.evaluation.skill.SkillResult`. ``mirror``: each sequence predicted in
+    the view (as seen, or mirrored) the model explains better (:class:`SkillConfig`)."""
     from lgssm_ppl.evaluation import skill as sk
 
     results = sk.skill_experiment(model, L_train, probe_episodes, episodes, task, config.corruptions,
                                   config.corruption_options(),
-                                  sk.SkillConfig(n_init=config.n_init, horizon=config.horizon, seed=config.seed))
+                                  sk.SkillConfig(n_init=config.n_init, horizon=config.horizon, seed=config.seed,
+                                                 mirror=mirror))
     sk.record_skill(results, run_dir)
     return results
 
@@ -223,7 +225,7 @@ def evaluate(checkpoint, data_dir=None, out_dir=None, *, episodes: int | None = 
              corruptions: tuple = ((2, "noise"), (4, "obstruction")), ci: str = "t",
              L_train: float | None = None, probe_data=None, skill: bool = True,
              robustness: bool = False, progress: bool = True,
-             relinearize_passes: int | None = None) -> dict:
+             relinearize_passes: int | None = None, mirror: bool = False) -> dict:
     """Run section IV's prediction, latent and OOD experiments on a trained checkpoint.
 
     Args:
@@ -248,6 +250,8 @@ def evaluate(checkpoint, data_dir=None, out_dir=None, *, episodes: int | None = 
             (:mod:`lgssm_ppl.evaluation.robustness`; minutes; needs ``probe_data``'s episodes).
         relinearize_passes: instead of the checkpoint's ``model.relinearize_passes`` (0: the
             plain filter, as before it existed).
+        mirror: the skill section predicts each sequence in the view (as seen, or its mirror
+            image) the model explains better (mirror-symmetric tasks; recorded as ``"mirror"``).
 
     Returns:
         ``{"checkpoint", "step", "L_train", "calibrated", "data_dir", "split", "episodes",
@@ -320,7 +324,7 @@ def evaluate(checkpoint, data_dir=None, out_dir=None, *, episodes: int | None = 
     skill_results = None
     if probe_eps:
         skill_results = skill_summary(run_skill_section(model, L_train, probe_eps, eligible, out, pconf,
-                                                        run_config.data.task))
+                                                        run_config.data.task, mirror=mirror))
     else:
         for rel in SKILL_FILES:  # an earlier run's would otherwise appear in this run's report
             Path(out, rel).unlink(missing_ok=True)
@@ -349,6 +353,7 @@ def evaluate(checkpoint, data_dir=None, out_dir=None, *, episodes: int | None = 
         "episodes": len(eligible),
         "horizon": horizon,
         "skipped_short": skipped, "relinearize_passes": model.config.relinearize_passes,
+        "mirror": bool(mirror),
         "prediction": prediction.summary(),
         "auc": ood.auc,
         "skill": skill_results,
@@ -385,7 +390,8 @@ def _run(args: argparse.Namespace) -> int:
                       latent=not args.no_latent, split=args.split, n_init=args.n_init, horizon=args.horizon,
                       corruptions=PredictionConfig.parse_corruptions(args.corruptions), ci=args.ci,
                       L_train=args.L_train, probe_data=args.probe_data, skill=not args.no_skill,
-                      robustness=args.robustness, relinearize_passes=args.relinearize_passes)
+                      robustness=args.robustness, relinearize_passes=args.relinearize_passes,
+                      mirror=args.mirror)
     print_table(headline_table(result))
     out = Path(result["out_dir"])
     print(f"\nevaluated {result['episodes']} episodes in {result['seconds']:.0f} s; report: {out / 'report.md'}")
@@ -425,6 +431,10 @@ def add_cli(subparsers) -> None:
                    help="skip the skill section (state error of predicted frames against trivial baselines)")
     p.add_argument("--L-train", dest="L_train", type=float, default=None,
                    help="use this L̄_train instead of the checkpoint's (no calibration)")
+    p.add_argument("--mirror", action="store_true",
+                   help="skill section, mirror-symmetric tasks (the pendulum): predict each sequence "
+                        "from its initial frames as seen and from their mirror image, and keep "
+                        "the view whose filter explains the frames better (log-marginal)")
     p.add_argument("--relinearize-passes", type=int, default=None, metavar="N",
                    help="passes re-linearising the dynamics at down-weighted frames (default: the "
                         "model's, 1; 0: the plain filter)")

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import Optional, Sequence
 
 import numpy as np
 
@@ -131,12 +131,18 @@ def blow_ups(frame_mse: np.ndarray, black_mse: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class SkillConfig:
+    """``mirror``: predict from the initial frames as seen and from their mirror image
+    (flipped left-right, controls negated; tasks whose ``mirror_symmetric`` is true) and keep,
+    per sequence, the view whose filter has the larger log-marginal of the initial frames
+    (eq. 9); a mirrored prediction is flipped back. As ``lgssm control``'s mirror policy."""
+
     n_init: int = 4
     horizon: int = 20
     level: float = 0.95
     n_boot: int = 2000
     seed: int = 0
     batch_size: int = 16
+    mirror: bool = False
 
 
 @dataclass
@@ -156,6 +162,8 @@ class SkillResult:
     tolerance: float
     blow_ups: dict = field(default_factory=dict)
     task: str = "pendulum"
+    # with config.mirror: the share of sequences predicted in the mirrored view
+    mirrored: Optional[float] = None
 
     def step_table(self, steps: Sequence[int] = (1, 5, 10, 20)) -> list:
         """Rows ``[predictor, step, mean, mean CI, median, median CI, within, mse]``."""
@@ -188,6 +196,7 @@ class SkillResult:
         out["skill"] = skill_score(out["model"]["mean"], {b: out[b]["mean"] for b in TRIVIAL}).tolist()
         out["tolerance"] = self.tolerance
         out["task"] = self.task
+        out["mirrored"] = self.mirrored
         out["episodes"] = int(self.state_error["model"].shape[0])
         return out
 
@@ -225,6 +234,13 @@ def run_skill(model, episodes: Sequence, probe: StateProbe, mean_frame: np.ndarr
     from lgssm_ppl.evaluation.episodes import check_lengths, clean_frames, frames_tensor as to_t
 
     check_lengths(episodes, n + H, "the skill experiment")
+    if c.mirror:
+        from lgssm_ppl.plugins import TASKS
+
+        if not getattr(TASKS.get(probe.task), "mirror_symmetric", False):
+            raise ValueError(f"mirror=True needs a task whose mirror image (frames flipped "
+                             f"left-right, controls negated) is an episode of it; {probe.task!r} "
+                             f"does not say so (mirror_symmetric is false)")
     clean = np.stack([clean_frames(ep)[: n + H] for ep in episodes])
     u_all = torch.from_numpy(np.stack([ep.actions[: n + H - 1] for ep in episodes]).astype(np.float32))
     truth_states = np.stack([ep.states[n: n + H] for ep in episodes])
@@ -232,20 +248,28 @@ def run_skill(model, episodes: Sequence, probe: StateProbe, mean_frame: np.ndarr
     inputs = clean[:, :n].copy()
     if corrupt is not None:
         inputs = np.stack([corrupt(x, rng) for x in inputs])
-    pred_frames, recon_frames = [], []
+    pred_frames, recon_frames, mirrored = [], [], []
     model.eval()
+
+    def filtered(x, u):
+        if novelty is not None:
+            return model.filter_images(x, u, use_alpha, novelty)[0]
+        a, _ = model.encode(x)
+        return model.filter(a, u, model.alpha(x, L_train) if use_alpha else None)
+
     with torch.no_grad():
         for s in range(0, len(episodes), c.batch_size):
             x = to_t(inputs[s:s + c.batch_size])
             u = u_all[s:s + c.batch_size]
-            if novelty is not None:
-                post, _ = model.filter_images(x, u[:, : n - 1], use_alpha, novelty)
-            else:
-                a, _ = model.encode(x)
-                alpha = model.alpha(x, L_train) if use_alpha else None
-                post = model.filter(a, u[:, : n - 1], alpha)
-            pred = model.predict(post, u[:, n - 1:])
-            pred_frames.append(pred.images.float().clamp(0, 1).squeeze(-3).numpy())
+            post = filtered(x, u[:, : n - 1])
+            images = model.predict(post, u[:, n - 1:]).images
+            if c.mirror:  # the view the model explains better, per sequence
+                post_m = filtered(x.flip(-1), -u[:, : n - 1])
+                chosen = post_m.log_marginal > post.log_marginal
+                images_m = model.predict(post_m, -u[:, n - 1:]).images.flip(-1)
+                images = torch.where(chosen.view(-1, *([1] * (images.dim() - 1))), images_m, images)
+                mirrored.append(chosen.numpy())
+            pred_frames.append(images.float().clamp(0, 1).squeeze(-3).numpy())
             xt = to_t(clean[s:s + c.batch_size, n:])
             recon_frames.append(model.decode(model.encode(xt)[0]).float().clamp(0, 1).squeeze(-3).numpy())
     truth = clean[:, n:].astype(np.float32) / 255.0
@@ -266,7 +290,8 @@ def run_skill(model, episodes: Sequence, probe: StateProbe, mean_frame: np.ndarr
         est = probe(f[:1, :1]) if name in constant else probe(f)
         state_error[name] = probe.error(np.broadcast_to(est, (*truth.shape[:2], est.shape[-1])), truth_states)
     bu = {name: int(blow_ups(m, mse["black"]).sum()) for name, m in mse.items()}
-    return SkillResult(c, state_error, mse, TOLERANCES[probe.task], bu, probe.task)
+    return SkillResult(c, state_error, mse, TOLERANCES[probe.task], bu, probe.task,
+                       float(np.concatenate(mirrored).mean()) if mirrored else None)
 
 
 SKILL_CONDITIONS = ("clean", "corrupted, with α", "corrupted, without α")
