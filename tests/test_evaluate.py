@@ -144,3 +144,11 @@ def test_each_task_default_horizon_fits_its_episodes():
     for name in ("pendulum", "pendulum_balance", "ur10"):
         cls = TASKS.get(name)
         assert 4 + cls.evaluation_horizon <= cls.episode_length, name
+
+
+def test_evaluate_mirror_is_refused_for_a_task_that_is_not_mirror_symmetric(tmp_path, capsys):
+    """``--mirror`` on the shipped UR10 model: a one-line error before any work, naming why."""
+    assert main(["evaluate", "ur10", "--mirror", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "--mirror needs a task whose mirror image" in err and "'ur10' model" in err
+    assert not any(tmp_path.iterdir())

@@ -270,6 +270,12 @@ def evaluate(checkpoint, data_dir=None, out_dir=None, *, episodes: int | None = 
     if relinearize_passes is not None:
         model.config = dataclasses.replace(model.config, relinearize_passes=relinearize_passes)
     run_config = meta["config"]
+    from lgssm_ppl.plugins import TASKS
+
+    if mirror and not getattr(TASKS.get(run_config.data.task), "mirror_symmetric", False):
+        raise ValueError(f"--mirror needs a task whose mirror image (frames flipped left-right, "
+                         f"controls negated) is an episode of it; {ckpt} is a "
+                         f"{run_config.data.task!r} model and that task does not say so")
     trained = meta.get("data") or {}
     if data_dir is None and not trained.get("root"):
         raise ValueError(f"{ckpt} records no episode folder; pass --data DIR")
@@ -281,8 +287,6 @@ def evaluate(checkpoint, data_dir=None, out_dir=None, *, episodes: int | None = 
         raise FileNotFoundError(f"no *.mcap episode logs in {root}; pass --data with the episodes")
     chosen = select_episodes(files, run_config.data, split, trained.get("files"))
     if horizon is None:
-        from lgssm_ppl.plugins import TASKS
-
         horizon = int(getattr(TASKS.get(run_config.data.task), "evaluation_horizon", 20))
     pconf = PredictionConfig(n_init=n_init, horizon=horizon, corruptions=corruptions, ci=ci, seed=seed,
                                 options=tuple(obstruction_options(run_config.model.image_size).items()))
