@@ -16,7 +16,7 @@ from lgssm_ppl.evaluation.prediction import CONDITIONS
 ev = importlib.import_module("lgssm_ppl.evaluation.evaluate")
 
 KEYS = {"checkpoint", "step", "L_train", "calibrated", "data_dir", "split", "episodes", "horizon", "skipped_short",
-        "relinearize_passes",
+        "relinearize_passes", "mirror",
         "prediction", "auc", "skill", "out_dir", "seconds"}
 
 

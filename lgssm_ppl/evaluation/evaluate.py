@@ -255,7 +255,7 @@ def evaluate(checkpoint, data_dir=None, out_dir=None, *, episodes: int | None = 
 
     Returns:
         ``{"checkpoint", "step", "L_train", "calibrated", "data_dir", "split", "episodes",
-        "horizon", "skipped_short", "relinearize_passes", "prediction": summary, "auc", "out_dir",
+        "horizon", "skipped_short", "relinearize_passes", "mirror", "prediction": summary, "auc", "out_dir",
         "seconds"}``; the same dict is
         ``results/evaluate.json``'s ``data``.
     """
