@@ -100,7 +100,7 @@ class MPCPolicy:
             pendulum), also filter the mirrored frames (flipped left-right) with the negated
             controls, and plan in whichever of the two views the model explains better: the
             larger sum of the filter's log-likelihood terms (eq. 9) over the last
-            ``max(history, 4)`` frames. A plan made in the mirrored view is applied negated.
+            ``mirror_window`` (4) frames. A plan made in the mirrored view is applied negated.
             Both filters run on every frame, so a switch of view starts from a filter that has
             seen the whole episode. A learned model need not be symmetric where the system is:
             the shipped pendulum model explains a fast approach through upright from one side
@@ -122,8 +122,10 @@ class MPCPolicy:
     """
 
     name = "latent_mpc"
-    # ``mirror``: frames whose log-likelihood terms choose the view (at least ``history``)
+    # ``mirror``: the last frames whose log-likelihood terms choose the view
     mirror_window = 4
+    # ``mirror``: a view is left only for one better by more than this (nats of log-likelihood)
+    mirror_margin = 0.0
 
     def __init__(self, model, L_train: Optional[float], mpc_config: MPCConfig,
                  use_alpha: bool = True, history: int = 1, cost: str = DEFAULT_COST,
@@ -363,14 +365,18 @@ class MPCPolicy:
         u_prev = None if self._u_prev is None else -self._u_prev
         self._state_m = filter_step(self.model.dynamics, None if k == 0 else self._state_m, a,
                                     u_prev, weight, alpha_fn=self._gate_m)
-        window = max(self.history, self.mirror_window)
+        window = self.mirror_window
         for view, state in enumerate((self._state, self._state_m)):
             self._evidence[view] = (self._evidence[view] + [float(state.log_lik[0])])[-window:]
 
     def _choose_view(self) -> float:
         """``mirror``: +1 to plan on the frames as seen, -1 on their mirror image, whichever
         the model explains better over the recent frames; the warm start follows the view."""
-        view = 1.0 if sum(self._evidence[0]) >= sum(self._evidence[1]) else -1.0
+        gap = sum(self._evidence[0]) - sum(self._evidence[1])  # > 0: the frames as seen
+        if self._plan_u is not None and abs(gap) <= self.mirror_margin:
+            view = self._view  # within the margin: keep the view the last plan used
+        else:
+            view = 1.0 if gap >= 0 else -1.0
         if view != self._view and self._plan_u is not None:
             self._plan_u = -self._plan_u  # the previous plan in the new view's controls
             self._plan_z = None
