@@ -73,6 +73,11 @@ def format_table(rows: Sequence[dict]) -> str:
                      f"{fell} of {len(balance)} episodes fell (|theta| > pi/2; "
                      f"{100 * falls.mean:.0f} %, 95 % CI {100 * falls.low:.0f}-"
                      f"{100 * falls.high:.0f} %)")
+        if balance[0].get("lead_in"):
+            lines.append(f"after the {balance[0]['lead_in']} free lead-in frames (the controlled "
+                         f"ones): "
+                         f"{share('controlled_pi6')} within pi/6, {share('controlled_8deg')} "
+                         f"within 8 deg")
     judged = [r["start_recoverable"] for r in rows if r.get("start_recoverable") is not None
               and r.get("control_kind") != "swingup"]
     if judged:

@@ -120,6 +120,10 @@ def test_control_takes_a_shipped_model_by_name_and_reports_balance(tmp_path):
     assert row["start_recoverable"] is True and 0.0 <= row["upright_8deg"] <= row["upright_pi6"] <= 1.0
     ep = read_episode(row["path"])
     assert ep.metadata["history"] == 4
+    theta = np.abs(ep.states[:, 0])  # the controlled shares leave the 3 free lead-in frames out
+    assert row["lead_in"] == 3 and row["upright_pi6"] == np.mean(theta <= np.pi / 6)
+    assert row["controlled_pi6"] == np.mean(theta[3:] <= np.pi / 6)
+    assert row["controlled_8deg"] == np.mean(theta[3:] <= np.radians(8.0))
     assert row["plans"] == 3  # frames 3..5 plan; 0..2 are the lead-in at zero torque
     np.testing.assert_array_equal(ep.actions[:3], 0.0)
     assert (tmp_path / "balance.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

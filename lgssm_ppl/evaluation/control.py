@@ -75,12 +75,16 @@ def episode_summary(rollout, task, goal: np.ndarray, plans: Sequence[dict]) -> d
 
 def _balance_row(states: np.ndarray, lead_in: int) -> dict:
     """Upright balance measures of a pendulum episode (the anchors' and dm-control's): the
-    share of frames with |theta| <= pi/6 (PC3/PCC) and within 8 degrees, dm-control's reward
+    share of frames with |theta| <= pi/6 (PC3/PCC) and within 8 degrees (over every frame, and
+    as ``controlled_*`` over the frames after the ``lead_in`` free ones), dm-control's reward
     (1 per frame within 8 degrees, summed), and whether the pole fell (|theta| > pi/2 after
     the lead-in)."""
     theta = np.abs(np.asarray(states)[:, 0])
     within8 = theta <= np.radians(8.0)
+    controlled = theta[lead_in:]  # the frames after the free lead-in: what the controller did
     return {"upright_pi6": float((theta <= np.pi / 6).mean()), "upright_8deg": float(within8.mean()),
+            "controlled_pi6": float((controlled <= np.pi / 6).mean()),
+            "controlled_8deg": float((controlled <= np.radians(8.0)).mean()), "lead_in": int(lead_in),
             "reward": float(within8.sum()), "fell": bool((theta[lead_in:] > np.pi / 2).any()),
             "frames": int(theta.size)}
 
