@@ -73,6 +73,10 @@ def episode_summary(rollout, task, goal: np.ndarray, plans: Sequence[dict]) -> d
     }
 
 
+def _share(mask: np.ndarray) -> float:
+    return float(mask.mean()) if mask.size else float("nan")
+
+
 def _balance_row(states: np.ndarray, lead_in: int) -> dict:
     """Upright balance measures of a pendulum episode (the anchors' and dm-control's): the
     share of frames with |theta| <= pi/6 (PC3/PCC) and within 8 degrees (over every frame, and
@@ -83,8 +87,9 @@ def _balance_row(states: np.ndarray, lead_in: int) -> dict:
     within8 = theta <= np.radians(8.0)
     controlled = theta[lead_in:]  # the frames after the free lead-in: what the controller did
     return {"upright_pi6": float((theta <= np.pi / 6).mean()), "upright_8deg": float(within8.mean()),
-            "controlled_pi6": float((controlled <= np.pi / 6).mean()),
-            "controlled_8deg": float((controlled <= np.radians(8.0)).mean()), "lead_in": int(lead_in),
+            # nan for an episode that ends inside its lead-in (nothing was controlled)
+            "controlled_pi6": _share(controlled <= np.pi / 6),
+            "controlled_8deg": _share(controlled <= np.radians(8.0)), "lead_in": int(lead_in),
             "reward": float(within8.sum()), "fell": bool((theta[lead_in:] > np.pi / 2).any()),
             "frames": int(theta.size)}
 
