@@ -279,10 +279,11 @@ class MPCPolicy:
                 f"({c.channels}, {c.image_size}, {c.image_size}); use a checkpoint trained on "
                 "this task")
         lo, hi = self.mpc.lo, self.mpc.hi
-        if self.mirror and not getattr(task, "mirror_symmetric", False):
-            raise ValueError(f"mirror=True needs a task whose mirror image (frames flipped "
-                             f"left-right, controls negated) is an episode of it; task "
-                             f"{task.name!r} does not say so (mirror_symmetric is false)")
+        if self.mirror:
+            from lgssm_ppl.tasks.base import require_mirror_symmetric
+
+            require_mirror_symmetric(task, "mirror=True",
+                                     fix="pass mirror=False (lgssm control --no-mirror)")
         if self.mirror and not np.allclose(lo, -hi):
             raise ValueError(f"mirror=True negates planned controls: the MPC bounds must be "
                              f"symmetric, got [{lo.tolist()}, {hi.tolist()}]")

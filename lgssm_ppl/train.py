@@ -150,14 +150,10 @@ def _check_mirror(config) -> None:
     """``train.mirror`` only where the task says its mirror image is an episode of it."""
     if not config.train.mirror:
         return
-    from lgssm_ppl.plugins import TASKS
+    from lgssm_ppl.tasks.base import require_mirror_symmetric
 
-    cls = TASKS.get(config.data.task)
-    if not getattr(cls, "mirror_symmetric", False):
-        raise ValueError(f"train.mirror=true needs a task whose mirrored episode (frames flipped "
-                         f"left-right, controls negated) is an episode of it; "
-                         f"{config.data.task!r} does not say so (mirror_symmetric is false). "
-                         f"Leave train.mirror=false for this task")
+    require_mirror_symmetric(config.data.task, "train.mirror=true", repr(config.data.task),
+                             fix="leave train.mirror=false for this task")
 
 
 def _setup_process(device: str) -> _Process:

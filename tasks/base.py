@@ -16,7 +16,7 @@ from typing import Callable
 
 import numpy as np
 
-__all__ = ["Task", "ActionClipWarning", "GrayRenderer", "LUMA", "unit_frames", "check_action",
+__all__ = ["Task", "ActionClipWarning", "require_mirror_symmetric", "GrayRenderer", "LUMA", "unit_frames", "check_action",
            "gaussian_exploration"]
 
 # ITU-R BT.601 luma weights: RGB -> grayscale.
@@ -185,6 +185,23 @@ class Task(abc.ABC):
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def require_mirror_symmetric(task, what: str, subject: str | None = None,
+                             fix: str | None = None) -> None:
+    """A ``ValueError`` unless ``task`` (a task, its class, or its registry name) says that
+    its mirror image is an episode of it (``Task.mirror_symmetric``). ``what`` names the
+    option asking ("train.mirror=true"), ``subject`` how the message names the task, ``fix``
+    what to do instead (default: drop the option)."""
+    from lgssm_ppl.plugins import TASKS
+
+    cls = TASKS.get(task) if isinstance(task, str) else task
+    if not getattr(cls, "mirror_symmetric", False):
+        name = task if isinstance(task, str) else getattr(cls, "name", type(cls).__name__)
+        raise ValueError(f"{what} needs a task whose mirror image (frames flipped left-right, "
+                         f"controls negated) is an episode of it; "
+                         f"{subject or f'task {name!r}'} does not say so (mirror_symmetric is "
+                         f"false): {fix or f'run without {what}'}")
 
 
 def check_action(task: Task, u) -> np.ndarray:

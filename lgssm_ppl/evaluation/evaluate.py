@@ -272,10 +272,11 @@ def evaluate(checkpoint, data_dir=None, out_dir=None, *, episodes: int | None = 
     run_config = meta["config"]
     from lgssm_ppl.plugins import TASKS
 
-    if mirror and not getattr(TASKS.get(run_config.data.task), "mirror_symmetric", False):
-        raise ValueError(f"--mirror needs a task whose mirror image (frames flipped left-right, "
-                         f"controls negated) is an episode of it; {ckpt} is a "
-                         f"{run_config.data.task!r} model and that task does not say so")
+    if mirror:
+        from lgssm_ppl.tasks.base import require_mirror_symmetric
+
+        require_mirror_symmetric(run_config.data.task, "--mirror",
+                                 f"{ckpt} is a {run_config.data.task!r} model, and that task")
     trained = meta.get("data") or {}
     if data_dir is None and not trained.get("root"):
         raise ValueError(f"{ckpt} records no episode folder; pass --data DIR")

@@ -235,12 +235,9 @@ def run_skill(model, episodes: Sequence, probe: StateProbe, mean_frame: np.ndarr
 
     check_lengths(episodes, n + H, "the skill experiment")
     if c.mirror:
-        from lgssm_ppl.plugins import TASKS
+        from lgssm_ppl.tasks.base import require_mirror_symmetric
 
-        if not getattr(TASKS.get(probe.task), "mirror_symmetric", False):
-            raise ValueError(f"mirror=True needs a task whose mirror image (frames flipped "
-                             f"left-right, controls negated) is an episode of it; {probe.task!r} "
-                             f"does not say so (mirror_symmetric is false)")
+        require_mirror_symmetric(probe.task, "mirror=True", repr(probe.task))
     clean = np.stack([clean_frames(ep)[: n + H] for ep in episodes])
     u_all = torch.from_numpy(np.stack([ep.actions[: n + H - 1] for ep in episodes]).astype(np.float32))
     truth_states = np.stack([ep.states[n: n + H] for ep in episodes])
