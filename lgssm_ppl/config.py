@@ -83,11 +83,18 @@ class ModelConfig:
     novelty: str = "combined"  # NOVELTY plugin of filter_images: "combined" (measured best, bench/novelty.py), "innovation", "scale", "recon", "paper" (eq. 13), "released"
     recon_weight: float = 1.0
     kl_weight: float = 1.0
-    # filter_images' passes that re-linearise the dynamics at down-weighted frames (the GRU
-    # reads alpha * filtered + (1 - alpha) * smoothed means; dynamics.filter_relinearized);
-    # 0 = the plain filter. Measured on the shipped pendulum model: frames 2 and 4 of 4
-    # corrupted, step-20 angle error 0.48 -> 0.25 rad with 1 pass; clean windows unchanged
-    relinearize_passes: int = 1
+    # filter_images re-linearises the dynamics at down-weighted frames (the GRU reads
+    # alpha * filtered + (1 - alpha) * smoothed means; dynamics.filter_relinearized): at most
+    # relinearize_passes passes (0 = the plain filter), each moving the points by
+    # 1 - relinearize_damping of the way, until none moves by more than relinearize_tol.
+    # Measured on the shipped pendulum model, frames 2 and 4 of 4 corrupted, step-20 angle
+    # error: 0.48 rad plain, 0.25 with 1 undamped pass (until round eleven), 0.19 converged
+    # with damping 0.5; windows whose alpha are all 1 are filtered as by the plain filter.
+    # A checkpoint written without relinearize_damping is read with its passes (1 if none),
+    # undamped: the filter it was measured with.
+    relinearize_passes: int = 20
+    relinearize_damping: float = 0.5
+    relinearize_tol: float = 1e-3
     # bf16 autocast for the conv nets during training (module.train()): "auto" (measured per
     # CPU, lgssm_ppl.precision; bf16 only where it is faster), "true" or "false"; in eval mode
     # they run fp32 (more accurate, and faster for the few frames of control); the Kalman part
@@ -106,6 +113,12 @@ class ModelConfig:
         _check(type(self.relinearize_passes) is int and self.relinearize_passes >= 0,
                f"model.relinearize_passes must be an int >= 0 (0 = the plain filter), got "
                f"{self.relinearize_passes!r}")
+        _check(_finite(self.relinearize_damping) and 0.0 <= self.relinearize_damping < 1.0,
+               f"model.relinearize_damping must be in [0, 1) (0 = undamped passes), got "
+               f"{self.relinearize_damping!r}")
+        _check(_finite(self.relinearize_tol) and self.relinearize_tol >= 0.0,
+               f"model.relinearize_tol must be >= 0 (0 = always run relinearize_passes), got "
+               f"{self.relinearize_tol!r}")
         for name in ("encoder_channels", "decoder_channels"):
             value = getattr(self, name)
             _check(
@@ -129,9 +142,12 @@ class ModelConfig:
     def from_dict(cls, d: Mapping[str, Any]) -> "ModelConfig":
         """Build from a dict (e.g. a checkpoint's); an unknown key or a value of the wrong type
         is a ``ValueError`` naming it. An old checkpoint's bool ``conv_bf16`` is mapped to
-        "true"/"false"."""
+        "true"/"false"; one written before ``relinearize_damping`` existed keeps the filter it
+        was measured with: its ``relinearize_passes`` (1 where it has none), undamped."""
         if isinstance(d.get("conv_bf16"), bool):
             d = {**d, "conv_bf16": "true" if d["conv_bf16"] else "false"}
+        if "relinearize_damping" not in d:
+            d = {"relinearize_passes": 1, "relinearize_damping": 0.0, "relinearize_tol": 0.0, **d}
         return _dataclass_from_dict(cls, d, "ModelConfig")
 
 
@@ -314,6 +330,10 @@ RESUMABLE_KEYS = frozenset(
         "train.num_workers",
         "data.episodes",
         "data.collect_seed",
+        # how filter_images runs, not what the model is
+        "model.relinearize_passes",
+        "model.relinearize_damping",
+        "model.relinearize_tol",
     }
 )
 

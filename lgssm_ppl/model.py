@@ -221,7 +221,8 @@ class LatentDynamicsModel(nn.Module):
 
         Down-weighted frames are then re-linearised
         (:func:`~lgssm_ppl.dynamics.filter_relinearized`: the dynamics network reads the
-        smoothed mean where ``alpha < 1``), ``config.relinearize_passes`` times.
+        smoothed mean where ``alpha < 1``), at most ``config.relinearize_passes`` times with
+        ``config.relinearize_damping``, until no point moves by ``config.relinearize_tol``.
 
         Args:
             use_alpha: False filters every frame with ``alpha = 1``.
@@ -242,7 +243,9 @@ class LatentDynamicsModel(nn.Module):
                              "calibrate CKPT`), or set model.novelty_calibration")
         alpha = plugin.frame_alpha(stats, cal)
         passes = self.config.relinearize_passes if relinearize_passes is None else relinearize_passes
-        post = filter_relinearized(self.dynamics, a, u, alpha, plugin.alpha_fn(cal), passes)
+        c = self.config
+        post = filter_relinearized(self.dynamics, a, u, alpha, plugin.alpha_fn(cal), passes,
+                                   c.relinearize_damping, c.relinearize_tol)
         used = post.alpha if post.alpha is not None else alpha
         return post, used.expand_as(stats.L)
 

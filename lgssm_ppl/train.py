@@ -520,9 +520,10 @@ def _init_weights(model: nn.Module, config: RunConfig, ref, device) -> tuple[lis
     saved = read_checkpoint(path, map_location=device)
     mine = config.model.to_dict()
     theirs = ModelConfig.from_dict(saved["config"]["model"]).to_dict()
-    # conv_bf16 is how the nets run, not what they are
+    # conv_bf16 and the re-linearisation are how the nets run, not what they are
+    runs = {"conv_bf16", "relinearize_passes", "relinearize_damping", "relinearize_tol"}
     diff = {k: (theirs.get(k), v) for k, v in mine.items()
-            if k != "conv_bf16" and theirs.get(k) != v}
+            if k not in runs and theirs.get(k) != v}
     if diff:
         lines = ", ".join(f"model.{k}: checkpoint {a!r} vs recipe {b!r}" for k, (a, b) in diff.items())
         raise ValueError(f"--init {path}: its model differs from the recipe's ({lines}); use a "

@@ -119,7 +119,9 @@ def test_recipe_by_path_and_unknown_recipe(tmp_path):
 def test_resumable_keys_exist_and_exclude_what_a_step_computes():
     keys = config_keys(RunConfig())
     assert RESUMABLE_KEYS <= keys.keys()
-    assert not {k for k in RESUMABLE_KEYS if k.startswith("model.")}
+    # of the model, only how filter_images runs (not used by a training step) may change
+    assert {k for k in RESUMABLE_KEYS if k.startswith("model.")} == {
+        "model.relinearize_passes", "model.relinearize_damping", "model.relinearize_tol"}
     assert {"train.lr", "train.seed", "train.batch_size", "data.window"}.isdisjoint(RESUMABLE_KEYS)
 
 

@@ -288,3 +288,78 @@ def test_relinearized_filter_rejects_bad_passes_and_points():
         filter_sequential(dyn, a, u, lin_means=torch.zeros(3, 3, dtype=torch.float64))
     with pytest.raises(ValueError, match="relinearize_passes must be an int >= 0"):
         ModelConfig(relinearize_passes=-1)
+
+
+def test_damped_relinearized_filter_converges_to_its_fixed_point():
+    """Run to convergence, the points are the blend of the filter they give: one more pass
+    (smooth that filter, blend with alpha) lands on them; and with them the filter is filterpy's."""
+    torch.manual_seed(5)
+    dyn = DYNAMICS.create("gru_filtered", CFG).double()
+    a = torch.randn(2, 6, 2, dtype=torch.float64)
+    u = torch.randn(2, 5, 2, dtype=torch.float64)
+    alpha = torch.tensor([[1.0, 0.0, 1.0, 0.0, 1.0, 1.0], [1.0, 0.0, 0.0, 1.0, 0.2, 1.0]],
+                         dtype=torch.float64)
+    with torch.no_grad():
+        post = filter_relinearized(dyn, a, u, alpha, passes=500, damping=0.5, tol=1e-12)
+        sm = smooth_sequential(dyn, post, u)
+        w = alpha.unsqueeze(-1)
+        blend = w * post.means + (1 - w) * sm.means
+        # the points the converged filter read: its matrices are step() on the blend
+        C, h = dyn.initial((2,))
+        for k in range(5):
+            A, B, C, h = dyn.step(blend[:, k], a[:, k], u[:, k], h)
+            torch.testing.assert_close(post.A[:, k], A, atol=1e-9, rtol=0)
+            torch.testing.assert_close(post.C[:, k + 1], C, atol=1e-9, rtol=0)
+    for b in range(2):
+        ref = _filterpy_means(post.A[b].numpy(), post.B[b].numpy(), post.C[b].numpy(),
+                              dyn.Q.detach().numpy(), dyn.R.detach().numpy(), dyn.init_mean.numpy(),
+                              dyn.init_cov.numpy(), a[b].numpy(), u[b].numpy(), alpha[b].numpy())
+        torch.testing.assert_close(post.means[b], torch.from_numpy(ref))
+    # one undamped pass is not at that point
+    one = filter_relinearized(dyn, a, u, alpha, passes=1)
+    assert not torch.allclose(one.means, post.means, atol=1e-6)
+
+
+def test_relinearized_filter_damping_and_tolerance():
+    torch.manual_seed(6)
+    dyn = DYNAMICS.create("gru_filtered", CFG).double()
+    a = torch.randn(3, 5, 2, dtype=torch.float64)
+    u = torch.randn(3, 4, 2, dtype=torch.float64)
+    alpha = torch.tensor([1.0, 0.0, 1.0, 0.0, 1.0], dtype=torch.float64).expand(3, 5)
+    with torch.no_grad():
+        plain = filter_sequential(dyn, a, u, alpha)
+        sm = smooth_sequential(dyn, plain, u)
+        w = alpha.unsqueeze(-1)
+        # one damped pass reads damping * plain + (1 - damping) * blend
+        lin = 0.25 * plain.means + 0.75 * (w * plain.means + (1 - w) * sm.means)
+        ref = filter_sequential(dyn, a, u, alpha, lin_means=lin)
+        got = filter_relinearized(dyn, a, u, alpha, passes=1, damping=0.25)
+        torch.testing.assert_close(got.means, ref.means, rtol=0, atol=0)
+        # a tolerance no pass can miss stops after the first
+        torch.testing.assert_close(
+            filter_relinearized(dyn, a, u, alpha, passes=50, damping=0.25, tol=1e9).means,
+            ref.means, rtol=0, atol=0)
+        # nothing skipped: exactly the plain filter, damped or not
+        ones = torch.ones(3, 5, dtype=torch.float64)
+        torch.testing.assert_close(filter_relinearized(dyn, a, u, ones, None, 20, 0.5, 1e-3).means,
+                                   filter_sequential(dyn, a, u, ones).means, rtol=0, atol=0)
+    for bad in (-0.1, 1.0, "0.5"):
+        with pytest.raises(ValueError, match="damping must be in"):
+            filter_relinearized(dyn, a, u, alpha, passes=2, damping=bad)
+    with pytest.raises(ValueError, match="tol must be >= 0"):
+        filter_relinearized(dyn, a, u, alpha, passes=2, tol=-1.0)
+    with pytest.raises(ValueError, match="relinearize_damping must be in"):
+        ModelConfig(relinearize_damping=1.0)
+    with pytest.raises(ValueError, match="relinearize_tol must be >= 0"):
+        ModelConfig(relinearize_tol=float("nan"))
+
+
+def test_old_checkpoint_config_keeps_its_undamped_filter():
+    new = ModelConfig().to_dict()
+    assert (new["relinearize_passes"], new["relinearize_damping"]) == (20, 0.5)
+    old = {k: v for k, v in new.items() if not k.startswith("relinearize")}
+    c = ModelConfig.from_dict(old)
+    assert (c.relinearize_passes, c.relinearize_damping, c.relinearize_tol) == (1, 0.0, 0.0)
+    c = ModelConfig.from_dict({**old, "relinearize_passes": 3})
+    assert (c.relinearize_passes, c.relinearize_damping) == (3, 0.0)
+    assert ModelConfig.from_dict(new) == ModelConfig()

@@ -16,7 +16,7 @@ from lgssm_ppl.evaluation.prediction import CONDITIONS
 ev = importlib.import_module("lgssm_ppl.evaluation.evaluate")
 
 KEYS = {"checkpoint", "step", "L_train", "calibrated", "data_dir", "split", "episodes", "horizon", "skipped_short",
-        "relinearize_passes", "mirror",
+        "relinearize_passes", "relinearize_damping", "mirror",
         "prediction", "auc", "skill", "out_dir", "seconds"}
 
 
@@ -152,3 +152,8 @@ def test_evaluate_mirror_is_refused_for_a_task_that_is_not_mirror_symmetric(tmp_
     err = capsys.readouterr().err
     assert "--mirror needs a task whose mirror image" in err and "'ur10' model" in err
     assert not any(tmp_path.iterdir())
+
+
+def test_bad_relinearize_damping_is_a_clear_error(run, capsys):
+    assert main(["evaluate", str(run["ckpt"]), "--relinearize-damping", "1.5", "--no-latent"]) != 0
+    assert "model.relinearize_damping must be in [0, 1)" in capsys.readouterr().err

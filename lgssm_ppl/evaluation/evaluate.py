@@ -225,7 +225,8 @@ def evaluate(checkpoint, data_dir=None, out_dir=None, *, episodes: int | None = 
              corruptions: tuple = ((2, "noise"), (4, "obstruction")), ci: str = "t",
              L_train: float | None = None, probe_data=None, skill: bool = True,
              robustness: bool = False, progress: bool = True,
-             relinearize_passes: int | None = None, mirror: bool = False) -> dict:
+             relinearize_passes: int | None = None, mirror: bool = False,
+             relinearize_damping: float | None = None) -> dict:
     """Run section IV's prediction, latent and OOD experiments on a trained checkpoint.
 
     Args:
@@ -250,12 +251,15 @@ def evaluate(checkpoint, data_dir=None, out_dir=None, *, episodes: int | None = 
             (:mod:`lgssm_ppl.evaluation.robustness`; minutes; needs ``probe_data``'s episodes).
         relinearize_passes: instead of the checkpoint's ``model.relinearize_passes`` (0: the
             plain filter, as before it existed).
+        relinearize_damping: instead of the checkpoint's ``model.relinearize_damping`` (0 with
+            1 pass: the undamped pass of rounds nine to eleven).
         mirror: the skill section predicts each sequence in the view (as seen, or its mirror
             image) the model explains better (mirror-symmetric tasks; recorded as ``"mirror"``).
 
     Returns:
         ``{"checkpoint", "step", "L_train", "calibrated", "data_dir", "split", "episodes",
-        "horizon", "skipped_short", "relinearize_passes", "mirror", "prediction": summary, "auc", "out_dir",
+        "horizon", "skipped_short", "relinearize_passes", "relinearize_damping", "mirror",
+        "prediction": summary, "auc", "out_dir",
         "seconds"}``; the same dict is
         ``results/evaluate.json``'s ``data``.
     """
@@ -267,8 +271,10 @@ def evaluate(checkpoint, data_dir=None, out_dir=None, *, episodes: int | None = 
     t0 = time.perf_counter()
     ckpt = resolve_checkpoint(checkpoint)
     model, meta = load_checkpoint(ckpt)
-    if relinearize_passes is not None:
-        model.config = dataclasses.replace(model.config, relinearize_passes=relinearize_passes)
+    override = {k: v for k, v in (("relinearize_passes", relinearize_passes),
+                                  ("relinearize_damping", relinearize_damping)) if v is not None}
+    if override:  # ModelConfig checks the values
+        model.config = dataclasses.replace(model.config, **override)
     run_config = meta["config"]
     from lgssm_ppl.plugins import TASKS
 
@@ -358,6 +364,7 @@ def evaluate(checkpoint, data_dir=None, out_dir=None, *, episodes: int | None = 
         "episodes": len(eligible),
         "horizon": horizon,
         "skipped_short": skipped, "relinearize_passes": model.config.relinearize_passes,
+        "relinearize_damping": model.config.relinearize_damping,
         "mirror": bool(mirror),
         "prediction": prediction.summary(),
         "auc": ood.auc,
@@ -396,7 +403,7 @@ def _run(args: argparse.Namespace) -> int:
                       corruptions=PredictionConfig.parse_corruptions(args.corruptions), ci=args.ci,
                       L_train=args.L_train, probe_data=args.probe_data, skill=not args.no_skill,
                       robustness=args.robustness, relinearize_passes=args.relinearize_passes,
-                      mirror=args.mirror)
+                      mirror=args.mirror, relinearize_damping=args.relinearize_damping)
     print_table(headline_table(result))
     out = Path(result["out_dir"])
     print(f"\nevaluated {result['episodes']} episodes in {result['seconds']:.0f} s; report: {out / 'report.md'}")
@@ -441,6 +448,10 @@ def add_cli(subparsers) -> None:
                         "from its initial frames as seen and from their mirror image, and keep "
                         "the view whose filter explains the frames better (log-marginal)")
     p.add_argument("--relinearize-passes", type=int, default=None, metavar="N",
-                   help="passes re-linearising the dynamics at down-weighted frames (default: the "
-                        "model's, 1; 0: the plain filter)")
+                   help="the most passes re-linearising the dynamics at down-weighted frames "
+                        "(default: the model's, 20 for the shipped ones; 0: the plain filter)")
+    p.add_argument("--relinearize-damping", type=float, default=None, metavar="D",
+                   help="share of the way each pass leaves the points where they were, in [0, 1) "
+                        "(default: the model's, 0.5 for the shipped ones; 0 with "
+                        "--relinearize-passes 1: the undamped pass of earlier rounds)")
     p.set_defaults(func=_run)
