@@ -99,13 +99,17 @@ class MPCPolicy:
         mirror: for a task whose mirror image is an episode of it (``mirror_symmetric``: the
             pendulum), also filter the mirrored frames (flipped left-right) with the negated
             controls, and plan in whichever of the two views the model explains better: the
-            larger sum of the filter's log-likelihood terms (eq. 9) over the last
-            ``mirror_window`` (4) frames. A plan made in the mirrored view is applied negated.
+            larger sum over the last ``mirror_window`` (4) frames of each frame's
+            log-likelihood predicted open loop from the filter ``mirror_lookahead`` (3) frames
+            before (the filter's own one-step terms, eq. 9, before frame 3). A plan made in the
+            mirrored view is applied negated.
             Both filters run on every frame, so a switch of view starts from a filter that has
             seen the whole episode. A learned model need not be symmetric where the system is:
             the shipped pendulum model explains a fast approach through upright from one side
-            far worse than its mirror image (log-evidence -31.5 against -21.3 over the first 4
-            frames, median of 30), and predicts it wrongly. Not with ``offset_free``.
+            far worse than its mirror image, and predicts it wrongly. Scored open loop over 3
+            frames, the first plan picks the view that predicts fast approaches well in 93 % of
+            97 balance starts, against 57 % for the one-step terms (which a wrong model's own
+            filter corrects frame by frame). Not with ``offset_free``.
 
     Call :meth:`set_goal` before the first episode (the goal latent stays until set again).
 
@@ -126,6 +130,10 @@ class MPCPolicy:
     mirror_window = 4
     # ``mirror``: a view is left only for one better by more than this (nats of log-likelihood)
     mirror_margin = 0.0
+    # ``mirror``: 0 scores each frame by the filter's one-step term; m > 0 by the log-likelihood
+    # of frame k predicted open loop from the filter at frame k - m (frames k >= m; the one-step
+    # terms before). 3 against 0 on 400 balance starts: 9 against 13 fell
+    mirror_lookahead = 3
 
     def __init__(self, model, L_train: Optional[float], mpc_config: MPCConfig,
                  use_alpha: bool = True, history: int = 1, cost: str = DEFAULT_COST,
@@ -182,6 +190,9 @@ class MPCPolicy:
         self._state_m: Optional[FilterState] = None
         self._gate_m = None
         self._evidence: list[list[float]] = [[], []]
+        self._evidence_1: list[list[float]] = [[], []]  # the one-step terms (before frame m)
+        # ``mirror_lookahead``: both views' last filter states, measurements, controls, weights
+        self._recent: list[tuple] = []
         self._view = 1.0  # +1: the frames as seen; -1: their mirror image (controls negated)
 
     # ------------------------------------------------------------------ inputs
@@ -303,6 +314,8 @@ class MPCPolicy:
         self._plan_u = self._plan_z = None
         self._state_m = None
         self._evidence = [[], []]
+        self._evidence_1 = [[], []]
+        self._recent = []
         self._view = 1.0
 
     @torch.inference_mode()
@@ -332,7 +345,7 @@ class MPCPolicy:
         if used:
             weight = used[0].reshape(weight.shape)
         if self.mirror:
-            self._filter_mirror(k, x)
+            self._filter_mirror(k, x, a, weight)
         if self.offset is not None and self._state.pred_mean is not None:
             self.offset.update((self._state.mean - self._state.pred_mean)[0].double().numpy(),
                                float(weight[0]))
@@ -357,23 +370,52 @@ class MPCPolicy:
         self._u_prev = torch.as_tensor(u, dtype=self._dtype)[None]
         return u, extra
 
-    def _filter_mirror(self, k: int, x: Tensor) -> None:
+    def _filter_mirror(self, k: int, x: Tensor, a_seen: Tensor, weight_seen: Tensor) -> None:
         """``mirror``: filter frame ``k`` flipped left-right with the negated last control, and
         keep both views' recent log-likelihood terms."""
         a, weight, _, _ = self._measure(x.flip(-1))
         if k == 0:
             self._gate_m = self._novelty.alpha_fn(self._calibration) if self.use_alpha else None
+        used = []
+
+        def gate(*args):
+            used.append(self._gate_m(*args))
+            return used[-1]
+
         u_prev = None if self._u_prev is None else -self._u_prev
         self._state_m = filter_step(self.model.dynamics, None if k == 0 else self._state_m, a,
-                                    u_prev, weight, alpha_fn=self._gate_m)
-        window = self.mirror_window
-        for view, state in enumerate((self._state, self._state_m)):
-            self._evidence[view] = (self._evidence[view] + [float(state.log_lik[0])])[-window:]
+                                    u_prev, weight, alpha_fn=gate if self._gate_m else None)
+        if used:
+            weight = used[0].reshape(weight.shape)
+        m = self.mirror_lookahead
+        one_step = [float(self._state.log_lik[0]), float(self._state_m.log_lik[0])]
+        for view, term in enumerate(one_step):
+            self._evidence_1[view] = (self._evidence_1[view] + [term])[-self.mirror_window:]
+        if m <= 0:
+            terms = one_step
+        else:
+            # both views as a batch of two: (filter state, a_k, u_{k-1}, weight) of the last m + 1
+            self._recent = (self._recent + [(_stack_states(self._state, self._state_m),
+                                             torch.cat([a_seen, a]),
+                                             None if u_prev is None else torch.cat([self._u_prev, u_prev]),
+                                             torch.cat([weight_seen, weight]))])[-(m + 1):]
+            if k < m:
+                return
+            # frame k's log-likelihood, predicted open loop from the filter at frame k - m
+            s = self._recent[0][0]
+            for j, (_, a_j, u_j, w_j) in enumerate(self._recent[1:], 1):
+                s = filter_step(self.model.dynamics, s, a_j, u_j,
+                                w_j if j == m else torch.zeros_like(w_j))
+            terms = s.log_lik.tolist()
+        for view, term in enumerate(terms):
+            self._evidence[view] = (self._evidence[view] + [term])[-self.mirror_window:]
 
     def _choose_view(self) -> float:
         """``mirror``: +1 to plan on the frames as seen, -1 on their mirror image, whichever
         the model explains better over the recent frames; the warm start follows the view."""
-        gap = sum(self._evidence[0]) - sum(self._evidence[1])  # > 0: the frames as seen
+        # before frame mirror_lookahead there are only the one-step terms
+        evidence = self._evidence if self._evidence[0] else self._evidence_1
+        gap = sum(evidence[0]) - sum(evidence[1])  # > 0: the frames as seen
         if self._plan_u is not None and abs(gap) <= self.mirror_margin:
             view = self._view  # within the margin: keep the view the last plan used
         else:
@@ -453,3 +495,10 @@ def goal_images(task, goal_state: np.ndarray, frames: int = DEFAULT_GOAL_FRAMES)
     task.reset(state=np.asarray(goal_state, dtype=np.float64))
     # The scene is static at rest, so one render serves the whole window.
     return np.repeat(task.observe()[None], frames, axis=0)
+
+
+def _stack_states(*states: FilterState) -> FilterState:
+    """The filter states of batch one as one batch (what :func:`filter_step` continues from)."""
+    cat = lambda xs: None if xs[0] is None else torch.cat(xs)  # noqa: E731
+    return FilterState(cat([s.mean for s in states]), cat([s.cov for s in states]),
+                       cat([s.h for s in states]), cat([s.a for s in states]))

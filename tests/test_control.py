@@ -705,7 +705,8 @@ def test_a_torque_limit_the_model_was_not_trained_with_is_rejected(checkpoint, t
 def test_mirror_policy_is_equivariant_and_plans_in_the_view_the_model_explains_better(task):
     """--mirror: fed the mirrored frames, the policy applies exactly the negated controls (each
     view's filter sees what the other view's saw before); it plans in the view whose last 4
-    log-likelihood terms (eq. 9, from model.filter on the whole prefix) sum higher; it is
+    log-likelihood terms sum higher, each frame k's predicted open loop from frame k - 3 (one
+    step before frame 3; both from model.filter on the whole prefix, alpha 0 between); it is
     refused for a task that is not mirror-symmetric and together with offset_free."""
     from lgssm_ppl.mcap_log import PLAN_TOPIC
 
@@ -737,16 +738,28 @@ def test_mirror_policy_is_equivariant_and_plans_in_the_view_the_model_explains_b
     x = torch.as_tensor(np.stack(frames))
     u = torch.as_tensor(runs[0][0][:-1, None, :].astype(np.float32)).squeeze(1)[None]
 
-    def log_marginal(view, n):
+    def log_marginal(view, n, skip=()):
         if n <= 0:
             return 0.0
         xs = x[:n].flip(-1) if view < 0 else x[:n]
+        alpha = torch.ones(1, n)
+        alpha[0, list(skip)] = 0.0  # alpha = 0: the frame's term is 0, the state only predicted
         with torch.no_grad():
             a = model.encode(xs)[0]
-            return float(model.filter(a[None], view * u[:, :n - 1]).log_marginal[0])
+            return float(model.filter(a[None], view * u[:, :n - 1], alpha).log_marginal[0])
 
+    def open_loop(view, j, m=MPCPolicy.mirror_lookahead):
+        # frame j's log-likelihood predicted from the filter at frame j - m
+        return log_marginal(view, j + 1, range(j - m + 1, j)) - log_marginal(view, j - m + 1)
+
+    m = MPCPolicy.mirror_lookahead
+    assert m == 3
     for k in range(1, len(frames)):
-        recent = {v: log_marginal(v, k + 1) - log_marginal(v, k + 1 - 4) for v in (1.0, -1.0)}
+        if k < m:  # the one-step terms of the last 4 frames
+            recent = {v: log_marginal(v, k + 1) - log_marginal(v, k + 1 - 4) for v in (1.0, -1.0)}
+        else:
+            recent = {v: sum(open_loop(v, j) for j in range(max(m, k - 3), k + 1))
+                      for v in (1.0, -1.0)}
         assert runs[0][1][k - 1] == (1.0 if recent[1.0] >= recent[-1.0] else -1.0), k
 
     ur10 = TASKS.create("ur10", image_size=SMOKE.model.image_size)
