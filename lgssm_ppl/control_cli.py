@@ -267,7 +267,8 @@ def add_cli(subparsers) -> None:
     p.add_argument("--mirror", action=argparse.BooleanOptionalAction, default=None,
                    help="mirror-symmetric tasks (the pendulum): also filter the frames flipped "
                         "left-right with negated controls, and plan in whichever view the model "
-                        "explains better (log-likelihood of the last 4 frames); a plan made in "
+                        "explains better (the last 4 frames' log-likelihood, each predicted "
+                        "open loop from 3 frames before); a plan made in "
                         "the mirrored view is applied negated (default: on for "
                         "pendulum_balance and its occlusion experiment, off elsewhere; "
                         "--no-mirror plans on the frames as seen)")
