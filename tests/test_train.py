@@ -324,15 +324,19 @@ def test_init_fine_tunes_from_a_checkpoints_weights(straight, tmp_path):
     saved = read_checkpoint(tmp_path / "cosine" / "checkpoint.pt")
     assert saved["optimizer"]["param_groups"][0]["lr"] == pytest.approx(logged[-1])
     # a second fine-tune from the first: two stages before it
-    twice = train_model(CONFIG.override("train.max_steps=2"), straight["data"], tmp_path / "twice",
+    # (how filter_images re-linearises is not the model: --init takes other settings of it)
+    twice = train_model(CONFIG.override("train.max_steps=2", "model.relinearize_passes=3"),
+                        straight["data"], tmp_path / "twice",
                         progress=False, init_from=tmp_path / "tuned" / "checkpoint.pt")
     state = read_checkpoint(tmp_path / "twice" / "checkpoint.pt")
+    assert state["config"]["model"]["relinearize_passes"] == 3
     assert twice["step"] == 2 and [s["step"] for s in state["fine_tuned_from"]] == [
         CONFIG.train.max_steps, 1]
     assert state["steps_total"] == CONFIG.train.max_steps + 1 + 2
     # resumed, a fine-tune keeps its lineage and counts on
-    train_model(CONFIG.override("train.max_steps=3"), straight["data"], tmp_path / "twice",
-                resume=True, progress=False)
+    train_model(CONFIG.override("train.max_steps=3", "model.relinearize_passes=3",
+                                "model.relinearize_damping=0.25"), straight["data"],
+                tmp_path / "twice", resume=True, progress=False)
     resumed = read_checkpoint(tmp_path / "twice" / "checkpoint.pt")
     assert resumed["fine_tuned_from"] == state["fine_tuned_from"]
     assert resumed["steps_total"] == CONFIG.train.max_steps + 1 + 3
