@@ -86,6 +86,11 @@ def test_the_shipped_pendulum_model_predicts_the_angle(tmp_path):
     model, meta = load_checkpoint("pendulum")
     assert meta.get("steps_total", meta["step"]) >= 20_000 and meta["L_train"] > 0
     assert model.novelty_calibration.innovation
+    # its robust pipeline: the damped re-linearisation run to convergence (set in round twelve,
+    # weights unchanged, the edit recorded)
+    c = model.config
+    assert (c.relinearize_passes, c.relinearize_damping, c.relinearize_tol) == (20, 0.5, 1e-3)
+    assert meta["config_changes"][-1]["weights"] == "unchanged"
     size = model.config.image_size
     task = PendulumTask(image_size=size)
     try:  # the probe's bank: one frame per degree, rendered directly
