@@ -106,10 +106,13 @@ def demo_config(settings: DemoSettings, name: str = "demo"):
         "model.encoder=mlp", "model.decoder=mlp",
         "model.num_bases=8", "model.rnn_hidden=32",
         "model.conv_bf16=false",
-        # R = 0.1 I, not 1.0: the encoder reads the angle to ~0.08 rad, but with R = I the filter
+        # R = 0.05 I, not 1.0: the encoder reads the angle to ~0.08 rad, but with R = I the filter
         # took each frame as ~0.15 rad noisy, so 4 frames gave the velocity to ~0.95 rad/s and the
-        # predicted angle was off by 0.52 rad at step 10; with 0.1, 0.28 rad (same 3000 steps)
-        "model.R_init=0.1",
+        # predicted angle was off by 0.52 rad at step 10; with 0.1, 0.28 rad (same 3000 steps).
+        # Round twelve, two held-out sets of 48 (--seed 0 and 48): R = 0.2 / 0.1 / 0.05 gave
+        # 69 / 69 / 79 % and - / 69 / 85 % of frames within 0.2 rad at step 10, step-20 error
+        # 0.38 / 0.47 / 0.33 and - / 0.53 / 0.38 rad, blow-ups 4 / 3 / 0 and - / 0 / 0
+        "model.R_init=0.05",
         # cross-entropy keeps a gradient of (x - x_hat) on the few pole pixels; the summed squared
         # error's sigmoid gradient vanished and the decoder settled on the average frame
         "model.likelihood=bernoulli",
