@@ -392,28 +392,27 @@ class MPCPolicy:
         for view, term in enumerate(one_step):
             self._evidence_1[view] = (self._evidence_1[view] + [term])[-self.mirror_window:]
         if m <= 0:
-            terms = one_step
-        else:
-            # both views as a batch of two: (filter state, a_k, u_{k-1}, weight) of the last m + 1
-            self._recent = (self._recent + [(_stack_states(self._state, self._state_m),
-                                             torch.cat([a_seen, a]),
-                                             None if u_prev is None else torch.cat([self._u_prev, u_prev]),
-                                             torch.cat([weight_seen, weight]))])[-(m + 1):]
-            if k < m:
-                return
-            # frame k's log-likelihood, predicted open loop from the filter at frame k - m
-            s = self._recent[0][0]
-            for j, (_, a_j, u_j, w_j) in enumerate(self._recent[1:], 1):
-                s = filter_step(self.model.dynamics, s, a_j, u_j,
-                                w_j if j == m else torch.zeros_like(w_j))
-            terms = s.log_lik.tolist()
+            return  # the view is chosen on the one-step terms alone
+        # both views as a batch of two: (filter state, a_k, u_{k-1}, weight) of the last m + 1
+        self._recent = (self._recent + [(_stack_states(self._state, self._state_m),
+                                         torch.cat([a_seen, a]),
+                                         None if u_prev is None else torch.cat([self._u_prev, u_prev]),
+                                         torch.cat([weight_seen, weight]))])[-(m + 1):]
+        if k < m:
+            return
+        # frame k's log-likelihood, predicted open loop from the filter at frame k - m
+        s = self._recent[0][0]
+        for j, (_, a_j, u_j, w_j) in enumerate(self._recent[1:], 1):
+            s = filter_step(self.model.dynamics, s, a_j, u_j,
+                            w_j if j == m else torch.zeros_like(w_j))
+        terms = s.log_lik.tolist()
         for view, term in enumerate(terms):
             self._evidence[view] = (self._evidence[view] + [term])[-self.mirror_window:]
 
     def _choose_view(self) -> float:
         """``mirror``: +1 to plan on the frames as seen, -1 on their mirror image, whichever
         the model explains better over the recent frames; the warm start follows the view."""
-        # before frame mirror_lookahead there are only the one-step terms
+        # the open-loop terms from frame mirror_lookahead on (none with 0), the one-step before
         evidence = self._evidence if self._evidence[0] else self._evidence_1
         gap = sum(evidence[0]) - sum(evidence[1])  # > 0: the frames as seen
         if self._plan_u is not None and abs(gap) <= self.mirror_margin:

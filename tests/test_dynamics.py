@@ -223,6 +223,26 @@ def _filterpy_means(A, B, C, Q, R, init_mean, init_cov, a, u, alpha):
     return np.stack(means)
 
 
+def _assert_matrices_read(dyn, post, points, a, u, **tol):
+    """``post``'s matrices are ``dyn.step`` on ``points``, frame by frame; the last GRU state."""
+    with torch.no_grad():
+        C, h = dyn.initial(points.shape[:1])
+        for k in range(points.shape[1] - 1):
+            A, B, C, h = dyn.step(points[:, k], a[:, k], u[:, k], h)
+            torch.testing.assert_close(post.A[:, k], A, **tol)
+            torch.testing.assert_close(post.C[:, k + 1], C, **tol)
+    return h
+
+
+def _assert_filterpy(dyn, post, a, u, alpha):
+    """With the matrices it chose, ``post`` is filterpy's filter, sequence by sequence."""
+    for b in range(a.shape[0]):
+        ref = _filterpy_means(post.A[b].numpy(), post.B[b].numpy(), post.C[b].numpy(),
+                              dyn.Q.detach().numpy(), dyn.R.detach().numpy(), dyn.init_mean.numpy(),
+                              dyn.init_cov.numpy(), a[b].numpy(), u[b].numpy(), alpha[b].numpy())
+        torch.testing.assert_close(post.means[b], torch.from_numpy(ref))
+
+
 def test_relinearized_filter_is_a_kalman_filter_on_the_smoothed_points():
     """One pass: the dynamics network reads alpha * filtered + (1 - alpha) * smoothed means of
     the plain filter; with the matrices it then gives, the result is filterpy's filter."""
@@ -239,19 +259,10 @@ def test_relinearized_filter_is_a_kalman_filter_on_the_smoothed_points():
         lin = w * plain.means + (1 - w) * sm.means
         post = filter_relinearized(dyn, a, u, alpha, passes=1)
     # the matrices are step() on the blended points, frame by frame
-    with torch.no_grad():
-        C, h = dyn.initial((2,))
-        for k in range(5):
-            A, B, C, h = dyn.step(lin[:, k], a[:, k], u[:, k], h)
-            torch.testing.assert_close(post.A[:, k], A)
-            torch.testing.assert_close(post.C[:, k + 1], C)
+    h = _assert_matrices_read(dyn, post, lin, a, u)
     torch.testing.assert_close(post.state.h, h)
     torch.testing.assert_close(post.alpha, alpha)
-    for b in range(2):
-        ref = _filterpy_means(post.A[b].numpy(), post.B[b].numpy(), post.C[b].numpy(),
-                              dyn.Q.detach().numpy(), dyn.R.detach().numpy(), dyn.init_mean.numpy(),
-                              dyn.init_cov.numpy(), a[b].numpy(), u[b].numpy(), alpha[b].numpy())
-        torch.testing.assert_close(post.means[b], torch.from_numpy(ref))
+    _assert_filterpy(dyn, post, a, u, alpha)
     # where a frame was down-weighted the point moved, so the matrices differ from the plain run
     assert not torch.allclose(post.C[0, 2], plain.C[0, 2])
 
@@ -304,17 +315,9 @@ def test_damped_relinearized_filter_converges_to_its_fixed_point():
         sm = smooth_sequential(dyn, post, u)
         w = alpha.unsqueeze(-1)
         blend = w * post.means + (1 - w) * sm.means
-        # the points the converged filter read: its matrices are step() on the blend
-        C, h = dyn.initial((2,))
-        for k in range(5):
-            A, B, C, h = dyn.step(blend[:, k], a[:, k], u[:, k], h)
-            torch.testing.assert_close(post.A[:, k], A, atol=1e-9, rtol=0)
-            torch.testing.assert_close(post.C[:, k + 1], C, atol=1e-9, rtol=0)
-    for b in range(2):
-        ref = _filterpy_means(post.A[b].numpy(), post.B[b].numpy(), post.C[b].numpy(),
-                              dyn.Q.detach().numpy(), dyn.R.detach().numpy(), dyn.init_mean.numpy(),
-                              dyn.init_cov.numpy(), a[b].numpy(), u[b].numpy(), alpha[b].numpy())
-        torch.testing.assert_close(post.means[b], torch.from_numpy(ref))
+    # the points the converged filter read: its matrices are step() on the blend
+    _assert_matrices_read(dyn, post, blend, a, u, atol=1e-9, rtol=0)
+    _assert_filterpy(dyn, post, a, u, alpha)
     # one undamped pass is not at that point
     one = filter_relinearized(dyn, a, u, alpha, passes=1)
     assert not torch.allclose(one.means, post.means, atol=1e-6)
