@@ -32,7 +32,7 @@ from torch import Tensor
 from lgssm_ppl.control_settings import (COSTS, DEFAULT_COST, DEFAULT_GOAL_FRAMES, DEFAULT_HORIZON,
                                         DEFAULT_MAX_ITERS)
 # FilterState and filter_step are re-exported: control.py was their home
-from lgssm_ppl.dynamics import DynamicsState, FilterState, filter_step
+from lgssm_ppl.dynamics import DynamicsState, FilterState, filter_step, rollout
 from lgssm_ppl.mcap_log import ALPHA_TOPIC, LATENT_TOPIC, PLAN_TOPIC
 from lgssm_ppl.mpc import (LatentMPC, MeasurementCost, MeasurementGoal, MPCConfig, MPCSolveError,
                            OffsetEstimator)
@@ -109,7 +109,15 @@ class MPCPolicy:
             far worse than its mirror image, and predicts it wrongly. Scored open loop over 3
             frames, the first plan picks the view that predicts fast approaches well in 93 % of
             97 balance starts, against 57 % for the one-step terms (which a wrong model's own
-            filter corrects frame by frame). Not with ``offset_free``.
+            filter corrects frame by frame). Then a check of where each view's model is
+            going: both views are predicted ``mirror_manifold_horizon`` (10) frames ahead at
+            zero control, and the chosen view is left for the other when its predicted frames,
+            decoded, are frames the autoencoder reproduces ``mirror_manifold_ratio`` (4) times
+            worse than the other view's and ``mirror_manifold_floor`` (10) times worse than
+            the training frames (``L_train``; the largest reconstruction error ``L`` of
+            eq. 13 over the horizon, the score alpha reads on a seen frame): a latent that
+            leaves the frames the model knows decodes to a ghost of a pole. Each plan logs
+            both views' errors (``view_rec``). Not with ``offset_free``.
 
     Call :meth:`set_goal` before the first episode (the goal latent stays until set again).
 
@@ -134,6 +142,16 @@ class MPCPolicy:
     # of frame k predicted open loop from the filter at frame k - m (frames k >= m; the one-step
     # terms before). 3 against 0 on 400 balance starts: 9 against 13 fell
     mirror_lookahead = 3
+    # ``mirror``: the chosen view is left for the other when its zero-control prediction over
+    # the next ``mirror_manifold_horizon`` frames decodes to frames the autoencoder reproduces
+    # more than ``mirror_manifold_ratio`` times worse (largest eq.-13 error L); 0 turns it
+    # off. On 600 balance starts (seeds 0-599) with the shipped model: 10 against 15 fell
+    mirror_manifold_ratio = 4.0
+    mirror_manifold_horizon = 10
+    # ... and only when that error is also above this many times the training frames' mean
+    # reconstruction error (the checkpoint's L_train, alpha's calibration; none without it):
+    # near upright both views' predictions of a falling pole differ by 4x in half the plans
+    mirror_manifold_floor = 10.0
 
     def __init__(self, model, L_train: Optional[float], mpc_config: MPCConfig,
                  use_alpha: bool = True, history: int = 1, cost: str = DEFAULT_COST,
@@ -194,6 +212,7 @@ class MPCPolicy:
         # ``mirror_lookahead``: both views' last filter states, measurements, controls, weights
         self._recent: list[tuple] = []
         self._view = 1.0  # +1: the frames as seen; -1: their mirror image (controls negated)
+        self._view_rec: Optional[list] = None  # the last manifold check's errors (logged)
 
     # ------------------------------------------------------------------ inputs
 
@@ -317,6 +336,7 @@ class MPCPolicy:
         self._evidence_1 = [[], []]
         self._recent = []
         self._view = 1.0
+        self._view_rec = None
 
     @torch.inference_mode()
     def act(self, k: int, image_seen: np.ndarray, clean_image: np.ndarray
@@ -409,9 +429,21 @@ class MPCPolicy:
         for view, term in enumerate(terms):
             self._evidence[view] = (self._evidence[view] + [term])[-self.mirror_window:]
 
+    def _predicted_reconstruction(self) -> Tensor:
+        """``mirror``: ``(2,)``, each view's largest reconstruction error ``L`` (eq. 13) of
+        its frames predicted ``mirror_manifold_horizon`` frames ahead at zero control from its
+        filter (the frames as seen first), as one batch of two."""
+        s = _stack_states(self._state, self._state_m)
+        u = s.mean.new_zeros(2, self.mirror_manifold_horizon, self.model.config.u_dim)
+        r = rollout(self.model.dynamics, s.mean, None, DynamicsState(s.h, s.a), u)
+        frames = self.model.decode(r.a_means)  # (2, H, C, h, w)
+        return self.model.reconstruction_error(frames).amax(-1)
+
     def _choose_view(self) -> float:
         """``mirror``: +1 to plan on the frames as seen, -1 on their mirror image, whichever
-        the model explains better over the recent frames; the warm start follows the view."""
+        the model explains better over the recent frames, unless the chosen view's model is
+        heading off the frames it knows (``mirror_manifold_ratio``); the warm start follows
+        the view."""
         # the open-loop terms from frame mirror_lookahead on (none with 0), the one-step before
         evidence = self._evidence if self._evidence[0] else self._evidence_1
         gap = sum(evidence[0]) - sum(evidence[1])  # > 0: the frames as seen
@@ -419,6 +451,15 @@ class MPCPolicy:
             view = self._view  # within the margin: keep the view the last plan used
         else:
             view = 1.0 if gap >= 0 else -1.0
+        self._view_rec = None
+        if self.mirror_manifold_ratio > 0:
+            rec = self._predicted_reconstruction()
+            self._view_rec = rec.tolist()
+            mine, other = (float(rec[0]), float(rec[1])) if view > 0 else \
+                (float(rec[1]), float(rec[0]))
+            floor = self.mirror_manifold_floor * (self.L_train or 0.0)
+            if mine > self.mirror_manifold_ratio * other and mine > floor:
+                view = -view
         if view != self._view and self._plan_u is not None:
             self._plan_u = -self._plan_u  # the previous plan in the new view's controls
             self._plan_z = None
@@ -475,7 +516,7 @@ class MPCPolicy:
                     "iterations": 0, "reason": "solver_error", "error": str(err),
                     "delta_u": [], "statuses": [], "solver_iters": [],
                     "qp_time_s": 0.0, "linearize_time_s": 0.0, "total_time_s": 0.0,
-                    "offset": logged.tolist(), "view": view}
+                    "offset": logged.tolist(), "view": view, **self._view_payload()}
         self._plan_u, self._plan_z = plan.u, plan.z
         return {"step": k, "u": view * plan.u, "z": plan.z, "cost": plan.cost,
                 "converged": plan.converged, "iterations": plan.iterations,
@@ -483,7 +524,12 @@ class MPCPolicy:
                 "statuses": list(plan.statuses), "solver_iters": list(plan.solver_iters),
                 "qp_time_s": float(sum(plan.solve_times_s)),
                 "linearize_time_s": plan.linearize_time_s, "total_time_s": plan.total_time_s,
-                "offset": logged.tolist(), "view": view}
+                "offset": logged.tolist(), "view": view, **self._view_payload()}
+
+    def _view_payload(self) -> dict:
+        """``mirror`` with the manifold check: ``view_rec``, the two views' predicted
+        reconstruction errors (as seen, mirrored) that the check compared."""
+        return {} if self._view_rec is None else {"view_rec": self._view_rec}
 
 
 def goal_images(task, goal_state: np.ndarray, frames: int = DEFAULT_GOAL_FRAMES) -> np.ndarray:

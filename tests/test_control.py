@@ -702,17 +702,25 @@ def test_a_torque_limit_the_model_was_not_trained_with_is_rejected(checkpoint, t
     assert "not dm-control's pendulum" in capsys.readouterr().err
 
 
-def test_mirror_policy_is_equivariant_and_plans_in_the_view_the_model_explains_better(task):
+@pytest.mark.parametrize("ratio, floor", [
+    (MPCPolicy.mirror_manifold_ratio, MPCPolicy.mirror_manifold_floor), (1.0, 0.0), (0.0, 0.0)])
+def test_mirror_policy_is_equivariant_and_plans_in_the_view_the_model_explains_better(
+        task, ratio, floor):
     """--mirror: fed the mirrored frames, the policy applies exactly the negated controls (each
     view's filter sees what the other view's saw before); it plans in the view whose last 4
     log-likelihood terms sum higher, each frame k's predicted open loop from frame k - 3 (one
-    step before frame 3; both from model.filter on the whole prefix, alpha 0 between); it is
-    refused for a task that is not mirror-symmetric and together with offset_free."""
+    step before frame 3; both from model.filter on the whole prefix, alpha 0 between), unless
+    that view's frames predicted 10 ahead at zero control reconstruct ``ratio`` times worse
+    than the other's and ``floor`` times worse than L_train (largest eq.-13 error; ratio 0: no
+    such check); it is refused for a task that is not mirror-symmetric and together with
+    offset_free."""
     from lgssm_ppl.mcap_log import PLAN_TOPIC
 
     model = _model()
     policies = [_policy(task, model=model, history=2, mirror=True, use_alpha=False)
                 for _ in range(2)]
+    for policy in policies:
+        policy.mirror_manifold_ratio, policy.mirror_manifold_floor = ratio, floor
     rng = np.random.default_rng(0)
     task.reset(state=np.array([0.4, 1.0]))
     frames, pushes = [], rng.uniform(-1.0, 1.0, 9)
@@ -722,14 +730,15 @@ def test_mirror_policy_is_equivariant_and_plans_in_the_view_the_model_explains_b
     runs = []
     for flip, policy in zip((False, True), policies):
         policy.reset(task)
-        us, views = [], []
+        us, views, recs = [], [], []
         for k, f in enumerate(frames):
             x = np.ascontiguousarray(f[..., ::-1]) if flip else f
             u, extra = policy.act(k, x, x)
             us.append(u)
             if PLAN_TOPIC in extra:
                 views.append(extra[PLAN_TOPIC]["view"])
-        runs.append((np.array(us), views))
+                recs.append(extra[PLAN_TOPIC].get("view_rec"))
+        runs.append((np.array(us), views, recs))
     np.testing.assert_array_equal(runs[1][0], -runs[0][0])
     assert runs[1][1] == [-v for v in runs[0][1]] and len(runs[0][1]) == len(frames) - 1
     assert set(runs[0][1]) == {1.0, -1.0}  # this sequence switches view: the warm start follows
@@ -752,15 +761,36 @@ def test_mirror_policy_is_equivariant_and_plans_in_the_view_the_model_explains_b
         # frame j's log-likelihood predicted from the filter at frame j - m
         return log_marginal(view, j + 1, range(j - m + 1, j)) - log_marginal(view, j - m + 1)
 
+    def predicted_reconstruction(view, n, horizon=MPCPolicy.mirror_manifold_horizon):
+        # the largest reconstruction error of the frames predicted at zero control after frame n-1
+        xs = x[:n].flip(-1) if view < 0 else x[:n]
+        with torch.no_grad():
+            post = model.filter(model.encode(xs)[0][None], view * u[:, :n - 1])
+            images = model.predict(post, torch.zeros(1, horizon, 1)).images
+            return float(model.reconstruction_error(images).max())
+
     m = MPCPolicy.mirror_lookahead
     assert m == 3
+    checked = 0
     for k in range(1, len(frames)):
         if k < m:  # the one-step terms of the last 4 frames
             recent = {v: log_marginal(v, k + 1) - log_marginal(v, k + 1 - 4) for v in (1.0, -1.0)}
         else:
             recent = {v: sum(open_loop(v, j) for j in range(max(m, k - 3), k + 1))
                       for v in (1.0, -1.0)}
-        assert runs[0][1][k - 1] == (1.0 if recent[1.0] >= recent[-1.0] else -1.0), k
+        view = 1.0 if recent[1.0] >= recent[-1.0] else -1.0
+        rec = runs[0][2][k - 1]
+        if ratio:
+            want = [predicted_reconstruction(v, k + 1) for v in (1.0, -1.0)]
+            np.testing.assert_allclose(rec, want, rtol=1e-4)
+            mine, other = (want[0], want[1]) if view > 0 else (want[1], want[0])
+            if mine > ratio * other and mine > floor * L_TRAIN:
+                view, checked = -view, checked + 1
+        else:
+            assert rec is None  # no check, nothing logged
+        assert runs[0][1][k - 1] == view, k
+    if (ratio, floor) == (1.0, 0.0):  # strict enough to decide some plans of this sequence
+        assert checked > 0
 
     ur10 = TASKS.create("ur10", image_size=SMOKE.model.image_size)
     try:
