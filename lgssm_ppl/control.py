@@ -145,12 +145,14 @@ class MPCPolicy:
     # ``mirror``: the chosen view is left for the other when its zero-control prediction over
     # the next ``mirror_manifold_horizon`` frames decodes to frames the autoencoder reproduces
     # more than ``mirror_manifold_ratio`` times worse (largest eq.-13 error L); 0 turns it
-    # off. On 600 balance starts (seeds 0-599) with the shipped model: 10 against 15 fell
+    # off. On 600 balance starts (seeds 0-599) with the shipped model: 9 against 15 fell
+    # (paired: 6 saved, none lost)
     mirror_manifold_ratio = 4.0
     mirror_manifold_horizon = 10
     # ... and only when that error is also above this many times the training frames' mean
     # reconstruction error (the checkpoint's L_train, alpha's calibration; none without it):
-    # near upright both views' predictions of a falling pole differ by 4x in half the plans
+    # near upright both views' predictions of a falling pole differ by 4x in half the plans,
+    # and without the floor the views swapped twice as often (10 fell; 19.5 ms a step)
     mirror_manifold_floor = 10.0
 
     def __init__(self, model, L_train: Optional[float], mpc_config: MPCConfig,
