@@ -326,6 +326,8 @@ class MPCPolicy:
                 "would be clipped; build the config with mpc_config_for(task)")
         if self.z_goal is None:
             raise ValueError("MPCPolicy has no goal: call set_goal(goal images) first")
+        if self.mirror:
+            self._check_manifold_settings()
         self.mpc.reset()
         if self.offset is not None:
             self.offset.reset()
@@ -430,6 +432,20 @@ class MPCPolicy:
         terms = s.log_lik.tolist()
         for view, term in enumerate(terms):
             self._evidence[view] = (self._evidence[view] + [term])[-self.mirror_window:]
+
+    def _check_manifold_settings(self) -> None:
+        """A clear error for a manifold check set to something it cannot use."""
+        for name in ("mirror_manifold_ratio", "mirror_manifold_floor"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) \
+                    or not np.isfinite(v) or v < 0:
+                raise ValueError(f"MPCPolicy.{name}: expected a finite number >= 0 (0 turns "
+                                 f"{'the check' if name.endswith('ratio') else 'the floor'} "
+                                 f"off), got {v!r}")
+        h = self.mirror_manifold_horizon
+        if isinstance(h, bool) or not isinstance(h, (int, np.integer)) or h < 1:
+            raise ValueError(f"MPCPolicy.mirror_manifold_horizon: expected an integer >= 1 "
+                             f"(frames predicted for the check), got {h!r}")
 
     def _predicted_reconstruction(self) -> Tensor:
         """``mirror``: ``(2,)``, each view's largest reconstruction error ``L`` (eq. 13) of

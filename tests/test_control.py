@@ -804,6 +804,19 @@ def test_mirror_policy_is_equivariant_and_plans_in_the_view_the_model_explains_b
         MPCPolicy(model, L_TRAIN, mpc_config_for(task), mirror=True, offset_free=0.5)
 
 
+@pytest.mark.parametrize("name, value, match", [
+    ("mirror_manifold_ratio", -1.0, "mirror_manifold_ratio: expected a finite number >= 0"),
+    ("mirror_manifold_floor", float("nan"), "mirror_manifold_floor: expected a finite number"),
+    ("mirror_manifold_ratio", "4", "mirror_manifold_ratio: expected a finite number"),
+    ("mirror_manifold_horizon", 0, "mirror_manifold_horizon: expected an integer >= 1"),
+    ("mirror_manifold_horizon", 2.5, "mirror_manifold_horizon: expected an integer >= 1")])
+def test_mirror_manifold_settings_that_cannot_work_are_refused(task, name, value, match):
+    policy = _policy(task, history=2, mirror=True, use_alpha=False)
+    setattr(policy, name, value)
+    with pytest.raises(ValueError, match=match):
+        policy.reset(task)
+
+
 def test_cli_mirror_logs_the_view_and_applies_what_it_logs(checkpoint, tmp_path):
     """``lgssm control``: on pendulum_balance the mirror policy is the default (``--no-mirror``
     turns it off, ``offset_free`` too; the swing-up's default is off, ``--mirror`` turns it on);
