@@ -81,6 +81,17 @@ def _mirror_for(task, mirror: Optional[bool], offset_free: float = 0.0) -> bool:
     return bool(mirror)
 
 
+def _window_for(task, filter_window: Optional[int]) -> Optional[int]:
+    """``filter_window``, or when it is None the task's ``control_filter_window`` default; 0
+    is every frame (``MPCPolicy(filter_window=None)``)."""
+    if filter_window is None:
+        filter_window = getattr(task, "control_filter_window", None)
+    if filter_window is not None and not isinstance(filter_window, bool) and \
+            isinstance(filter_window, (int, np.integer)) and filter_window == 0:
+        return None
+    return filter_window
+
+
 def _checkpoint_task(meta: dict) -> Optional[str]:
     """The task a checkpoint's run config collected its data from (``meta["config"]`` is a
     :class:`lgssm_ppl.config.RunConfig`)."""
@@ -115,6 +126,7 @@ def _episode_metadata(policy: MPCPolicy, ckpt_hash: str, ckpt_path: str, goal: n
         "history": policy.history,
         "cost": policy.cost,
         "mirror": policy.mirror,
+        "filter_window": policy.filter_window,
         "goal_state": goal.tolist(),
         "goal_frames": int(goal_frames),
         "z_goal": policy.z_goal.tolist(),
@@ -163,7 +175,8 @@ def run_control(ckpt: str | os.PathLike, task_name: str, out_dir: str | os.PathL
                 history: Optional[int] = None, cost: Optional[str] = None,
                 goal_frames: int = DEFAULT_GOAL_FRAMES, mpc_overrides: Optional[dict] = None,
                 task_options: Optional[dict] = None, progress: bool = True,
-                offset_free: float = 0.0, mirror: Optional[bool] = None) -> list[dict]:
+                offset_free: float = 0.0, mirror: Optional[bool] = None,
+                filter_window: Optional[int] = None) -> list[dict]:
     """Closed-loop episodes logged to ``out_dir/control/episode_NNNNN.mcap``.
 
     Episode ``i`` has seed ``seed + i`` (corruption schedule; random start for tasks without
@@ -175,6 +188,9 @@ def run_control(ckpt: str | os.PathLike, task_name: str, out_dir: str | os.PathL
     ``mirror``: plan in the frames' view or their mirror image's, whichever the model explains
     better (:class:`~lgssm_ppl.control.MPCPolicy`; mirror-symmetric tasks only); default the
     task's ``control_mirror`` (``pendulum_balance``: on).
+    ``filter_window``: plan from the filter over the last ``W`` frames
+    (:class:`~lgssm_ppl.control.MPCPolicy`); default the task's ``control_filter_window``
+    (``pendulum_swingup``: 20; others every frame); 0 is every frame.
 
     Balance episodes (an upright pendulum goal) also get ``OUT/balance.png``, every episode's
     angle against time; swing-up episodes ``OUT/swingup.png``, their distance from upright. ``OUT/prediction_strip.png`` shows the first episode as the model
@@ -205,7 +221,8 @@ def run_control(ckpt: str | os.PathLike, task_name: str, out_dir: str | os.PathL
         mirror = _mirror_for(task, mirror, offset_free)
         policy = MPCPolicy(model, L_train, mpc_config_for(task, **(mpc_overrides or {})),
                            use_alpha=use_alpha, history=history, cost=cost,
-                           offset_free=offset_free, mirror=mirror)
+                           offset_free=offset_free, mirror=mirror,
+                           filter_window=_window_for(task, filter_window))
         recorder = _Recorder(policy)
         out = os.path.join(os.fspath(out_dir), "control")
         rows = []
@@ -310,7 +327,8 @@ def run_control_experiment(ckpt: str | os.PathLike, task: str = "ur10",
                            mpc_overrides: Optional[dict] = None, progress: bool = True,
                            offset_free: float = 0.0, n_trials: int = 10,
                            task_options: Optional[dict] = None,
-                           mirror: Optional[bool] = None) -> list[dict]:
+                           mirror: Optional[bool] = None,
+                           filter_window: Optional[int] = None) -> list[dict]:
     """The ablation of section IV-B: every trial x occlusion class x repeat, with and without
     alpha, under the same seed (so the same corruption schedule and rectangles).
 
@@ -332,6 +350,8 @@ def run_control_experiment(ckpt: str | os.PathLike, task: str = "ur10",
         mirror: both controllers (with and without alpha) choose between the frames' view and
             their mirror image's (:class:`~lgssm_ppl.control.MPCPolicy`); default the task's
             ``control_mirror``.
+        filter_window: both controllers plan from the filter over the last ``W`` frames;
+            default the task's ``control_filter_window``, 0 every frame.
 
     Returns:
         one row per run: ``trial, N_o, D, repeat, seed, use_alpha, cost, final_error, path, ...``.
@@ -372,9 +392,11 @@ def run_control_experiment(ckpt: str | os.PathLike, task: str = "ur10",
         config = mpc_config_for(env, **(mpc_overrides or {}))
         cost = getattr(env, "control_cost", DEFAULT_COST) if cost is None else cost
         mirror = _mirror_for(env, mirror, offset_free)
+        window = _window_for(env, filter_window)
         recorders = {flag: _Recorder(MPCPolicy(model, L_train, config, use_alpha=flag,
                                                history=history, cost=cost,
-                                               offset_free=offset_free, mirror=mirror))
+                                               offset_free=offset_free, mirror=mirror,
+                                               filter_window=window))
                      for flag in (True, False)}
         jobs = [(t, c, r) for t in range(len(trials)) for c in range(len(occlusion_classes))
                 for r in range(repeats)]

@@ -118,6 +118,17 @@ class MPCPolicy:
             eq. 13 over the horizon, the score alpha reads on a seen frame): a latent that
             leaves the frames the model knows decodes to a ghost of a pole. Each plan logs
             both views' errors (``view_rec``). Not with ``offset_free``.
+        filter_window: ``None`` (default) plans from the filter over every frame of the
+            episode, as the paper does. ``W >= 1`` plans from the filter re-run over the last
+            ``W`` frames only (their measurements, the weights the online filter gave them,
+            the controls between them), from the model's initial prior. A model is trained on
+            windows of ``train.window`` frames (24 for the pendulum's recipe), and its
+            recurrent dynamics state drifts off what it learned over longer runs: on the
+            shipped pendulum model's swing-up logs (165 frames within 0.6 rad of upright),
+            the 10-step predicted angle was off by 0.63 rad (median over the steps)
+            filtering every frame, 0.16 over the last 16-24 frames and 0.55 over the last 32.
+            The online filter still runs on every frame (alpha's gate, ``/latent``, the mirror
+            policy's evidence); with ``mirror`` both views' plans start from their window.
 
     Call :meth:`set_goal` before the first episode (the goal latent stays until set again).
 
@@ -157,8 +168,14 @@ class MPCPolicy:
 
     def __init__(self, model, L_train: Optional[float], mpc_config: MPCConfig,
                  use_alpha: bool = True, history: int = 1, cost: str = DEFAULT_COST,
-                 offset_free: float = 0.0, mirror: bool = False):
+                 offset_free: float = 0.0, mirror: bool = False,
+                 filter_window: Optional[int] = None):
         c = model.config
+        if filter_window is not None and (
+                isinstance(filter_window, bool) or not isinstance(filter_window, (int, np.integer))
+                or filter_window < 1):
+            raise ValueError(f"filter_window: expected None (every frame) or an integer >= 1 "
+                             f"(frames the plan's filter is re-run over), got {filter_window!r}")
         if not isinstance(mirror, bool):
             raise ValueError(f"mirror: expected true or false, got {mirror!r}")
         if mirror and offset_free:
@@ -215,6 +232,10 @@ class MPCPolicy:
         self._recent: list[tuple] = []
         self._view = 1.0  # +1: the frames as seen; -1: their mirror image (controls negated)
         self._view_rec: Optional[list] = None  # the last manifold check's errors (logged)
+        self._planning: tuple = (None, None)  # the filter states the current plan starts from
+        self.filter_window = None if filter_window is None else int(filter_window)
+        # ``filter_window``: per view, the last frames' (a_k, weight used, u_{k-1})
+        self._window: list[list[tuple]] = [[], []]
 
     # ------------------------------------------------------------------ inputs
 
@@ -341,6 +362,7 @@ class MPCPolicy:
         self._recent = []
         self._view = 1.0
         self._view_rec = None
+        self._window = [[], []]
 
     @torch.inference_mode()
     def act(self, k: int, image_seen: np.ndarray, clean_image: np.ndarray
@@ -368,6 +390,7 @@ class MPCPolicy:
                                   self._u_prev, weight, alpha_fn=gate if self._gate else None)
         if used:
             weight = used[0].reshape(weight.shape)
+        self._remember(0, a, weight, self._u_prev)
         if self.mirror:
             self._filter_mirror(k, x, a, weight)
         if self.offset is not None and self._state.pred_mean is not None:
@@ -411,6 +434,7 @@ class MPCPolicy:
                                     u_prev, weight, alpha_fn=gate if self._gate_m else None)
         if used:
             weight = used[0].reshape(weight.shape)
+        self._remember(1, a, weight, u_prev)
         m = self.mirror_lookahead
         one_step = [float(self._state.log_lik[0]), float(self._state_m.log_lik[0])]
         for view, term in enumerate(one_step):
@@ -433,6 +457,28 @@ class MPCPolicy:
         for view, term in enumerate(terms):
             self._evidence[view] = (self._evidence[view] + [term])[-self.mirror_window:]
 
+    def _remember(self, view: int, a: Tensor, weight: Tensor, u_prev: Optional[Tensor]) -> None:
+        """``filter_window``: keep frame ``k``'s measurement, weight and the control before it
+        for view 0 (as seen) or 1 (mirrored)."""
+        if self.filter_window is not None:
+            self._window[view] = (self._window[view] + [(a, weight, u_prev)])[-self.filter_window:]
+
+    def _windowed_state(self, view: int) -> FilterState:
+        """``filter_window``: the filter re-run over the remembered frames of ``view``, from the
+        initial prior (the first frame's control is not used), with the weights the online
+        filter gave them."""
+        s = None
+        for a, weight, u_prev in self._window[view]:
+            s = filter_step(self.model.dynamics, s, a, None if s is None else u_prev, weight)
+        return s
+
+    def _plan_states(self) -> tuple[FilterState, Optional[FilterState]]:
+        """The filter states plans start from: (as seen, mirrored or ``None``)."""
+        if self.filter_window is None:
+            return self._state, self._state_m
+        return (self._windowed_state(0),
+                self._windowed_state(1) if self.mirror else None)
+
     def _check_manifold_settings(self) -> None:
         """A clear error for a manifold check set to something it cannot use."""
         for name in ("mirror_manifold_ratio", "mirror_manifold_floor"):
@@ -451,7 +497,7 @@ class MPCPolicy:
         """``mirror``: ``(2,)``, each view's largest reconstruction error ``L`` (eq. 13) of
         its frames predicted ``mirror_manifold_horizon`` frames ahead at zero control from its
         filter (the frames as seen first), as one batch of two."""
-        s = _stack_states(self._state, self._state_m)
+        s = _stack_states(*self._planning)
         u = s.mean.new_zeros(2, self.mirror_manifold_horizon, self.model.config.u_dim)
         r = rollout(self.model.dynamics, s.mean, None, DynamicsState(s.h, s.a), u)
         frames = self.model.decode(r.a_means)  # (2, H, C, h, w)
@@ -486,8 +532,9 @@ class MPCPolicy:
 
     def _plan(self, k: int) -> dict:
         """Plan eq. 14 from the current filtered mean; the ``/mpc/plan`` payload."""
+        self._planning = self._plan_states()
         view = self._choose_view() if self.mirror else 1.0
-        s = self._state if view > 0 else self._state_m
+        s = self._planning[0] if view > 0 else self._planning[1]
         z0 = s.mean[0].double().numpy()
         state = DynamicsState(s.h, s.a)
         dtype = self._dtype

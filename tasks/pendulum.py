@@ -55,6 +55,11 @@ class PendulumTask(Task):
         upright_share: share of random starts drawn near upright inside the recoverable set
             (:meth:`balance_start`) instead of uniformly; e.g. ``lgssm collect pendulum
             --option upright_share=0.5`` for data that covers balancing.
+        swing_share: share of random starts drawn with about the energy of the pole at rest
+            upright (:meth:`swing_start`): a pole that passes upright at up to ~3 rad/s or turns
+            back within ~1.2 rad of it, the swing-up's approach, which uniform starts with
+            speeds up to 3 rad/s rarely show (their energy is far below upright's). With
+            ``upright_share`` the two shares are drawn from one number and must sum to <= 1.
         torque_limit: the actuator's bound in N m (default: dm-control's 1). ``torque_limit=2``
             reproduces the released code's setting: Gym's pendulum (±2 N m, g = 10, m = l = 1)
             holds ~0.4 rad at rest, twice dm-control's ~0.2, and so does this pendulum at ±2 N m
@@ -95,7 +100,8 @@ class PendulumTask(Task):
     mirror_symmetric = True
 
     def __init__(self, image_size: int = 64, exploration_std: float | None = None,
-                 upright_share: float = 0.0, torque_limit: float | None = None, **options):
+                 upright_share: float = 0.0, torque_limit: float | None = None,
+                 swing_share: float = 0.0, **options):
         if torque_limit is not None and not (
                 isinstance(torque_limit, (int, float, np.integer, np.floating))
                 and not isinstance(torque_limit, bool) and 0.0 < float(torque_limit) <= 10.0):
@@ -105,7 +111,12 @@ class PendulumTask(Task):
         if not 0.0 <= upright_share <= 1.0:
             raise ValueError(f"upright_share must be in [0, 1] (the share of random starts drawn "
                              f"near upright, inside the recoverable set), got {upright_share}")
+        if not (0.0 <= swing_share <= 1.0 and upright_share + swing_share <= 1.0):
+            raise ValueError(f"swing_share must be in [0, 1] and upright_share + swing_share at "
+                             f"most 1 (shares of the random starts), got swing_share="
+                             f"{swing_share} with upright_share={upright_share}")
         self._upright_share = float(upright_share)
+        self._swing_share = float(swing_share)
         super().__init__(image_size, **options)
         from dm_control import suite
 
@@ -151,8 +162,12 @@ class PendulumTask(Task):
             # a share of the starts near upright and slow, which random starts rarely visit (a
             # balancing model needs them); no draw at all with the default 0, so seeds keep
             # their starts
-            if self._upright_share > 0 and rng.uniform() < self._upright_share:
+            share = self._upright_share + self._swing_share
+            draw = rng.uniform() if share > 0 else 1.0
+            if draw < self._upright_share:
                 state = self.balance_start(rng)
+            elif draw < share:
+                state = self.swing_start(rng)
             else:
                 state = np.array([rng.uniform(-np.pi, np.pi),
                                   rng.uniform(-_MAX_INITIAL_SPEED, _MAX_INITIAL_SPEED)])
@@ -260,6 +275,31 @@ class PendulumTask(Task):
         angle = rng.uniform(-max_angle, max_angle)
         s = rng.uniform(-fraction, fraction) * lin["s_max"]
         return np.array([angle, (s - angle) * lin["omega2"] / lin["lam"]])
+
+    def swing_start(self, rng: np.random.Generator, low: float = -0.5, high: float = 0.3,
+                    max_angle: float = 1.3) -> np.ndarray:
+        """A start that approaches upright with about the energy of the pole at rest there,
+        as a swing-up arrives: ``e = theta_d**2 / 2 + omega2 * (cos(theta) - 1)`` (0 at rest
+        upright, ``-2 omega2`` at rest hanging) uniform in ``[low, high] * omega2``, the angle
+        uniform over where that energy can be within ``max_angle`` of upright, the velocity
+        towards upright. The defaults span a pole turning back 1.05 rad off upright to one
+        passing it at ~3.4 rad/s (``omega2 ~ 19.6``); the hinge's damping then takes the
+        energy down over the episode (uniform starts with speeds up to 3 rad/s rarely come
+        near upright at speed)."""
+        omega2 = self.balance_linearisation()["omega2"]
+        if not (-2.0 < low < high and 0.0 < max_angle <= np.pi
+                and low > np.cos(max_angle) - 1.0):
+            raise ValueError(f"swing_start needs -2 < low < high (energies in units of omega2) "
+                             f"and low > cos(max_angle) - 1 (some angle within max_angle must "
+                             f"have that energy), got low={low}, high={high}, "
+                             f"max_angle={max_angle}")
+        e = rng.uniform(low, high) * omega2
+        while True:
+            angle = rng.uniform(-max_angle, max_angle)
+            kinetic = e - omega2 * (np.cos(angle) - 1.0)
+            if kinetic >= 0.0:
+                break
+        return np.array([angle, -np.sign(angle) * np.sqrt(2.0 * kinetic)])
 
     def warnings(self) -> dict[str, int]:
         """MuJoCo warnings raised since the last reset, by name (empty when none)."""

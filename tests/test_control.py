@@ -846,3 +846,64 @@ def test_cli_mirror_logs_the_view_and_applies_what_it_logs(checkpoint, tmp_path)
     assert len(plans) == 8 - 3 and all(p["view"] in (1.0, -1.0) for p in plans)  # lead-in 3
     for p in plans:
         np.testing.assert_allclose(ep.actions[p["step"]], np.asarray(p["u"])[0], atol=1e-6)
+
+
+@pytest.mark.parametrize("mirror", [False, True])
+def test_filter_window_plans_from_the_batch_filter_over_the_last_frames(task, mirror):
+    """``filter_window=W``: every plan starts from ``model.filter`` over the last W frames the
+    policy saw (their encoder means, the weights the online filter used, the controls between
+    them), from the initial prior, in the view it plans in; a window longer than the episode
+    gives the plans of the full filter exactly; the online filter still runs on every frame
+    (``/latent`` is the full filter's)."""
+    from lgssm_ppl.mcap_log import LATENT_TOPIC, PLAN_TOPIC
+
+    model = _model()
+    W = 3
+    rng = np.random.default_rng(1)
+    task.reset(state=np.array([0.4, 1.0]))
+    frames = []
+    for p in rng.uniform(-1.0, 1.0, 8):
+        frames.append(task.observe())
+        task.step(np.array([p]))
+
+    def run(window):
+        policy = _policy(task, model=model, history=2, use_alpha=True, mirror=mirror,
+                         filter_window=window)
+        policy.reset(task)
+        us, plans, latents, alphas = [], [], [], []
+        for k, f in enumerate(frames):
+            u, extra = policy.act(k, f, f)
+            us.append(u)
+            latents.append(extra[LATENT_TOPIC]["mean"])
+            alphas.append(extra[ALPHA_TOPIC]["alpha"])
+            if PLAN_TOPIC in extra:
+                plans.append(extra[PLAN_TOPIC])
+        return np.array(us), plans, np.array(latents), np.array(alphas)
+
+    full, long_window, short = run(None), run(len(frames) + 2), run(W)
+    np.testing.assert_array_equal(long_window[0], full[0])
+    np.testing.assert_array_equal(short[2][:2], full[2][:2])  # the same online filter until
+    # the controls differ
+    assert not np.allclose(short[0], full[0])  # a window of 3 frames plans otherwise
+    x = torch.as_tensor(np.stack(frames))
+    u_applied = torch.as_tensor(short[0].astype(np.float32))
+    for plan in short[1]:
+        k = plan["step"]
+        view = plan["view"]
+        lo = max(0, k - W + 1)
+        xs = x[lo:k + 1].flip(-1) if view < 0 else x[lo:k + 1]
+        with torch.no_grad():
+            a = model.encode(xs)[0]
+            # the weights the online filter used: the logged alpha of the seen view; the
+            # mirrored view's own eq.-13 weights (this model's "paper" novelty has no gate)
+            w = (torch.as_tensor(short[3][lo:k + 1], dtype=torch.float32) if view > 0
+                 else model.alpha(xs, L_TRAIN))
+            post = model.filter(a[None], view * u_applied[None, lo:k], w[None])
+        np.testing.assert_allclose(plan["z"][0], post.means[0, -1].numpy(), rtol=1e-4,
+                                   atol=1e-5)
+
+
+@pytest.mark.parametrize("window", [0, -2, 2.5, True, "20"])
+def test_filter_window_that_cannot_work_is_refused(task, window):
+    with pytest.raises(ValueError, match="filter_window: expected None"):
+        _policy(task, filter_window=window)
