@@ -19,7 +19,9 @@ recorded); the row ``..., torch loops`` times the same checkpoint with the kerne
 (the pendulum's control defaults: horizon 15, 6 initial plans; checkpoint rows only);
 ``--task pendulum_swingup`` its swing-up (the image cost, horizon 60, 22 initial plans). On a
 mirror-symmetric task the row ``checkpoint, alpha, mirror`` times ``lgssm control --mirror`` (a
-second encoder, decoder and filter pass on the flipped frame, in ``filter``). Every row
+second encoder, decoder and filter pass on the flipped frame, in ``filter``). The checkpoint
+rows plan from the task's ``control_filter_window`` (the swing-up's 16 frames, re-filtered in
+``plan``); ``checkpoint, every frame`` is the filter over every frame beside it. Every row
 also gives the share of plans that converged.
 Run: ``python bench/control_step.py [--steps 40] [--repeats 2] [--checkpoint CKPT] [--task T]``.
 """
@@ -93,6 +95,8 @@ def main() -> None:
 
         if getattr(_TASKS.get(args.task), "mirror_symmetric", False):
             configs += [("checkpoint, alpha, mirror", True, "mirror")]
+        if getattr(_TASKS.get(args.task), "control_filter_window", None):
+            configs += [("checkpoint, every frame", True, "full")]
     task = None
     print(f"{args.task}: random-init rows of the UR10 shape Dz={CONFIG.model.z_dim} Da={CONFIG.model.a_dim} "
           f"Du={CONFIG.model.u_dim}, T=9; osqp backend, {args.steps - 3} timed steps x {args.repeats} runs, "
@@ -105,7 +109,7 @@ def main() -> None:
         for label, use_alpha, bf16 in configs:
             torch.manual_seed(0)
             L_train = 100.0
-            if bf16 in (None, "torch", "mirror"):
+            if bf16 in (None, "torch", "mirror", "full"):
                 from lgssm_ppl.checkpoint import load_checkpoint
 
                 model, meta = load_checkpoint(args.checkpoint)
@@ -122,7 +126,9 @@ def main() -> None:
                                mpc_config_for(task, horizon=horizon), use_alpha=use_alpha,
                                history=int(getattr(task, "lead_in_frames", 0)) + 1,
                                cost=getattr(task, "control_cost", DEFAULT_COST),
-                               mirror=bf16 == "mirror")
+                               mirror=bf16 == "mirror",
+                               filter_window=None if bf16 == "full" else
+                               getattr(task, "control_filter_window", None))
             policy.set_goal(goal_images(task, task.goal_state(), 3))
             from lgssm_ppl import native
 

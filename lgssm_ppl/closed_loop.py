@@ -18,7 +18,7 @@ import numpy as np
 
 from lgssm_ppl._atomic import atomic_write_text
 from lgssm_ppl.checkpoint import file_sha256, load_checkpoint, resolve_checkpoint
-from lgssm_ppl.control import MPCPolicy, goal_images, mpc_config_for
+from lgssm_ppl.control import MPCPolicy, catch_settings_for, goal_images, mpc_config_for
 from lgssm_ppl.control_settings import (DEFAULT_CLASSES, DEFAULT_COST, DEFAULT_GOAL_FRAMES,
                                         DEFAULT_STEPS)
 from lgssm_ppl.evaluation.control import control_costs, episode_summary, record_control
@@ -92,6 +92,18 @@ def _window_for(task, filter_window: Optional[int]) -> Optional[int]:
     return filter_window
 
 
+def _catch_for(task, catch: Optional[bool]):
+    """The task's catch planner (:func:`~lgssm_ppl.control.catch_settings_for`) unless ``catch``
+    is False; ``catch=True`` on a task without one is an error."""
+    if catch is False:
+        return None
+    settings = catch_settings_for(task)
+    if catch and settings is None:
+        raise ValueError(f"task {task.name!r} has no catch planner (control_catch); the "
+                         "pendulum swing-up has one: drop --catch")
+    return settings
+
+
 def _checkpoint_task(meta: dict) -> Optional[str]:
     """The task a checkpoint's run config collected its data from (``meta["config"]`` is a
     :class:`lgssm_ppl.config.RunConfig`)."""
@@ -127,6 +139,9 @@ def _episode_metadata(policy: MPCPolicy, ckpt_hash: str, ckpt_path: str, goal: n
         "cost": policy.cost,
         "mirror": policy.mirror,
         "filter_window": policy.filter_window,
+        "catch": None if policy.catch is None else {
+            "enter": policy.catch.enter, "leave": policy.catch.leave,
+            "mpc_config": dataclasses.asdict(policy.catch.config)},
         "goal_state": goal.tolist(),
         "goal_frames": int(goal_frames),
         "z_goal": policy.z_goal.tolist(),
@@ -176,7 +191,8 @@ def run_control(ckpt: str | os.PathLike, task_name: str, out_dir: str | os.PathL
                 goal_frames: int = DEFAULT_GOAL_FRAMES, mpc_overrides: Optional[dict] = None,
                 task_options: Optional[dict] = None, progress: bool = True,
                 offset_free: float = 0.0, mirror: Optional[bool] = None,
-                filter_window: Optional[int] = None) -> list[dict]:
+                filter_window: Optional[int] = None,
+                catch: Optional[bool] = None) -> list[dict]:
     """Closed-loop episodes logged to ``out_dir/control/episode_NNNNN.mcap``.
 
     Episode ``i`` has seed ``seed + i`` (corruption schedule; random start for tasks without
@@ -190,7 +206,10 @@ def run_control(ckpt: str | os.PathLike, task_name: str, out_dir: str | os.PathL
     task's ``control_mirror`` (``pendulum_balance``: on).
     ``filter_window``: plan from the filter over the last ``W`` frames
     (:class:`~lgssm_ppl.control.MPCPolicy`); default the task's ``control_filter_window``
-    (``pendulum_swingup``: 20; others every frame); 0 is every frame.
+    (``pendulum_swingup``: 16; others every frame); 0 is every frame.
+    ``catch``: hand the plan to the task's balancing planner near the goal
+    (:class:`~lgssm_ppl.control.CatchSettings`); default on where the task has one
+    (``pendulum_swingup``), False off.
 
     Balance episodes (an upright pendulum goal) also get ``OUT/balance.png``, every episode's
     angle against time; swing-up episodes ``OUT/swingup.png``, their distance from upright. ``OUT/prediction_strip.png`` shows the first episode as the model
@@ -222,7 +241,8 @@ def run_control(ckpt: str | os.PathLike, task_name: str, out_dir: str | os.PathL
         policy = MPCPolicy(model, L_train, mpc_config_for(task, **(mpc_overrides or {})),
                            use_alpha=use_alpha, history=history, cost=cost,
                            offset_free=offset_free, mirror=mirror,
-                           filter_window=_window_for(task, filter_window))
+                           filter_window=_window_for(task, filter_window),
+                           catch=_catch_for(task, catch))
         recorder = _Recorder(policy)
         out = os.path.join(os.fspath(out_dir), "control")
         rows = []
@@ -328,7 +348,8 @@ def run_control_experiment(ckpt: str | os.PathLike, task: str = "ur10",
                            offset_free: float = 0.0, n_trials: int = 10,
                            task_options: Optional[dict] = None,
                            mirror: Optional[bool] = None,
-                           filter_window: Optional[int] = None) -> list[dict]:
+                           filter_window: Optional[int] = None,
+                           catch: Optional[bool] = None) -> list[dict]:
     """The ablation of section IV-B: every trial x occlusion class x repeat, with and without
     alpha, under the same seed (so the same corruption schedule and rectangles).
 
@@ -352,6 +373,8 @@ def run_control_experiment(ckpt: str | os.PathLike, task: str = "ur10",
             ``control_mirror``.
         filter_window: both controllers plan from the filter over the last ``W`` frames;
             default the task's ``control_filter_window``, 0 every frame.
+        catch: both controllers hand the plan to the task's balancing planner near the goal;
+            default on where the task has one.
 
     Returns:
         one row per run: ``trial, N_o, D, repeat, seed, use_alpha, cost, final_error, path, ...``.
@@ -396,7 +419,8 @@ def run_control_experiment(ckpt: str | os.PathLike, task: str = "ur10",
         recorders = {flag: _Recorder(MPCPolicy(model, L_train, config, use_alpha=flag,
                                                history=history, cost=cost,
                                                offset_free=offset_free, mirror=mirror,
-                                               filter_window=window))
+                                               filter_window=window,
+                                               catch=_catch_for(env, catch)))
                      for flag in (True, False)}
         jobs = [(t, c, r) for t in range(len(trials)) for c in range(len(occlusion_classes))
                 for r in range(repeats)]

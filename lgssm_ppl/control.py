@@ -38,7 +38,8 @@ from lgssm_ppl.mpc import (LatentMPC, MeasurementCost, MeasurementGoal, MPCConfi
                            OffsetEstimator)
 from lgssm_ppl.novelty import FrameStatistics, NoveltyCalibration, as_novelty
 
-__all__ = ["FilterState", "filter_step", "MPCPolicy", "goal_images", "mpc_config_for"]
+__all__ = ["FilterState", "filter_step", "MPCPolicy", "CatchSettings", "catch_settings_for",
+           "goal_images", "mpc_config_for"]
 
 
 # --------------------------------------------------------------------------- the policy
@@ -57,6 +58,47 @@ def mpc_config_for(task, horizon: Optional[int] = None, **overrides) -> MPCConfi
     settings.update(getattr(task, "control_defaults", None) or {})
     settings.update({k: v for k, v in dict(overrides, horizon=horizon).items() if v is not None})
     return MPCConfig(**settings)
+
+
+@dataclasses.dataclass(frozen=True)
+class CatchSettings:
+    """A second planner for ``MPCPolicy(catch=...)``: ``config`` plans on the measurement cost
+    while the frame just seen is within ``enter`` of the goal frame, until it is beyond
+    ``leave`` (blurred image distances, :class:`lgssm_ppl.image_cost.ImageGoalCost` at scale
+    1000: on the shipped pendulum model 7.2 is the pole 0.2 rad off upright, 26 is 0.5 rad)."""
+
+    config: MPCConfig
+    enter: float
+    leave: float
+
+    def __post_init__(self):
+        if not isinstance(self.config, MPCConfig):
+            raise ValueError(f"CatchSettings.config: expected an MPCConfig, got "
+                             f"{type(self.config).__name__}")
+        for name in ("enter", "leave"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) \
+                    or not np.isfinite(v) or v <= 0:
+                raise ValueError(f"CatchSettings.{name}: expected a positive number (a blurred "
+                                 f"image distance to the goal frame), got {v!r}")
+        if self.leave < self.enter:
+            raise ValueError(f"CatchSettings: leave ({self.leave}) must be >= enter "
+                             f"({self.enter}), or the planners would alternate every frame")
+
+
+def catch_settings_for(task, **overrides) -> Optional[CatchSettings]:
+    """The task's ``control_catch`` (``{"defaults": MPCConfig fields, "enter": d, "leave": d}``)
+    as :class:`CatchSettings` with the task's bounds (:func:`mpc_config_for` with those
+    defaults in place of the task's own), or ``None`` when the task has none."""
+    spec = getattr(task, "control_catch", None)
+    if not spec:
+        return None
+    settings = dict(horizon=DEFAULT_HORIZON, Q_mpc=1.0, R_mpc=1.0, u_min=task.action_low.tolist(),
+                    u_max=task.action_high.tolist(), line_search=True,
+                    max_iters=DEFAULT_MAX_ITERS)
+    settings.update(spec.get("defaults", {}))
+    settings.update({k: v for k, v in overrides.items() if v is not None})
+    return CatchSettings(MPCConfig(**settings), float(spec["enter"]), float(spec["leave"]))
 
 
 class MPCPolicy:
@@ -129,6 +171,17 @@ class MPCPolicy:
             filtering every frame, 0.16 over the last 16-24 frames and 0.55 over the last 32.
             The online filter still runs on every frame (alpha's gate, ``/latent``, the mirror
             policy's evidence); with ``mirror`` both views' plans start from their window.
+        catch: ``None`` (default), or a :class:`CatchSettings`: a second planner (its own
+            :class:`MPCConfig`, on the ``"measurement"`` cost with ``C_g``: a balancing
+            controller) takes over while the frame just seen is near the goal, and hands back
+            when it is far: the blurred distance of its encoded measurement's decoded frame to
+            the goal frame (:class:`lgssm_ppl.image_cost.ImageGoalCost`, scale 1000) below
+            ``enter`` starts it, above ``leave`` stops it. A swing-up's long plan on the image
+            cost pumps energy in but is a poor balancer: the shipped pendulum model's swing-up
+            brought the pole to upright at rest again and again and lost it within a few
+            frames. Each planner keeps its own warm start (the catch starts afresh from its
+            initial plans on entering); ``/mpc/plan`` logs ``mode`` (``"catch"`` or
+            ``"main"``) and ``gate`` (the distance).
 
     Call :meth:`set_goal` before the first episode (the goal latent stays until set again).
 
@@ -169,8 +222,11 @@ class MPCPolicy:
     def __init__(self, model, L_train: Optional[float], mpc_config: MPCConfig,
                  use_alpha: bool = True, history: int = 1, cost: str = DEFAULT_COST,
                  offset_free: float = 0.0, mirror: bool = False,
-                 filter_window: Optional[int] = None):
+                 filter_window: Optional[int] = None, catch: Optional["CatchSettings"] = None):
         c = model.config
+        if catch is not None and not isinstance(catch, CatchSettings):
+            raise ValueError(f"catch: expected None or a CatchSettings, got "
+                             f"{type(catch).__name__}")
         if filter_window is not None and (
                 isinstance(filter_window, bool) or not isinstance(filter_window, (int, np.integer))
                 or filter_window < 1):
@@ -233,6 +289,13 @@ class MPCPolicy:
         self._view = 1.0  # +1: the frames as seen; -1: their mirror image (controls negated)
         self._view_rec: Optional[list] = None  # the last manifold check's errors (logged)
         self._planning: tuple = (None, None)  # the filter states the current plan starts from
+        self.catch = catch
+        self._catch_mpc: Optional[LatentMPC] = None
+        self._catch_gate = None  # the distance to the goal frame that starts and stops the catch
+        self._catching = False
+        self._stashed: tuple = (None, None)  # the idle planner's last plan (u, z)
+        self._a_seen: Optional[Tensor] = None
+        self._gate_value: Optional[float] = None
         self.filter_window = None if filter_window is None else int(filter_window)
         # ``filter_window``: per view, the last frames' (a_k, weight used, u_{k-1})
         self._window: list[list[tuple]] = [[], []]
@@ -290,6 +353,7 @@ class MPCPolicy:
         post = self.model.filter(a[None], u, weight[None])
         self.z_goal = post.means[0, -1].double().numpy().copy()
         if self.cost == "latent":
+            self._set_catch_goal(x[-1], post.C[0, -1].double().numpy())
             return self.z_goal
         C = post.C[0, -1].double().numpy()  # (Da, Dz)
         q = np.asarray(self.config.Q_mpc, float)
@@ -319,7 +383,24 @@ class MPCPolicy:
                 Q = C.T @ Qa @ C + 1e-3 * np.eye(C.shape[1])
         self.mpc = LatentMPC(C.shape[1], self.model.config.u_dim,
                              dataclasses.replace(self.config, Q_mpc=Q))
+        self._set_catch_goal(x[-1], C)
         return self.z_goal
+
+    def _set_catch_goal(self, goal_image: Tensor, C: np.ndarray) -> None:
+        """``catch``: its planner on the measurement cost at the goal's ``C_g`` and its gate."""
+        if self.catch is None:
+            return
+        from lgssm_ppl.image_cost import ImageGoalCost
+
+        config = self.catch.config
+        q = np.asarray(config.Q_mpc, float)
+        if q.ndim:
+            raise ValueError(f"catch: its config's Q_mpc weighs the measurement by a scalar, got "
+                             f"shape {q.shape}")
+        Q = float(q) * C.T @ C + 1e-3 * np.eye(C.shape[1])
+        self._catch_mpc = LatentMPC(C.shape[1], self.model.config.u_dim,
+                                    dataclasses.replace(config, Q_mpc=Q))
+        self._catch_gate = ImageGoalCost(self.model.decode, goal_image, C.shape[0])
 
     def reset(self, task) -> None:
         """Start an episode on ``task`` (called by ``run_episode`` after the task is reset)."""
@@ -349,6 +430,16 @@ class MPCPolicy:
             raise ValueError("MPCPolicy has no goal: call set_goal(goal images) first")
         if self.mirror:
             self._check_manifold_settings()
+        if self.catch is not None:
+            clo, chi = self._catch_mpc.lo, self._catch_mpc.hi
+            if not (np.allclose(clo, lo) and np.allclose(chi, hi)):
+                raise ValueError(f"catch: its config's bounds [{clo.tolist()}, {chi.tolist()}] "
+                                 f"must be the main planner's [{lo.tolist()}, {hi.tolist()}]; "
+                                 "build both with mpc_config_for(task)")
+            self._catch_mpc.reset()
+        self._catching = False
+        self._stashed = (None, None)
+        self._a_seen = None
         self.mpc.reset()
         if self.offset is not None:
             self.offset.reset()
@@ -391,6 +482,7 @@ class MPCPolicy:
         if used:
             weight = used[0].reshape(weight.shape)
         self._remember(0, a, weight, self._u_prev)
+        self._a_seen = a
         if self.mirror:
             self._filter_mirror(k, x, a, weight)
         if self.offset is not None and self._state.pred_mean is not None:
@@ -527,6 +619,8 @@ class MPCPolicy:
         if view != self._view and self._plan_u is not None:
             self._plan_u = -self._plan_u  # the previous plan in the new view's controls
             self._plan_z = None
+        if view != self._view and self._stashed[0] is not None:
+            self._stashed = (-self._stashed[0], None)
         self._view = view
         return view
 
@@ -539,7 +633,10 @@ class MPCPolicy:
         state = DynamicsState(s.h, s.a)
         dtype = self._dtype
 
-        with_C = self._measurement is not None
+        catching = self._update_catch()
+        mpc = self._catch_mpc if catching else self.mpc
+        measurement = None if catching else self._measurement
+        with_C = measurement is not None
 
         def linearize(z0_: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, ...]:
             out = linearize_batch(z0_, u[None])
@@ -556,7 +653,7 @@ class MPCPolicy:
                                        measurement=with_C)
             return tuple(x.double().numpy() for x in out)
 
-        T = self.config.horizon
+        T = mpc.config.horizon
         if self._plan_u is None:
             u_init, z_shifted = None, np.repeat(z0[None], T + 1, 0)
         else:
@@ -567,8 +664,8 @@ class MPCPolicy:
         offset = None if self.offset is None else self.offset.d.copy()
         logged = np.zeros(self.mpc.n) if offset is None else offset
         try:
-            plan = self.mpc.plan(z0, self.z_goal, linearize, u_init, offset=offset,
-                                 measurement=self._measurement, linearize_batch=linearize_batch)
+            plan = mpc.plan(z0, self.z_goal, linearize, u_init, offset=offset,
+                            measurement=measurement, linearize_batch=linearize_batch)
         except MPCSolveError as err:
             warnings.warn(f"MPC solve failed at frame {k} ({err}); using the previous plan "
                           "shifted by one step", RuntimeWarning, stacklevel=3)
@@ -581,7 +678,8 @@ class MPCPolicy:
                     "iterations": 0, "reason": "solver_error", "error": str(err),
                     "delta_u": [], "statuses": [], "solver_iters": [],
                     "qp_time_s": 0.0, "linearize_time_s": 0.0, "total_time_s": 0.0,
-                    "offset": logged.tolist(), "view": view, **self._view_payload()}
+                    "offset": logged.tolist(), "view": view, **self._view_payload(),
+                    **self._catch_payload()}
         self._plan_u, self._plan_z = plan.u, plan.z
         return {"step": k, "u": view * plan.u, "z": plan.z, "cost": plan.cost,
                 "converged": plan.converged, "iterations": plan.iterations,
@@ -589,7 +687,30 @@ class MPCPolicy:
                 "statuses": list(plan.statuses), "solver_iters": list(plan.solver_iters),
                 "qp_time_s": float(sum(plan.solve_times_s)),
                 "linearize_time_s": plan.linearize_time_s, "total_time_s": plan.total_time_s,
-                "offset": logged.tolist(), "view": view, **self._view_payload()}
+                "offset": logged.tolist(), "view": view, **self._view_payload(),
+                **self._catch_payload()}
+
+    def _update_catch(self) -> bool:
+        """``catch``: whether this plan is the catch planner's, from the distance of the frame
+        just seen to the goal frame (with hysteresis); on a change of planner the other's last
+        plan becomes the warm start (none on entering the catch: it starts afresh)."""
+        if self.catch is None:
+            return False
+        with torch.inference_mode():
+            gate = self._catch_gate.value(self._a_seen.double().numpy())
+        self._gate_value = gate
+        catching = gate < self.catch.enter if not self._catching else gate <= self.catch.leave
+        if catching != self._catching:
+            main = (self._plan_u, self._plan_z)
+            self._plan_u, self._plan_z = (None, None) if catching else self._stashed
+            self._stashed = main if catching else (None, None)
+            self._catching = catching
+        return catching
+
+    def _catch_payload(self) -> dict:
+        if self.catch is None:
+            return {}
+        return {"mode": "catch" if self._catching else "main", "gate": self._gate_value}
 
     def _view_payload(self) -> dict:
         """``mirror`` with the manifold check: ``view_rec``, the two views' predicted

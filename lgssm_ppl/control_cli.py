@@ -177,7 +177,7 @@ def _cli_control(args: argparse.Namespace) -> int:
             kind=corruption.kind if corruption else "obstruction", history=args.history,
             cost=args.cost, goal_frames=args.goal_frames, mpc_overrides=overrides,
             offset_free=args.offset_free, n_trials=args.trials, task_options=task_options,
-            mirror=args.mirror, filter_window=args.filter_window)
+            mirror=args.mirror, filter_window=args.filter_window, catch=args.catch)
         print(format_experiment(rows))
         print(f"logs: {os.path.join(out, 'control')}; box plots: "
               f"{os.path.join(out, 'figures', 'tracking_costs.png')}; report section: "
@@ -195,7 +195,7 @@ def _cli_control(args: argparse.Namespace) -> int:
         seed=args.seed, goal=goal, corruption=corruption, use_alpha=not args.no_alpha,
         history=args.history, cost=args.cost, goal_frames=args.goal_frames,
         mpc_overrides=overrides, offset_free=args.offset_free, task_options=task_options,
-        mirror=args.mirror, filter_window=args.filter_window)
+        mirror=args.mirror, filter_window=args.filter_window, catch=args.catch)
     print(format_table(rows))
     figures = [os.path.join(out, name) for name in ("balance.png", "swingup.png",
                                                       "prediction_strip.png")
@@ -275,8 +275,13 @@ def add_cli(subparsers) -> None:
     p.add_argument("--filter-window", type=int, default=None, metavar="W",
                    help="plan from the filter re-run over the last W frames (a model learns "
                         "its dynamics on windows of train.window frames and drifts over longer "
-                        "runs); 0: over every frame of the episode, as the paper (default: 20 "
+                        "runs); 0: over every frame of the episode, as the paper (default: 16 "
                         "for the pendulum swing-up, every frame elsewhere)")
+    p.add_argument("--catch", action=argparse.BooleanOptionalAction, default=None,
+                   help="hand the plan to the task's balancing planner while the frame just "
+                        "seen is near the goal frame, and back when it is far (default: on for "
+                        "the pendulum swing-up, which has one: the pendulum's balance "
+                        "controller; --no-catch plans with the swing-up's planner throughout)")
     p.add_argument("--history", type=int, default=None,
                    help="frames filtered before the first plan, T_i (default 1; for "
                         "pendulum_balance its 3 free lead-in frames + 1)")

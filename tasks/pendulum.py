@@ -434,6 +434,18 @@ class PendulumSwingupTask(PendulumTask):
                         "switch_periods": (16, 20, 24, 28), "eps_abs": 1e-5, "eps_rel": 1e-5,
                         "ls_steps": 2, "score_stride": 3}
     control_cost = "image"
+    # Plans start from the filter over the last 16 frames (MPCPolicy(filter_window=16)): the
+    # model learned its dynamics on 24-frame windows, and filtering every frame of a 333-step
+    # swing-up, its predictions near upright were wild (off by > 1 rad within 10 steps) in 69 %
+    # of 165 frames of 5 logged episodes, against 35 % over the last 16 frames. Return on seeds
+    # 0-4 with the shipped model: every frame 29.4, last 12 / 16 / 20 / 24 frames 87.2 / 118.0
+    # / 101.0 / 76.0; 16 on seeds 5-9 (not used to choose it): 120.2 against 31.2.
+    control_filter_window = 16
+    # ... and the balance task's controller catches the pole near upright (MPCPolicy(catch=)):
+    # the swing-up's 60-step image-cost plan brought the pole to upright at rest again and again
+    # and lost it within a few frames. It takes over below a blurred image distance of 7.2
+    # (~0.2 rad off upright on the shipped model) and hands back above 26 (~0.5 rad).
+    control_catch = {"defaults": PendulumTask.control_defaults, "enter": 7.2, "leave": 26.0}
 
     def reset(self, seed: int | None = None, state: np.ndarray | None = None) -> None:
         """A random start (``state=None``): at rest, angle uniform in [-π, π) as dm-control's."""

@@ -224,6 +224,44 @@ def test_upright_share_starts_that_share_of_episodes_near_upright_and_keeps_old_
         TASKS.create("pendulum", image_size=16, upright_share=2.0)
 
 
+def test_swing_share_starts_approach_upright_with_about_its_energy():
+    """``swing_share``: that share of the random starts has the energy
+    ``theta_d**2 / 2 + omega2 * (cos(theta) - 1)`` in [-0.5, 0.3] omega2 (omega2 measured on
+    the simulator), within 1.3 rad of upright and moving towards it; the simulator conserves
+    it over a free step (up to the hinge's damping) and a start with e > 0 passes upright. With
+    ``upright_share`` the two shares split one draw; their sum above 1 is refused."""
+    task = TASKS.create("pendulum", image_size=16, swing_share=0.5, upright_share=0.25)
+    try:
+        omega2 = task.balance_linearisation()["omega2"]
+        kinds = []
+        for seed in range(300):
+            task.reset(seed=seed)
+            th, om = task.state()
+            e = 0.5 * om ** 2 + omega2 * (np.cos(th) - 1.0)
+            swing = abs(th) <= 1.3 and th * om < 0 and -0.5 * omega2 - 1e-6 <= e <= 0.3 * omega2 + 1e-6
+            near = task.recoverable(task.state()) and abs(th) <= 0.2
+            kinds.append("swing" if swing and not near else "upright" if near else "other")
+        kinds = np.array(kinds)
+        assert 0.4 < np.mean(kinds == "swing") < 0.6
+        assert 0.15 < np.mean(kinds == "upright") < 0.35
+        # one passing start: free, it goes over upright
+        rng = np.random.default_rng(3)
+        while True:
+            start = task.swing_start(rng, low=0.1, high=0.3)
+            if abs(start[0]) > 0.5:
+                break
+        task.reset(state=start)
+        angles = []
+        for _ in range(40):
+            task.step(np.zeros(1))
+            angles.append(task.state()[0])
+        assert np.sign(angles).min() != np.sign(angles).max() and min(np.abs(angles)) < 0.2
+    finally:
+        task.close()
+    with pytest.raises(ValueError, match="swing_share"):
+        TASKS.create("pendulum", image_size=16, swing_share=0.6, upright_share=0.5)
+
+
 def test_step_reward_is_dm_controls_own_swingup_reward():
     """The reward of a step is the sum of what dm-control's own environment returns for its
     physics steps, stepped side by side from the same state with the same torques."""
