@@ -141,6 +141,7 @@ def _episode_metadata(policy: MPCPolicy, ckpt_hash: str, ckpt_path: str, goal: n
         "filter_window": policy.filter_window,
         "catch": None if policy.catch is None else {
             "enter": policy.catch.enter, "leave": policy.catch.leave,
+            "mirror": policy.catch.mirror, "filter_window": policy.catch.filter_window,
             "mpc_config": dataclasses.asdict(policy.catch.config)},
         "goal_state": goal.tolist(),
         "goal_frames": int(goal_frames),

@@ -70,6 +70,12 @@ class CatchSettings:
     config: MPCConfig
     enter: float
     leave: float
+    # the catch plans with the mirror policy (MPCPolicy's ``mirror``), the main planner on the
+    # frames as seen
+    mirror: bool = False
+    # catch plans start from the filter over the last this many frames (None: as the main
+    # planner's, MPCPolicy's ``filter_window``)
+    filter_window: Optional[int] = None
 
     def __post_init__(self):
         if not isinstance(self.config, MPCConfig):
@@ -81,13 +87,20 @@ class CatchSettings:
                     or not np.isfinite(v) or v <= 0:
                 raise ValueError(f"CatchSettings.{name}: expected a positive number (a blurred "
                                  f"image distance to the goal frame), got {v!r}")
+        if not isinstance(self.mirror, bool):
+            raise ValueError(f"CatchSettings.mirror: expected true or false, got {self.mirror!r}")
+        w = self.filter_window
+        if w is not None and (isinstance(w, bool) or not isinstance(w, (int, np.integer)) or w < 1):
+            raise ValueError(f"CatchSettings.filter_window: expected None or an integer >= 1, "
+                             f"got {w!r}")
         if self.leave < self.enter:
             raise ValueError(f"CatchSettings: leave ({self.leave}) must be >= enter "
                              f"({self.enter}), or the planners would alternate every frame")
 
 
 def catch_settings_for(task, **overrides) -> Optional[CatchSettings]:
-    """The task's ``control_catch`` (``{"defaults": MPCConfig fields, "enter": d, "leave": d}``)
+    """The task's ``control_catch`` (``{"defaults": MPCConfig fields, "enter": d, "leave": d,
+    "mirror": bool, "filter_window": W}``)
     as :class:`CatchSettings` with the task's bounds (:func:`mpc_config_for` with those
     defaults in place of the task's own), or ``None`` when the task has none."""
     spec = getattr(task, "control_catch", None)
@@ -98,7 +111,9 @@ def catch_settings_for(task, **overrides) -> Optional[CatchSettings]:
                     max_iters=DEFAULT_MAX_ITERS)
     settings.update(spec.get("defaults", {}))
     settings.update({k: v for k, v in overrides.items() if v is not None})
-    return CatchSettings(MPCConfig(**settings), float(spec["enter"]), float(spec["leave"]))
+    return CatchSettings(MPCConfig(**settings), float(spec["enter"]), float(spec["leave"]),
+                         mirror=bool(spec.get("mirror", False)),
+                         filter_window=spec.get("filter_window"))
 
 
 class MPCPolicy:
@@ -181,7 +196,9 @@ class MPCPolicy:
             brought the pole to upright at rest again and again and lost it within a few
             frames. Each planner keeps its own warm start (the catch starts afresh from its
             initial plans on entering); ``/mpc/plan`` logs ``mode`` (``"catch"`` or
-            ``"main"``) and ``gate`` (the distance).
+            ``"main"``) and ``gate`` (the distance). ``CatchSettings(mirror=True)``: the catch
+            plans with the mirror policy (as ``mirror`` does, both views filtered on every
+            frame), the main planner on the frames as seen.
 
     Call :meth:`set_goal` before the first episode (the goal latent stays until set again).
 
@@ -227,6 +244,9 @@ class MPCPolicy:
         if catch is not None and not isinstance(catch, CatchSettings):
             raise ValueError(f"catch: expected None or a CatchSettings, got "
                              f"{type(catch).__name__}")
+        if catch is not None and catch.mirror and offset_free:
+            raise ValueError("a catch planner with mirror=True plans in either of two views; "
+                             "offset_free's estimate belongs to one of them: use one or the other")
         if filter_window is not None and (
                 isinstance(filter_window, bool) or not isinstance(filter_window, (int, np.integer))
                 or filter_window < 1):
@@ -418,7 +438,13 @@ class MPCPolicy:
 
             require_mirror_symmetric(task, "mirror=True",
                                      fix="pass mirror=False (lgssm control --no-mirror)")
-        if self.mirror and not np.allclose(lo, -hi):
+        elif self._mirrored:
+            from lgssm_ppl.tasks.base import require_mirror_symmetric
+
+            require_mirror_symmetric(task, "a catch planner with mirror=True",
+                                     fix="use CatchSettings(mirror=False) (lgssm control "
+                                     "--no-catch turns the catch off)")
+        if self._mirrored and not np.allclose(lo, -hi):
             raise ValueError(f"mirror=True negates planned controls: the MPC bounds must be "
                              f"symmetric, got [{lo.tolist()}, {hi.tolist()}]")
         if np.any(lo < task.action_low - 1e-12) or np.any(hi > task.action_high + 1e-12):
@@ -428,7 +454,7 @@ class MPCPolicy:
                 "would be clipped; build the config with mpc_config_for(task)")
         if self.z_goal is None:
             raise ValueError("MPCPolicy has no goal: call set_goal(goal images) first")
-        if self.mirror:
+        if self._mirrored:
             self._check_manifold_settings()
         if self.catch is not None:
             clo, chi = self._catch_mpc.lo, self._catch_mpc.hi
@@ -483,7 +509,7 @@ class MPCPolicy:
             weight = used[0].reshape(weight.shape)
         self._remember(0, a, weight, self._u_prev)
         self._a_seen = a
-        if self.mirror:
+        if self._mirrored:
             self._filter_mirror(k, x, a, weight)
         if self.offset is not None and self._state.pred_mean is not None:
             self.offset.update((self._state.mean - self._state.pred_mean)[0].double().numpy(),
@@ -549,27 +575,40 @@ class MPCPolicy:
         for view, term in enumerate(terms):
             self._evidence[view] = (self._evidence[view] + [term])[-self.mirror_window:]
 
-    def _remember(self, view: int, a: Tensor, weight: Tensor, u_prev: Optional[Tensor]) -> None:
-        """``filter_window``: keep frame ``k``'s measurement, weight and the control before it
-        for view 0 (as seen) or 1 (mirrored)."""
-        if self.filter_window is not None:
-            self._window[view] = (self._window[view] + [(a, weight, u_prev)])[-self.filter_window:]
+    @property
+    def _mirrored(self) -> bool:
+        """Whether the mirrored frames are filtered too: ``mirror``, or a catch with its own."""
+        return self.mirror or (self.catch is not None and self.catch.mirror)
 
-    def _windowed_state(self, view: int) -> FilterState:
-        """``filter_window``: the filter re-run over the remembered frames of ``view``, from the
+    def _remember(self, view: int, a: Tensor, weight: Tensor, u_prev: Optional[Tensor]) -> None:
+        """``filter_window`` (or the catch's): keep frame ``k``'s measurement, weight and the
+        control before it for view 0 (as seen) or 1 (mirrored)."""
+        keep = max([w for w in (self.filter_window,
+                                None if self.catch is None else self.catch.filter_window) if w],
+                   default=0)
+        if keep:
+            self._window[view] = (self._window[view] + [(a, weight, u_prev)])[-keep:]
+
+    def _windowed_state(self, view: int, window: int) -> FilterState:
+        """The filter re-run over the last ``window`` remembered frames of ``view``, from the
         initial prior (the first frame's control is not used), with the weights the online
         filter gave them."""
         s = None
-        for a, weight, u_prev in self._window[view]:
+        for a, weight, u_prev in self._window[view][-window:]:
             s = filter_step(self.model.dynamics, s, a, None if s is None else u_prev, weight)
         return s
 
     def _plan_states(self) -> tuple[FilterState, Optional[FilterState]]:
-        """The filter states plans start from: (as seen, mirrored or ``None``)."""
-        if self.filter_window is None:
+        """The filter states plans start from: (as seen, mirrored or ``None``): over the
+        catch's window while catching (when it has one), else over ``filter_window``, or the
+        online filter's."""
+        window = self.filter_window
+        if self._catching and self.catch.filter_window is not None:
+            window = self.catch.filter_window
+        if window is None:
             return self._state, self._state_m
-        return (self._windowed_state(0),
-                self._windowed_state(1) if self.mirror else None)
+        return (self._windowed_state(0, window),
+                self._windowed_state(1, window) if self._mirrored else None)
 
     def _check_manifold_settings(self) -> None:
         """A clear error for a manifold check set to something it cannot use."""
@@ -619,21 +658,26 @@ class MPCPolicy:
         if view != self._view and self._plan_u is not None:
             self._plan_u = -self._plan_u  # the previous plan in the new view's controls
             self._plan_z = None
-        if view != self._view and self._stashed[0] is not None:
+        if view != self._view and self._stashed[0] is not None and self.mirror:
+            # both planners plan in the chosen view (a catch-only mirror leaves the main
+            # planner, whose plan is stashed, in the frames' own view)
             self._stashed = (-self._stashed[0], None)
         self._view = view
         return view
 
     def _plan(self, k: int) -> dict:
         """Plan eq. 14 from the current filtered mean; the ``/mpc/plan`` payload."""
+        catching = self._update_catch()
         self._planning = self._plan_states()
-        view = self._choose_view() if self.mirror else 1.0
+        if self.mirror or (catching and self.catch.mirror):
+            view = self._choose_view()
+        else:
+            view = self._view = 1.0  # a catch-only mirror: the main planner on the frames
         s = self._planning[0] if view > 0 else self._planning[1]
         z0 = s.mean[0].double().numpy()
         state = DynamicsState(s.h, s.a)
         dtype = self._dtype
 
-        catching = self._update_catch()
         mpc = self._catch_mpc if catching else self.mpc
         measurement = None if catching else self._measurement
         with_C = measurement is not None

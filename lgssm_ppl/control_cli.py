@@ -48,8 +48,10 @@ def format_table(rows: Sequence[dict]) -> str:
     swingup = [r for r in rows if "return" in r and r.get("control_kind") == "swingup"]
     if swingup:
         returns = np.array([r["return"] for r in swingup])
-        ci = mean_ci(returns) if len(returns) > 1 else None
-        ci = f" [95 % CI {ci.low:.1f}, {ci.high:.1f}]" if ci is not None else ""
+        # a bootstrap interval: returns are bounded and bimodal (caught or not), and a normal
+        # interval over 5 of them reached below 0
+        ci = mean_ci(returns.astype(np.float64), method="bootstrap") if len(returns) > 1 else None
+        ci = f" [95 % bootstrap CI {ci.low:.1f}, {ci.high:.1f}]" if ci is not None else ""
         lines.append(f"swing-up: dm-control return (physics steps within 8 deg of upright) mean "
                      f"{returns.mean():.1f}{ci}, median {np.median(returns):.1f}, min "
                      f"{returns.min():.0f}, max {returns.max():.0f} of "

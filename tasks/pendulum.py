@@ -444,8 +444,14 @@ class PendulumSwingupTask(PendulumTask):
     # ... and the balance task's controller catches the pole near upright (MPCPolicy(catch=)):
     # the swing-up's 60-step image-cost plan brought the pole to upright at rest again and again
     # and lost it within a few frames. It takes over below a blurred image distance of 7.2
-    # (~0.2 rad off upright on the shipped model) and hands back above 26 (~0.5 rad).
-    control_catch = {"defaults": PendulumTask.control_defaults, "enter": 7.2, "leave": 26.0}
+    # (~0.2 rad off upright on the shipped model) and hands back above 26 (~0.5 rad), planning
+    # from the filter over the last 4 frames. Shipped model, seeds 0-9: without the catch
+    # 119.1; the catch over the swing-up's 16 frames 495.1 (10-19: 335.7; of its 18 entries
+    # within half the recoverable set, 28 % held 100 frames); over the last 3 / 4 / 8 frames
+    # 632.9 / 676.5 / 578.8 (4 on seeds 10-19: 496.6). With the mirror policy (the balance
+    # task's default) over 16 frames 293.0 and 240.1: not kept.
+    control_catch = {"defaults": PendulumTask.control_defaults, "enter": 7.2, "leave": 26.0,
+                     "mirror": False, "filter_window": 4}
 
     def reset(self, seed: int | None = None, state: np.ndarray | None = None) -> None:
         """A random start (``state=None``): at rest, angle uniform in [-π, π) as dm-control's."""

@@ -907,3 +907,134 @@ def test_filter_window_plans_from_the_batch_filter_over_the_last_frames(task, mi
 def test_filter_window_that_cannot_work_is_refused(task, window):
     with pytest.raises(ValueError, match="filter_window: expected None"):
         _policy(task, filter_window=window)
+
+
+def test_catch_hands_the_plan_to_the_balancing_planner_near_the_goal_frame(task):
+    """``catch``: a plan is the catch planner's exactly while the frame just seen is near the
+    goal frame (the blurred image distance of its encoder mean's decoded frame below
+    ``enter``, until above ``leave``), recomputed here with ImageGoalCost from the frames;
+    catch plans have the catch config's horizon, main plans the main config's; the episode's
+    controls stay in bounds; bad settings are refused."""
+    from lgssm_ppl.control import CatchSettings
+    from lgssm_ppl.image_cost import ImageGoalCost
+    from lgssm_ppl.mcap_log import PLAN_TOPIC
+
+    model = _model()
+    goal = goal_images(task, task.goal_state(), 3)
+    rng = np.random.default_rng(2)
+    task.reset(state=np.array([0.6, -2.0]))
+    frames = []
+    for p in rng.uniform(-1.0, 1.0, 12):
+        frames.append(task.observe())
+        task.step(np.array([p]))
+    x = torch.as_tensor(np.stack(frames))
+    with torch.no_grad():
+        a = model.encode(x)[0].double().numpy()
+    gate = ImageGoalCost(model.decode, torch.as_tensor(goal[-1]), a.shape[1])
+    d = np.array([gate.value(ai[None]) for ai in a])
+    enter, leave = np.quantile(d, 0.4), np.quantile(d, 0.7)
+    catch = CatchSettings(mpc_config_for(task, horizon=2, R_mpc=0.5), float(enter), float(leave),
+                          filter_window=2)
+    policy = _policy(task, model=model, horizon=4, history=2, use_alpha=False, catch=catch)
+    policy.reset(task)
+    modes, lengths, us = [], [], []
+    for k, f in enumerate(frames):
+        u, extra = policy.act(k, f, f)
+        us.append(u)
+        assert task.action_low[0] <= u[0] <= task.action_high[0]
+        if PLAN_TOPIC in extra:
+            plan = extra[PLAN_TOPIC]
+            np.testing.assert_allclose(plan["gate"], d[k], rtol=1e-5)
+            modes.append(plan["mode"])
+            lengths.append(len(plan["u"]))
+            # main plans from the filter over every frame, catch plans over the last 2
+            lo = k - 1 if plan["mode"] == "catch" else 0
+            x_k = torch.as_tensor(np.stack(frames[lo:k + 1]))
+            u_k = torch.as_tensor(np.array(us[lo:k], dtype=np.float32))[None]
+            with torch.no_grad():
+                post = model.filter(model.encode(x_k)[0][None], u_k)
+            np.testing.assert_allclose(plan["z"][0], post.means[0, -1].numpy(), rtol=1e-4,
+                                       atol=1e-5)
+    want, catching = [], False
+    for k in range(1, len(frames)):
+        catching = d[k] <= leave if catching else d[k] < enter
+        want.append("catch" if catching else "main")
+    assert modes == want and {"catch", "main"} <= set(modes)
+    assert lengths == [2 if m == "catch" else 4 for m in modes]
+
+    with pytest.raises(ValueError, match="leave .* must be >= enter"):
+        CatchSettings(catch.config, 5.0, 1.0)
+    with pytest.raises(ValueError, match="CatchSettings.enter: expected a positive number"):
+        CatchSettings(catch.config, -1.0, 1.0)
+    with pytest.raises(ValueError, match="CatchSettings.filter_window: expected None or an"):
+        CatchSettings(catch.config, 1.0, 2.0, filter_window=0)
+    with pytest.raises(ValueError, match="CatchSettings.config: expected an MPCConfig"):
+        CatchSettings({"horizon": 3}, 1.0, 2.0)
+    with pytest.raises(ValueError, match="catch: expected None or a CatchSettings"):
+        _policy(task, catch={"enter": 1.0})
+
+
+def test_cli_swingup_catches_by_default_and_the_balance_task_has_no_catch(checkpoint, tmp_path,
+                                                                           capsys):
+    """``lgssm control --task pendulum`` (the swing-up) plans from the last 16 frames with the
+    catch planner on (the episode's metadata says so; every plan logs its mode);
+    ``--no-catch --filter-window 0`` is the swing-up planner over every frame; ``--catch`` on a
+    task without a catch planner is a clear error."""
+    threads = torch.get_num_threads()
+    swing = ["control", str(checkpoint), "--task", "pendulum", "--steps", "3", "--horizon", "3"]
+    try:
+        assert main([*swing, "--out", str(tmp_path / "on")]) == 0
+        assert main([*swing, "--no-catch", "--filter-window", "0",
+                     "--out", str(tmp_path / "off")]) == 0
+        rc = main(["control", str(checkpoint), "--task", "pendulum_balance", "--steps", "3",
+                   "--catch", "--out", str(tmp_path / "bal")])
+    finally:
+        torch.set_num_threads(threads)
+    on = read_episode(tmp_path / "on" / "control" / "episode_00000.mcap")
+    off = read_episode(tmp_path / "off" / "control" / "episode_00000.mcap")
+    assert on.metadata["filter_window"] == 16 and on.metadata["catch"]["enter"] == 7.2
+    assert on.metadata["catch"]["mpc_config"]["horizon"] == 15
+    assert on.metadata["catch"]["filter_window"] == 4 and on.metadata["catch"]["mirror"] is False
+    assert all(p["mode"] in ("catch", "main") for p in _payloads(on, "/mpc/plan"))
+    assert off.metadata["filter_window"] is None and off.metadata["catch"] is None
+    assert all("mode" not in p for p in _payloads(off, "/mpc/plan"))
+    assert rc == 2 and "has no catch planner" in capsys.readouterr().err
+
+
+def test_catch_with_the_mirror_policy_leaves_the_main_planner_on_the_frames_as_seen(task):
+    """``CatchSettings(mirror=True)``: main plans are made on the frames as seen (view 1),
+    catch plans in the view the mirror policy chooses (with a strict manifold check, some in
+    the mirrored one, whose controls are applied negated); refused with offset_free."""
+    from lgssm_ppl.control import CatchSettings
+    from lgssm_ppl.image_cost import ImageGoalCost
+    from lgssm_ppl.mcap_log import PLAN_TOPIC
+
+    model = _model()
+    goal = goal_images(task, task.goal_state(), 3)
+    rng = np.random.default_rng(4)
+    task.reset(state=np.array([0.3, 1.5]))
+    frames = []
+    for p in rng.uniform(-1.0, 1.0, 16):
+        frames.append(task.observe())
+        task.step(np.array([p]))
+    with torch.no_grad():
+        a = model.encode(torch.as_tensor(np.stack(frames)))[0].double().numpy()
+    gate = ImageGoalCost(model.decode, torch.as_tensor(goal[-1]), a.shape[1])
+    d = np.array([gate.value(ai[None]) for ai in a])
+    catch = CatchSettings(mpc_config_for(task, horizon=2), float(np.quantile(d, 0.5)),
+                          float(np.quantile(d, 0.8)), mirror=True)
+    policy = _policy(task, model=model, horizon=3, history=2, use_alpha=False, catch=catch)
+    policy.mirror_manifold_ratio, policy.mirror_manifold_floor = 1.0, 0.0
+    policy.reset(task)
+    plans = []
+    for k, f in enumerate(frames):
+        u, extra = policy.act(k, f, f)
+        if PLAN_TOPIC in extra:
+            plan = extra[PLAN_TOPIC]
+            np.testing.assert_array_equal(u, np.asarray(plan["u"])[0])  # logged as applied
+            plans.append((plan["mode"], plan["view"]))
+    assert {m for m, _ in plans} == {"catch", "main"}
+    assert all(v == 1.0 for m, v in plans if m == "main")
+    assert {v for m, v in plans if m == "catch"} == {1.0, -1.0}
+    with pytest.raises(ValueError, match="use one or the other"):
+        MPCPolicy(model, L_TRAIN, mpc_config_for(task), catch=catch, offset_free=0.5)
