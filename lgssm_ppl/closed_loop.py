@@ -92,12 +92,15 @@ def _window_for(task, filter_window: Optional[int]) -> Optional[int]:
     return filter_window
 
 
-def _catch_for(task, catch: Optional[bool]):
+def _catch_for(task, catch: Optional[bool], mpc_overrides: Optional[dict] = None):
     """The task's catch planner (:func:`~lgssm_ppl.control.catch_settings_for`) unless ``catch``
-    is False; ``catch=True`` on a task without one is an error."""
+    is False, within the main planner's bounds when ``mpc_overrides`` narrow them (``--u-max``;
+    its other overrides are the main planner's); ``catch=True`` on a task without one is an
+    error."""
     if catch is False:
         return None
-    settings = catch_settings_for(task)
+    bounds = {k: v for k, v in (mpc_overrides or {}).items() if k in ("u_min", "u_max")}
+    settings = catch_settings_for(task, **bounds)
     if catch and settings is None:
         raise ValueError(f"task {task.name!r} has no catch planner (control_catch); the "
                          "pendulum swing-up has one: drop --catch")
@@ -243,7 +246,7 @@ def run_control(ckpt: str | os.PathLike, task_name: str, out_dir: str | os.PathL
                            use_alpha=use_alpha, history=history, cost=cost,
                            offset_free=offset_free, mirror=mirror,
                            filter_window=_window_for(task, filter_window),
-                           catch=_catch_for(task, catch))
+                           catch=_catch_for(task, catch, mpc_overrides))
         recorder = _Recorder(policy)
         out = os.path.join(os.fspath(out_dir), "control")
         rows = []
@@ -421,7 +424,7 @@ def run_control_experiment(ckpt: str | os.PathLike, task: str = "ur10",
                                                history=history, cost=cost,
                                                offset_free=offset_free, mirror=mirror,
                                                filter_window=window,
-                                               catch=_catch_for(env, catch)))
+                                               catch=_catch_for(env, catch, mpc_overrides)))
                      for flag in (True, False)}
         jobs = [(t, c, r) for t in range(len(trials)) for c in range(len(occlusion_classes))
                 for r in range(repeats)]

@@ -45,6 +45,13 @@ __all__ = ["FilterState", "filter_step", "MPCPolicy", "CatchSettings", "catch_se
 # --------------------------------------------------------------------------- the policy
 
 
+def _paper_settings(task) -> dict:
+    """The paper's MPC settings with the task's control bounds, line search on (the base of
+    :func:`mpc_config_for` and :func:`catch_settings_for`)."""
+    return dict(horizon=DEFAULT_HORIZON, Q_mpc=1.0, R_mpc=1.0, u_min=task.action_low.tolist(),
+                u_max=task.action_high.tolist(), line_search=True, max_iters=DEFAULT_MAX_ITERS)
+
+
 def mpc_config_for(task, horizon: Optional[int] = None, **overrides) -> MPCConfig:
     """The paper's MPC settings (``Q_mpc = R_mpc = I``, horizon 9) with the task's control
     bounds, re-linearised to convergence by a line search on the model's own cost (at most
@@ -52,9 +59,7 @@ def mpc_config_for(task, horizon: Optional[int] = None, **overrides) -> MPCConfi
     then the task's ``control_defaults`` (the pendulum's: horizon 15, ``R_mpc = 0.01``, 6
     initial plans), then ``horizon`` and ``overrides`` (:class:`lgssm_ppl.mpc.MPCConfig`
     fields; ``None`` values are ignored)."""
-    settings = dict(horizon=DEFAULT_HORIZON, Q_mpc=1.0, R_mpc=1.0, u_min=task.action_low.tolist(),
-                    u_max=task.action_high.tolist(), line_search=True,
-                    max_iters=DEFAULT_MAX_ITERS)
+    settings = _paper_settings(task)
     settings.update(getattr(task, "control_defaults", None) or {})
     settings.update({k: v for k, v in dict(overrides, horizon=horizon).items() if v is not None})
     return MPCConfig(**settings)
@@ -106,9 +111,7 @@ def catch_settings_for(task, **overrides) -> Optional[CatchSettings]:
     spec = getattr(task, "control_catch", None)
     if not spec:
         return None
-    settings = dict(horizon=DEFAULT_HORIZON, Q_mpc=1.0, R_mpc=1.0, u_min=task.action_low.tolist(),
-                    u_max=task.action_high.tolist(), line_search=True,
-                    max_iters=DEFAULT_MAX_ITERS)
+    settings = _paper_settings(task)
     settings.update(spec.get("defaults", {}))
     settings.update({k: v for k, v in overrides.items() if v is not None})
     return CatchSettings(MPCConfig(**settings), float(spec["enter"]), float(spec["leave"]),

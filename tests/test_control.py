@@ -345,6 +345,8 @@ def test_cli_u_max_bounds_the_plan(checkpoint, tmp_path, capsys):
     assert ep.metadata["mpc_config"]["u_max"] == 0.05
     assert np.all(np.abs(ep.actions) <= 0.05 + 1e-9)
     assert all(np.all(np.abs(p["u"]) <= 0.05 + 1e-6) for p in _payloads(ep, "/mpc/plan"))
+    # the swing-up's catch planner plans within the same bounds
+    assert ep.metadata["catch"]["mpc_config"]["u_max"] == 0.05
 
 
 def test_checkpoint_of_other_task_rejected(checkpoint, capsys):
