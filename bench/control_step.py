@@ -21,7 +21,9 @@ recorded); the row ``..., torch loops`` times the same checkpoint with the kerne
 mirror-symmetric task the row ``checkpoint, alpha, mirror`` times ``lgssm control --mirror`` (a
 second encoder, decoder and filter pass on the flipped frame, in ``filter``). The checkpoint
 rows plan from the task's ``control_filter_window`` (the swing-up's 16 frames, re-filtered in
-``plan``); ``checkpoint, every frame`` is the filter over every frame beside it. Every row
+``plan``) and with its catch planner (the swing-up's: the balance planner near upright; a line
+under the row splits the steps by planner); ``round 13: every frame`` is the filter over every
+frame without the catch beside it (the mirror row has no catch either). Every row
 also gives the share of plans that converged.
 Run: ``python bench/control_step.py [--steps 40] [--repeats 2] [--checkpoint CKPT] [--task T]``.
 """
@@ -44,7 +46,7 @@ def _measure(policy, task, steps: int) -> dict[str, np.ndarray]:
         task.reset(seed=0)
     policy.reset(task)
     rows = {"step": [], "cpu": [], "measure": [], "filter": [], "plan": [], "lin": [], "qp": [],
-            "iterations": [], "converged": []}
+            "iterations": [], "converged": [], "catch": []}
     for k in range(steps):
         x = task.observe()
         c0, t0 = time.thread_time(), time.perf_counter()
@@ -56,6 +58,7 @@ def _measure(policy, task, steps: int) -> dict[str, np.ndarray]:
         rows["cpu"].append(1e3 * (time.thread_time() - c0))
         plan = extra["/mpc/plan"]
         rows["converged"].append(float(plan["converged"]))
+        rows["catch"].append(float(plan.get("mode") == "catch"))
         for key in ("measure", "filter", "plan"):
             rows[key].append(plan["timing_ms"][key])
         rows["lin"].append(1e3 * plan["linearize_time_s"])
@@ -76,7 +79,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
 
-    from lgssm_ppl.control import MPCPolicy, goal_images, mpc_config_for
+    from lgssm_ppl.control import MPCPolicy, catch_settings_for, goal_images, mpc_config_for
     from lgssm_ppl.control_settings import DEFAULT_COST
     from lgssm_ppl.model import LatentDynamicsModel
     from lgssm_ppl.plugins import TASKS
@@ -96,7 +99,7 @@ def main() -> None:
         if getattr(_TASKS.get(args.task), "mirror_symmetric", False):
             configs += [("checkpoint, alpha, mirror", True, "mirror")]
         if getattr(_TASKS.get(args.task), "control_filter_window", None):
-            configs += [("checkpoint, every frame", True, "full")]
+            configs += [("round 13: every frame", True, "full")]
     task = None
     print(f"{args.task}: random-init rows of the UR10 shape Dz={CONFIG.model.z_dim} Da={CONFIG.model.a_dim} "
           f"Du={CONFIG.model.u_dim}, T=9; osqp backend, {args.steps - 3} timed steps x {args.repeats} runs, "
@@ -128,7 +131,9 @@ def main() -> None:
                                cost=getattr(task, "control_cost", DEFAULT_COST),
                                mirror=bf16 == "mirror",
                                filter_window=None if bf16 == "full" else
-                               getattr(task, "control_filter_window", None))
+                               getattr(task, "control_filter_window", None),
+                               catch=None if bf16 in ("full", "mirror") or args.task == "ur10"
+                               else catch_settings_for(task))
             policy.set_goal(goal_images(task, task.goal_state(), 3))
             from lgssm_ppl import native
 
@@ -140,6 +145,12 @@ def main() -> None:
                   f"{np.median(t['filter']):>7.2f} {np.median(t['plan']):>6.2f} "
                   f"{np.median(t['lin']):>5.2f} {np.median(t['qp']):>5.2f} "
                   f"{np.median(t['iterations']):>6.1f} {np.mean(t['converged']):>6.0%}")
+            caught = t["catch"] > 0
+            if caught.any() and not caught.all():
+                print(f"{'':<24} catch plans {caught.mean():.0%}: step {np.median(t['step'][caught]):.2f} ms "
+                      f"(p90 {np.percentile(t['step'][caught], 90):.2f}), main plans "
+                      f"{np.median(t['step'][~caught]):.2f} ms (p90 "
+                      f"{np.percentile(t['step'][~caught], 90):.2f})")
             task.close()
             task = None
     finally:
