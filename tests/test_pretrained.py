@@ -244,3 +244,18 @@ def test_the_shipped_2nm_pendulum_model_runs_only_at_its_torque_limit(tmp_path, 
     assert cli_main(["control", "pendulum_2nm", "--task", "pendulum_balance", "--episodes", "1",
                      "--steps", "3", "--out", str(tmp_path / "bad")]) == 2
     assert "torque_limit=2 N m, but this task has 1 N m" in capsys.readouterr().err
+
+
+def test_the_100k_pendulum_model_was_trained_from_scratch_on_the_benchmarks_budget():
+    """`pendulum_100k`: its own collection only (no --init, no extra data), 1040 episodes of 32
+    frames: 1040 x 31 controls x 3 physics steps = 96 720 <= 100 000 environment steps; the
+    swing-up task's data options are recorded, and it loads with its alpha calibration."""
+    from lgssm_ppl.checkpoint import load_checkpoint, resolve_checkpoint
+    from lgssm_ppl.plugins import TASKS
+
+    _, meta = load_checkpoint(resolve_checkpoint("pendulum_100k"))
+    assert meta["init_from"] is None and not meta.get("fine_tuned_from")
+    files, frames = meta["data"]["files"], meta["config"].data.frames
+    substeps = TASKS.get("pendulum").substeps
+    assert files * (frames - 1) * substeps == 96_720 <= 100_000
+    assert meta["data"]["task_options"]["swing_share"] == 0.3 and meta["L_train"] > 0
