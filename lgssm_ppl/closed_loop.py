@@ -87,8 +87,12 @@ def _window_for(task, filter_window: Optional[int]) -> Optional[int]:
     if filter_window is None:
         filter_window = getattr(task, "control_filter_window", None)
     if filter_window is not None and not isinstance(filter_window, bool) and \
-            isinstance(filter_window, (int, np.integer)) and filter_window == 0:
-        return None
+            isinstance(filter_window, (int, np.integer)):
+        if filter_window == 0:
+            return None
+        if filter_window < 0:
+            raise ValueError(f"--filter-window: expected 0 (filter every frame) or a number of "
+                             f"frames >= 1 to re-filter before each plan, got {filter_window}")
     return filter_window
 
 

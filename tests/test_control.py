@@ -1001,6 +1001,11 @@ def test_cli_swingup_catches_by_default_and_the_balance_task_has_no_catch(checkp
     assert off.metadata["filter_window"] is None and off.metadata["catch"] is None
     assert all("mode" not in p for p in _payloads(off, "/mpc/plan"))
     assert rc == 2 and "has no catch planner" in capsys.readouterr().err
+    try:
+        rc = main([*swing, "--filter-window", "-3", "--out", str(tmp_path / "neg")])
+    finally:
+        torch.set_num_threads(threads)
+    assert rc == 2 and "--filter-window: expected 0 (filter every frame)" in capsys.readouterr().err
 
 
 def test_catch_with_the_mirror_policy_leaves_the_main_planner_on_the_frames_as_seen(task):
