@@ -850,6 +850,29 @@ def test_cli_mirror_logs_the_view_and_applies_what_it_logs(checkpoint, tmp_path)
         np.testing.assert_allclose(ep.actions[p["step"]], np.asarray(p["u"])[0], atol=1e-6)
 
 
+def _pushed_frames(task, start, n, seed):
+    """``n`` frames of ``task`` from ``start`` under uniform random pushes in [-1, 1]."""
+    rng = np.random.default_rng(seed)
+    task.reset(state=np.array(start, dtype=float))
+    frames = []
+    for p in rng.uniform(-1.0, 1.0, n):
+        frames.append(task.observe())
+        task.step(np.array([p]))
+    return frames
+
+
+def _gate_distances(model, task, frames):
+    """Each frame's catch gate, recomputed: the blurred image distance (ImageGoalCost) of its
+    encoder mean's decoded frame to the goal frame; and the goal window."""
+    from lgssm_ppl.image_cost import ImageGoalCost
+
+    goal = goal_images(task, task.goal_state(), 3)
+    with torch.no_grad():
+        a = model.encode(torch.as_tensor(np.stack(frames)))[0].double().numpy()
+    gate = ImageGoalCost(model.decode, torch.as_tensor(goal[-1]), a.shape[1])
+    return np.array([gate.value(ai[None]) for ai in a])
+
+
 @pytest.mark.parametrize("mirror", [False, True])
 def test_filter_window_plans_from_the_batch_filter_over_the_last_frames(task, mirror):
     """``filter_window=W``: every plan starts from ``model.filter`` over the last W frames the
@@ -861,12 +884,7 @@ def test_filter_window_plans_from_the_batch_filter_over_the_last_frames(task, mi
 
     model = _model()
     W = 3
-    rng = np.random.default_rng(1)
-    task.reset(state=np.array([0.4, 1.0]))
-    frames = []
-    for p in rng.uniform(-1.0, 1.0, 8):
-        frames.append(task.observe())
-        task.step(np.array([p]))
+    frames = _pushed_frames(task, [0.4, 1.0], 8, seed=1)
 
     def run(window):
         policy = _policy(task, model=model, history=2, use_alpha=True, mirror=mirror,
@@ -918,22 +936,11 @@ def test_catch_hands_the_plan_to_the_balancing_planner_near_the_goal_frame(task)
     catch plans have the catch config's horizon, main plans the main config's; the episode's
     controls stay in bounds; bad settings are refused."""
     from lgssm_ppl.control import CatchSettings
-    from lgssm_ppl.image_cost import ImageGoalCost
     from lgssm_ppl.mcap_log import PLAN_TOPIC
 
     model = _model()
-    goal = goal_images(task, task.goal_state(), 3)
-    rng = np.random.default_rng(2)
-    task.reset(state=np.array([0.6, -2.0]))
-    frames = []
-    for p in rng.uniform(-1.0, 1.0, 12):
-        frames.append(task.observe())
-        task.step(np.array([p]))
-    x = torch.as_tensor(np.stack(frames))
-    with torch.no_grad():
-        a = model.encode(x)[0].double().numpy()
-    gate = ImageGoalCost(model.decode, torch.as_tensor(goal[-1]), a.shape[1])
-    d = np.array([gate.value(ai[None]) for ai in a])
+    frames = _pushed_frames(task, [0.6, -2.0], 12, seed=2)
+    d = _gate_distances(model, task, frames)
     enter, leave = np.quantile(d, 0.4), np.quantile(d, 0.7)
     catch = CatchSettings(mpc_config_for(task, horizon=2, R_mpc=0.5), float(enter), float(leave),
                           filter_window=2)
@@ -1013,21 +1020,11 @@ def test_catch_with_the_mirror_policy_leaves_the_main_planner_on_the_frames_as_s
     catch plans in the view the mirror policy chooses (with a strict manifold check, some in
     the mirrored one, whose controls are applied negated); refused with offset_free."""
     from lgssm_ppl.control import CatchSettings
-    from lgssm_ppl.image_cost import ImageGoalCost
     from lgssm_ppl.mcap_log import PLAN_TOPIC
 
     model = _model()
-    goal = goal_images(task, task.goal_state(), 3)
-    rng = np.random.default_rng(4)
-    task.reset(state=np.array([0.3, 1.5]))
-    frames = []
-    for p in rng.uniform(-1.0, 1.0, 16):
-        frames.append(task.observe())
-        task.step(np.array([p]))
-    with torch.no_grad():
-        a = model.encode(torch.as_tensor(np.stack(frames)))[0].double().numpy()
-    gate = ImageGoalCost(model.decode, torch.as_tensor(goal[-1]), a.shape[1])
-    d = np.array([gate.value(ai[None]) for ai in a])
+    frames = _pushed_frames(task, [0.3, 1.5], 16, seed=4)
+    d = _gate_distances(model, task, frames)
     catch = CatchSettings(mpc_config_for(task, horizon=2), float(np.quantile(d, 0.5)),
                           float(np.quantile(d, 0.8)), mirror=True)
     policy = _policy(task, model=model, horizon=3, history=2, use_alpha=False, catch=catch)
