@@ -34,6 +34,8 @@ COMMAND_MODULES = (
     "lgssm_ppl.cli.replay",
     "lgssm_ppl.cli.evaluate",
     "lgssm_ppl.cli.report",
+    "lgssm_ppl.cli.import_bag",
+    "lgssm_ppl.cli.export_ros2",
 )
 
 
