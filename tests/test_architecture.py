@@ -32,7 +32,7 @@ LAYERS = (
         "lgssm_ppl.kalman", "lgssm_ppl.metrics", "lgssm_ppl.mcap_records", "lgssm_ppl.mcap_log", "lgssm_ppl.report",
         "lgssm_ppl.plots")),
     ("environments and data: simulated tasks, episodes, datasets", (
-        "lgssm_ppl.tasks", "lgssm_ppl.rollout", "lgssm_ppl.dataset")),
+        "lgssm_ppl.tasks", "lgssm_ppl.rollout", "lgssm_ppl.dataset", "lgssm_ppl.ros2")),
     ("model parts: networks, dynamics, filtering, likelihoods, novelty scores", (
         "lgssm_ppl.precision", "lgssm_ppl.networks", "lgssm_ppl.dynamics", "lgssm_ppl.filtering",
         "lgssm_ppl.distributions", "lgssm_ppl.likelihoods", "lgssm_ppl.novelty")),
