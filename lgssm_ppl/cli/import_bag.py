@@ -66,7 +66,8 @@ def add_cli(subparsers) -> None:
     p.add_argument("--state-joints", default=None, metavar="A,B",
                    help="the state's joints to keep, in this order (default: all)")
     p.add_argument("--depth-max", type=float, default=None, metavar="V",
-                   help="16-bit images: the raw value drawn white (default: the recording's largest)")
+                   help="16-bit images: the raw value drawn white (default: the largest of the "
+                        "recording's resized frames)")
     p.add_argument("--task", default="ros2",
                    help="task name written in the episodes (default ros2); train with data.task=NAME")
     p.set_defaults(func=run)

@@ -41,13 +41,9 @@ class TopicInfo:
 
 
 def _reader_errors() -> tuple[type[BaseException], ...]:
-    """The exceptions rosbags raises for a file it cannot read."""
-    from rosbags.highlevel import AnyReaderError
-    from rosbags.rosbag2 import ReaderError
-    from rosbags.serde import SerdeError
-
-    return AnyReaderError, ReaderError, SerdeError, KeyError, IndexError, EOFError, \
-        UnicodeDecodeError, AssertionError
+    """What reading a damaged file raises: rosbags' own errors, and whatever its decoders and
+    decompressors raise on bytes that are not what a record header promised."""
+    return (Exception,)
 
 
 class Bag:

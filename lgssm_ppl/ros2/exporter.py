@@ -17,8 +17,9 @@ definitions, stored in the bag):
 - ``/episode``: ``std_msgs/msg/String`` at each episode's first frame: its file name and
   metadata as JSON.
 
-Episodes follow one another in time: episode ``e`` starts one control period after the end of
-episode ``e - 1``; the first starts at time 0. The bag is written under a temporary name beside
+Episodes follow one another in time: episode ``e`` starts :data:`EPISODE_GAP_S` (or ten
+control periods, the longer) after the last frame of episode ``e - 1``, so that ``lgssm
+import`` splits the bag back into its episodes; the first starts at time 0. The bag is written under a temporary name beside
 ``out`` and renamed into place when complete; an existing ``out`` is refused.
 """
 from __future__ import annotations
@@ -39,6 +40,7 @@ from lgssm_ppl.ros2.bag import require_ros2
 __all__ = ["export_ros2", "episode_files"]
 
 EPISODE_TOPIC = "/episode"
+EPISODE_GAP_S = 1.0
 _TYPES = {IMAGE_TOPIC: "sensor_msgs/msg/Image", CLEAN_IMAGE_TOPIC: "sensor_msgs/msg/Image",
           STATE_TOPIC: "sensor_msgs/msg/JointState", ACTION_TOPIC: "std_msgs/msg/Float64MultiArray",
           ALPHA_TOPIC: "std_msgs/msg/Float64", PLAN_TOPIC: "std_msgs/msg/Float64MultiArray",
@@ -166,9 +168,9 @@ def export_ros2(sources: Sequence[str | os.PathLike], out: str | os.PathLike) ->
                     writer.write(connections[topic], ns, typestore.serialize_cdr(msg, _TYPES[topic]))
                     counts[topic] = counts.get(topic, 0) + 1
                 end = offset + (int(round(ep.times[-1] * 1e9)) if len(ep.times) else 0)
-                offset = end + max(period_ns, 1)
+                offset = end + max(int(EPISODE_GAP_S * 1e9), 10 * period_ns)
         os.rename(staging / out.name, out)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
     return {"bag": str(out), "episodes": len(files), "messages": dict(sorted(counts.items())),
-            "duration_s": offset * 1e-9}
+            "duration_s": end * 1e-9 if files else 0.0}

@@ -6,7 +6,7 @@
   rectangle ``(x, y, w, h)`` (default: the centred square), grayed with the ITU-R 601 weights
   (0.299 R + 0.587 G + 0.114 B) and resized to ``size x size`` by averaging the source pixels
   each output pixel covers. It stays float32 in the source's units (0..255, or raw 16-bit
-  values) until :func:`to_uint8` scales the whole recording.
+  values) until :func:`to_uint8` scales the whole recording to uint8.
 - **Actions** (:func:`action`): the ``data`` of ``std_msgs/msg/Float64MultiArray`` (or
   ``Float32MultiArray``), or the ``velocity``, ``position`` or ``effort`` field of a
   ``sensor_msgs/msg/JointState``, or of the first point of a
@@ -29,7 +29,7 @@ IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
 ACTION_TYPES = ("std_msgs/msg/Float64MultiArray", "std_msgs/msg/Float32MultiArray",
                 "sensor_msgs/msg/JointState", "trajectory_msgs/msg/JointTrajectory")
 STATE_TYPES = ("sensor_msgs/msg/JointState",)
-# encoding -> (channels, dtype, 16-bit)
+# encoding -> (channels, dtype)
 ENCODINGS = {"mono8": (1, np.uint8), "mono16": (1, np.uint16), "16UC1": (1, np.uint16),
              "rgb8": (3, np.uint8), "bgr8": (3, np.uint8), "rgba8": (4, np.uint8),
              "bgra8": (4, np.uint8)}
@@ -109,7 +109,9 @@ def frame(msg, msgtype: str, size: int, crop: Sequence[int] | None) -> tuple[np.
 
 def to_uint8(frames: np.ndarray, sixteen: bool, depth_max: float | None) -> tuple[np.ndarray, float]:
     """Frames in source units as uint8 and the value that maps to 255: 255 for 8-bit
-    sources; for 16-bit ones ``depth_max`` or the recording's largest value."""
+    sources; for 16-bit ones ``depth_max`` or the largest value of the recording's
+    resized frames (an average over each output pixel's source pixels, so one hot pixel does
+    not set the scale)."""
     top = 255.0
     if sixteen:
         top = float(depth_max) if depth_max is not None else float(frames.max(initial=0.0))
