@@ -4,7 +4,9 @@ Writes two bags (rosbags' writer, MCAP storage), each of ``sensor_msgs/msg/Image
 with a ``sensor_msgs/msg/JointState`` and a ``std_msgs/msg/Float64MultiArray`` per frame:
 ``--frames`` camera frames of ``--height`` x ``--width``, and 20,000 frames of 1 x 1 (what
 joint and command messages cost). Each library reads every message back (best of
-``--repeat`` passes); the lines give messages per second and image megabytes per second.
+``--repeat`` passes); the lines give messages per second and image megabytes per second. The
+last line times what the importer does to each camera frame after decoding (crop, gray,
+resize to 64 x 64: :func:`lgssm_ppl.ros2.messages.frame`), for scale.
 docs/design/ros2-import.md reports the figures and the choice they support.
 Run: ``python bench/ros2_decode.py [--frames 300] [--height 480] [--width 640]``.
 """
@@ -90,6 +92,27 @@ def main() -> None:
                     best = min(best, time.perf_counter() - t0)
                 print(f"  {name:18s} {n} messages in {best:.3f} s: {n / best:,.0f} msg/s, "
                       f"{megabytes / best:,.1f} MB/s of images")
+    print(f"frame processing: {1e3 * time_frame(args.height, args.width, args.repeat):.1f} ms a "
+          f"{args.height}x{args.width} rgb8 frame")
+
+
+def time_frame(height: int, width: int, repeat: int) -> float:
+    """Seconds :func:`lgssm_ppl.ros2.messages.frame` takes for one rgb8 frame (best of ``repeat``
+    passes over 20 frames)."""
+    from types import SimpleNamespace
+
+    from lgssm_ppl.ros2.messages import frame
+
+    data = np.random.default_rng(0).integers(0, 256, height * width * 3, dtype=np.uint8)
+    msg = SimpleNamespace(encoding="rgb8", height=height, width=width, step=3 * width,
+                          is_bigendian=0, data=data)
+    best = float("inf")
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        for _ in range(20):
+            frame(msg, "sensor_msgs/msg/Image", 64, None)
+        best = min(best, (time.perf_counter() - t0) / 20)
+    return best
 
 
 if __name__ == "__main__":

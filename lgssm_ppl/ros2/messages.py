@@ -3,9 +3,9 @@
 - **Frames** (:func:`frame`): ``sensor_msgs/msg/Image`` in ``mono8``, ``mono16``, ``rgb8``,
   ``bgr8``, ``rgba8``, ``bgra8`` or ``16UC1``, and ``sensor_msgs/msg/CompressedImage`` (JPEG or
   PNG, decoded by Pillow, which matplotlib already requires). A frame is cropped to the
-  rectangle ``(x, y, w, h)`` (default: the centred square), grayed with the ITU-R 601 weights
-  (0.299 R + 0.587 G + 0.114 B) and resized to ``size x size`` by averaging the source pixels
-  each output pixel covers. It stays float32 in the source's units (0..255, or raw 16-bit
+  rectangle ``(x, y, w, h)`` (default: the centred square), grayed with the ITU-R 601
+  weights (0.299 R + 0.587 G + 0.114 B) and resized to ``size x size`` by averaging the
+  source pixels each output pixel covers. It stays float32 in the source's units (0..255, or raw 16-bit
   values) until :func:`to_uint8` scales the whole recording to uint8.
 - **Actions** (:func:`action`): the ``data`` of ``std_msgs/msg/Float64MultiArray`` (or
   ``Float32MultiArray``), or the ``velocity``, ``position`` or ``effort`` field of a
@@ -98,12 +98,13 @@ def frame(msg, msgtype: str, size: int, crop: Sequence[int] | None) -> tuple[np.
     if x < 0 or y < 0 or cw < 1 or ch < 1 or x + cw > w or y + ch > h:
         raise ValueError(f"--crop {x},{y},{cw},{ch} does not lie inside the {w}x{h} image "
                          "(X,Y,W,H in pixels, X+W <= width, Y+H <= height)")
-    pixels = pixels[y:y + ch, x:x + cw].astype(np.float32)
+    pixels = pixels[y:y + ch, x:x + cw]
     if pixels.shape[-1] >= 3:
-        gray = pixels[..., :3] @ _GRAY
+        rgb = np.ascontiguousarray(pixels[..., :3]).reshape(-1, 3).astype(np.float32)
+        gray = (rgb @ _GRAY).reshape(ch, cw)
     else:
-        gray = pixels[..., 0]
-    resized = Image.fromarray(np.ascontiguousarray(gray), mode="F").resize((size, size), Image.BOX)
+        gray = np.ascontiguousarray(pixels[..., 0], np.float32)
+    resized = Image.fromarray(gray, mode="F").resize((size, size), Image.BOX)
     return np.asarray(resized, np.float32), sixteen
 
 
