@@ -17,7 +17,28 @@ __all__ = ["model_card", "write_card", "card_for"]
 
 # the baselines lgssm evaluate sets beside the model (lgssm_ppl.evaluation.skill)
 _BASELINES = ("black", "mean frame", "last frame", "reconstruction")
-_STATE_ERROR = {"pendulum": "angle error", "ur10": "joint error"}
+
+
+def _state_error_words(skill: Mapping[str, Any], task: str) -> tuple[str, str]:
+    """``(what, unit)`` of the skill section's state error: as its summary records them, or,
+    for a summary that does not, from the registered task's probe declaration."""
+    clean = skill.get("clean") if isinstance(skill.get("clean"), Mapping) else {}
+    if clean.get("label") and clean.get("unit"):
+        return f"{clean['label']} error", str(clean["unit"])
+    from lgssm_ppl.plugins import TASKS, UnknownPluginError
+
+    try:
+        cls = TASKS.get(task)
+    except UnknownPluginError:
+        return "state error", "in the task's units"
+    if cls.probe is None:
+        return "state error", "in the task's units"
+    units = {c.name: c.unit for c in cls.coordinates}
+    read = [units[n] for n in cls.probe.reads]
+    shared = len(set(read)) == 1 and len(set(cls.probe.tolerance)) == 1
+    label = cls.probe.label or (cls.probe.reads[0].replace("_", " ") if len(read) == 1
+                                else "mean " + ", ".join(cls.probe.reads))
+    return f"{label} error", read[0] if shared else "tolerances"
 
 
 def _f(value: Any, digits: int = 3) -> str:
@@ -80,7 +101,7 @@ def _evaluation(ev: Mapping[str, Any], name: str, task: str, model_cfg: Mapping[
     horizon = int(ev.get("horizon") or 0)
     skill = ev.get("skill") or {}
     steps = _steps(horizon) if horizon else []
-    what = _STATE_ERROR.get(task, "state error")
+    what, unit = _state_error_words(skill, task) if skill else ("state error", "")
     out = ["## Evaluation", ""]
     command = ev.get("command") or (
         f"lgssm evaluate {name} --data VAL --split {ev.get('split', 'all')} --probe-data PROBE")
@@ -116,8 +137,8 @@ def _evaluation(ev: Mapping[str, Any], name: str, task: str, model_cfg: Mapping[
             rows.append([case, _at(model.get("mean"), steps), _at(model.get("median"), steps),
                          _pct(model.get("within_all")), _f(model.get("blow_ups"))])
         tol = next((r.get("tolerance") for r in skill.values() if isinstance(r, Mapping)), None)
-        out += [f"Mean and median {what} (rad) of the state read from each predicted frame, "
-                f"at steps {label}; share of predicted frames within {_f(tol, 2)} rad over "
+        out += [f"Mean and median {what} ({unit}) of the state read from each predicted frame, "
+                f"at steps {label}; share of predicted frames within {_f(tol, 2)} {unit} over "
                 f"steps 1-{horizon}; sequences that blow up.", ""]
         out += _table(["frames", f"mean at {label}", f"median at {label}", "within",
                        "blow-ups"], rows)

@@ -11,17 +11,13 @@ The ground floor of the evaluation: numpy and scipy only, no torch, nothing else
 from __future__ import annotations
 
 import math
-from typing import NamedTuple, Optional, Sequence
+from typing import Mapping, NamedTuple, Optional, Sequence
 
 import numpy as np
 from scipy import stats as _sps
 
-__all__ = ["ConfidenceInterval", "roc_auc", "mean_ci", "proportion_ci", "PERIODIC_STATES",
-           "cost_spec", "tracking_cost"]
-
-# Ground-truth entries that are angles of an unlimited hinge, reported wrapped to [-pi, pi): a
-# tracking error across the wrap is the short way round, not 2 pi minus it.
-PERIODIC_STATES = {"pendulum": ("angle",), "pendulum_balance": ("angle",)}
+__all__ = ["ConfidenceInterval", "roc_auc", "mean_ci", "proportion_ci", "cost_spec",
+           "tracking_cost"]
 
 
 class ConfidenceInterval(NamedTuple):
@@ -131,16 +127,22 @@ def proportion_ci(successes: int, trials: int, level: float = 0.95) -> Confidenc
 # --------------------------------------------------------------------------- tracking cost
 
 
-def cost_spec(task_name: str, state_names: Sequence[str]) -> tuple[list[int], list[int]]:
+def cost_spec(coordinates: Sequence[Mapping]) -> tuple[list[int], list[int]]:
     """Which ground-truth entries are the positions ``q`` of the tracking cost, and which of
     those are wrapped angles: ``(dims, periodic)`` as index lists into the state vector.
 
-    Positions are the entries whose name does not end in ``velocity`` (UR10: ``q2, q3``;
-    pendulum: the angle, which is wrapped)."""
-    names = list(state_names)
-    dims = [i for i, n in enumerate(names) if not n.endswith("velocity")]
-    wrapped = PERIODIC_STATES.get(task_name, ())
-    return dims, [i for i in dims if names[i] in wrapped]
+    ``coordinates``: one mapping per state entry with booleans ``position`` and ``periodic``
+    (a task's ``Coordinate.to_dict()``, or a log's ``state_coordinates``). UR10: ``q2, q3``;
+    pendulum: the angle, which is wrapped (an error across the wrap is the short way round,
+    not 2 pi minus it)."""
+    coords = list(coordinates)
+    for c in coords:
+        if not (isinstance(c, Mapping) and isinstance(c.get("position"), bool)
+                and isinstance(c.get("periodic"), bool)):
+            raise ValueError(f"cost_spec: expected one mapping per state entry with booleans "
+                             f"'position' and 'periodic', got {c!r}")
+    dims = [i for i, c in enumerate(coords) if c["position"]]
+    return dims, [i for i in dims if coords[i]["periodic"]]
 
 
 def tracking_cost(states, goal, dims: Optional[Sequence[int]] = None,

@@ -373,10 +373,11 @@ def plot_training_curves(records: Sequence[Mapping], path, warmup: int = 0) -> P
 
 
 def plot_balance(angles: Sequence[np.ndarray], period: float, path, lead_in: int = 0,
-                 title: str = "pendulum balance") -> Path:
+                 title: str = "pendulum balance", angle: str = "angle") -> Path:
     """Angle off upright against time for every balance episode (``angles``: one ``(T,)`` array
-    of wrapped angles per episode), episodes that fell (|theta| > pi/2 after the lead-in) in
-    red, with the pi/6 (PC3's measure) and 8 degree (dm-control's reward) bands."""
+    of wrapped angles per episode, ``angle`` their coordinate's name), episodes that fell
+    (|theta| > pi/2 after the lead-in) in red, with the pi/6 (PC3's measure) and 8 degree
+    (dm-control's reward) bands."""
     fig, ax = plt.subplots(figsize=(7, 3.6))
     fell = 0
     for th in angles:
@@ -392,7 +393,7 @@ def plot_balance(angles: Sequence[np.ndarray], period: float, path, lead_in: int
         ax.axvline(lead_in * period, color="k", ls=":", lw=1, label="first plan")
     ax.set_ylim(-np.pi, np.pi)
     ax.set_xlabel("time (s)")
-    ax.set_ylabel("angle off upright (rad)")
+    ax.set_ylabel(f"{angle.replace('_', ' ')} off upright (rad)")
     ax.set_title(f"{title}: {len(angles) - fell} of {len(angles)} held (blue), {fell} fell (red)")
     ax.legend(loc="lower right", fontsize=8)
     fig.tight_layout()
@@ -400,11 +401,12 @@ def plot_balance(angles: Sequence[np.ndarray], period: float, path, lead_in: int
 
 
 def plot_swingup(angles: Sequence[np.ndarray], period: float, path,
-                 returns: Sequence[float] | None = None, physics_steps: int | None = None,
-                 title: str = "pendulum swing-up") -> Path:
-    """Distance from upright ``|theta|`` (0 upright, pi hanging) against time for every
-    swing-up episode, with the 8 degree band of dm-control's reward and pi/6; the title gives
-    the mean return (physics steps within 8 degrees) when ``returns`` are known."""
+                 returns: Sequence[float] | None = None, return_max: int | None = None,
+                 title: str = "pendulum swing-up", angle: str = "angle") -> Path:
+    """Distance from upright ``|theta|`` (0 upright, pi hanging; ``angle`` the coordinate's
+    name) against time for every swing-up episode, with the 8 degree band of dm-control's
+    reward and pi/6; the title gives the mean return (of at most ``return_max``) when
+    ``returns`` are known."""
     fig, ax = plt.subplots(figsize=(7, 3.6))
     for th in angles:
         th = np.abs(np.asarray(th, dtype=float))
@@ -413,11 +415,11 @@ def plot_swingup(angles: Sequence[np.ndarray], period: float, path,
         ax.axhspan(0, bound, color=colour, zorder=0, label=label)
     ax.set_ylim(0, np.pi)
     ax.set_xlabel("time (s)")
-    ax.set_ylabel("|angle| off upright (rad)")
+    ax.set_ylabel(f"|{angle.replace('_', ' ')}| off upright (rad)")
     head = f"{title}: {len(angles)} episodes"
     if returns is not None and len(returns):
-        head += (f", dm-control return mean {np.mean(returns):.1f}"
-                 + (f" of {physics_steps}" if physics_steps else ""))
+        head += (f", return mean {np.mean(returns):.1f}"
+                 + (f" of at most {return_max}" if return_max else ""))
     ax.set_title(head)
     ax.legend(loc="upper right", fontsize=8)
     fig.tight_layout()

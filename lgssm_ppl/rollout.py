@@ -139,6 +139,7 @@ def run_episode(
         "action_low": task.action_low.tolist(),
         "action_high": task.action_high.tolist(),
         "state_names": list(task.state_names),
+        "state_coordinates": [c.to_dict() for c in task.coordinates],
         "control_period": float(task.control_period),
         "start_state": None if start_state is None else np.asarray(start_state).tolist(),
         **(metadata or {}),
@@ -172,7 +173,7 @@ def run_episode(
                     writer.log(REWARD_TOPIC, {"step": k, "reward": float(reward)}, t + 0.5 * dt)
                     rewards.append(float(reward))
             writer.flush()
-    sim_warnings = task.warnings() if hasattr(task, "warnings") else {}
+    sim_warnings = task.warnings()
     if sim_warnings:
         warnings.warn(f"MuJoCo warnings in episode {path}: {sim_warnings}", RuntimeWarning, stacklevel=2)
     return Rollout(

@@ -14,7 +14,8 @@ from __future__ import annotations
 import numpy as np
 
 from lgssm_ppl.plugins import TASKS
-from lgssm_ppl.tasks.base import GrayRenderer, Task, check_action, gaussian_exploration
+from lgssm_ppl.tasks.base import (ControlReport, Coordinate, GrayRenderer, ProbeSpec, Task,
+                                  check_action, gaussian_exploration)
 from lgssm_ppl.tasks.gl import check_backend
 
 check_backend()  # before importing mujoco, which refuses an unknown MUJOCO_GL with a traceback
@@ -77,15 +78,23 @@ class PendulumTask(Task):
     # tasks whose frames and physics are the same: a model trained on one serves the other
     observation_task = "pendulum"
     action_dim = 1
-    state_names = ("angle", "angular_velocity")
+    coordinates = (Coordinate("angle", "rad", periodic=True),
+                   Coordinate("angular_velocity", "rad/s", position=False))
     control_period = _SUBSTEPS * 0.02
     substeps = _SUBSTEPS  # physics steps per control step
     episode_length = 32
+    # a frame shows the angle (the speed needs two); within 0.2 rad of the truth counts
+    probe = ProbeSpec(reads=("angle",), tolerance=(0.2,), label="angle")
     # what closed-loop control to upright is here: from any start a swing-up (the balance
     # task's starts are the ones a controller can hold without swinging round)
-    control_kind = "swingup"
+    control = ControlReport(kind="swingup", angle="angle",
+                            reward="dm-control's reward: physics steps within 8 deg of upright")
+    # `lgssm control --task pendulum` runs dm-control's benchmark (at rest, uniform angle; its
+    # return); its experiment runs balance, from starts a controller can recover
+    control_task = "pendulum_swingup"
+    experiment_task = "pendulum_balance"
     # dm-control's actuator bound in N m (the ``torque_limit`` option changes it)
-    default_torque_limit = 1.0
+    torque_limit = 1.0
     # The hinge sits on the image's middle column and gravity, damping and the symmetric
     # torque range do not tell left from right: the mirrored episode (frames flipped, torques
     # negated) is the episode of the mirrored start (tests/test_pendulum.py renders and
@@ -323,7 +332,10 @@ class PendulumBalanceTask(PendulumTask):
 
     name = "pendulum_balance"
     episode_length = 100
-    control_kind = "balance"
+    control = ControlReport(kind="balance", angle="angle",
+                            reward="dm-control's reward: physics steps within 8 deg of upright")
+    control_task = None
+    experiment_task = None
 
     def __init__(self, image_size: int = 64, exploration_std: float | None = None,
                  start_fraction: float = 0.8, max_angle: float = 0.2, lead_in: int = 3,
@@ -403,6 +415,8 @@ class PendulumSwingupTask(PendulumTask):
     name = "pendulum_swingup"
     # 333 control steps of 0.06 s: dm-control's 20 s episode (999 of its 1000 physics steps)
     episode_length = 334
+    control_task = None
+    experiment_task = None
     def reset(self, seed: int | None = None, state: np.ndarray | None = None) -> None:
         """A random start (``state=None``): at rest, angle uniform in [-π, π) as dm-control's."""
         if state is None:

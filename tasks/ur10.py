@@ -19,7 +19,8 @@ from typing import Callable
 import numpy as np
 
 from lgssm_ppl.plugins import TASKS
-from lgssm_ppl.tasks.base import GrayRenderer, Task, check_action, gaussian_exploration
+from lgssm_ppl.tasks.base import (ControlReport, Coordinate, GrayRenderer, ProbeSpec, Task,
+                                  check_action, gaussian_exploration)
 from lgssm_ppl.tasks.gl import check_backend
 
 check_backend()  # before importing mujoco, which refuses an unknown MUJOCO_GL with a traceback
@@ -83,9 +84,16 @@ class UR10ReacherTask(Task):
 
     name = "ur10"
     action_dim = 2
-    state_names = ("shoulder_lift_angle", "elbow_angle", "shoulder_lift_velocity", "elbow_velocity")
+    coordinates = (Coordinate("shoulder_lift_angle", "rad"), Coordinate("elbow_angle", "rad"),
+                   Coordinate("shoulder_lift_velocity", "rad/s", position=False),
+                   Coordinate("elbow_velocity", "rad/s", position=False))
     control_period = 0.5
+    substeps = 100  # physics steps of 5 ms per control step (checked against the model)
     episode_length = 15
+    # a frame shows both joint angles; a mean error of 0.05 rad over them counts as within
+    probe = ProbeSpec(reads=("shoulder_lift_angle", "elbow_angle"), tolerance=(0.05, 0.05),
+                      label="mean joint")
+    control = ControlReport(kind="reach")
     # the 9-step MPC horizon: 4 filtered + 9 predicted frames fit a 15-frame episode
     evaluation_horizon = 9
 
@@ -116,9 +124,11 @@ class UR10ReacherTask(Task):
             m.jnt_solref[jid] = (2 * m.opt.timestep, 1.0)
         self._act = np.array([m.actuator(j.removesuffix("_joint")).id for j in JOINTS])
         self._substeps = int(round(self.control_period / m.opt.timestep))
-        if not np.isclose(self._substeps * m.opt.timestep, self.control_period):
+        if not np.isclose(self._substeps * m.opt.timestep, self.control_period) \
+                or self._substeps != self.substeps:
             raise ValueError(
-                f"timestep {m.opt.timestep} does not divide the control period {self.control_period}"
+                f"timestep {m.opt.timestep} does not divide the control period "
+                f"{self.control_period} into {self.substeps} physics steps"
             )
         size = self.image_shape[1]
         m.vis.global_.offwidth = max(m.vis.global_.offwidth, size)

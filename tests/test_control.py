@@ -125,7 +125,7 @@ def test_cli_episode_logs_every_topic(checkpoint, tmp_path, capsys):
     assert meta["use_alpha"] is True and meta["corruption"]["N_o"] == 1
     planner = meta["control"]["planner"]
     assert planner["horizon"] == 3 and planner["backend"] == "osqp"
-    dims, periodic = cost_spec("pendulum", meta["state_names"])
+    dims, periodic = cost_spec(meta["state_coordinates"])
     cost = float(tracking_cost(ep.states, meta["goal_state"], dims, periodic))
     captured = capsys.readouterr()
     out = captured.out
@@ -415,12 +415,13 @@ def test_tracking_cost_against_loop():
     ref = np.array([sum(np.sum((goal[b, :2] - states[b, k, :2]) ** 2) for k in range(7))
                     for b in range(3)])
     np.testing.assert_allclose(tracking_cost(states, goal, dims=[0, 1]), ref)
-    assert cost_spec("ur10", ("shoulder_lift_angle", "elbow_angle", "shoulder_lift_velocity",
-                              "elbow_velocity")) == ([0, 1], [])
+    coords = [{"position": True, "periodic": False}] * 2 + [{"position": False, "periodic": False}] * 2
+    assert cost_spec(coords) == ([0, 1], [])
 
 
 def test_tracking_cost_wraps_angles():
-    dims, periodic = cost_spec("pendulum", ("angle", "angular_velocity"))
+    dims, periodic = cost_spec([{"position": True, "periodic": True},
+                                {"position": False, "periodic": False}])
     assert (dims, periodic) == ([0], [0])
     states = np.array([[np.pi - 0.1, 3.0], [-np.pi + 0.1, 0.0]])
     cost = tracking_cost(states, [-np.pi + 0.05, 0.0], dims, periodic)
@@ -476,7 +477,7 @@ def test_closed_loop_reaches_goal_ur10(tmp_path, cost):
         policy = MPCPolicy(model, None, control_recipe("ur10").override([f"cost={cost}"])
                            .for_task(task), use_alpha=False)
         goal = task.goal_state()
-        dims, _ = cost_spec("ur10", task.state_names)
+        dims, _ = cost_spec([c.to_dict() for c in task.coordinates])
         for i, start in enumerate(task.start_configurations()[::2]):
             policy.set_goal(goal_images(task, goal, 3))
             with warnings.catch_warnings():
@@ -499,7 +500,7 @@ def test_pendulum_experiment_runs_balance_trials_with_and_without_alpha(checkpoi
     finally:
         torch.set_num_threads(threads)
     out, err = capsys.readouterr()
-    assert "runs balance (task pendulum_balance" in err
+    assert "--experiment runs task pendulum_balance (task pendulum's experiment_task)" in err
     assert f"box plots: {tmp_path / 'figures' / 'tracking_costs.png'}" in err
     rows = json.loads((tmp_path / "control" / "experiment.json").read_text())["rows"]
     assert len(rows) == 4 and {r["trial"] for r in rows} == {0, 1}
@@ -604,20 +605,21 @@ def test_control_rows_say_whether_the_start_could_be_balanced(checkpoint, task, 
     for r in rows:
         first = read_episode(r["path"]).states[0]
         assert r["start_recoverable"] is task.recoverable(first)
-        assert r["control_kind"] == "swingup" and r["physics_steps"] == 6
+        assert r["control_kind"] == "swingup" and r["return_max"] == 6
     table = format_table(rows)
-    assert "swing-up: dm-control return" in table and "infeasible start" not in table
+    assert ("swing-up: return (dm-control's reward: physics steps within 8 deg of upright)"
+            in table and "of at most 6" in table and "infeasible start" not in table)
     balance = [dict(r, control_kind="balance") for r in rows]
     table = format_table(balance)
     n_bad = sum(not r["start_recoverable"] for r in rows)
-    assert f"{n_bad} of 2 starts cannot be balanced" in table
+    assert f"{n_bad} of 2 starts cannot be recovered" in table
     assert table.count("infeasible start") == n_bad
     # the falls come with their Wilson interval, the time upright with a bootstrap one
     from lgssm_ppl.metrics import proportion_ci
 
     fell = sum(bool(r["fell"]) for r in balance)
     ci = proportion_ci(fell, 2)
-    assert (f"{fell} of 2 episodes fell (|theta| > pi/2; {100 * ci.mean:.0f} %, 95 % CI "
+    assert (f"{fell} of 2 episodes fell (|angle| > pi/2; {100 * ci.mean:.0f} %, 95 % CI "
             f"{100 * ci.low:.0f}-{100 * ci.high:.0f} %)") in table
 
 
@@ -664,8 +666,8 @@ def test_a_torque_limit_the_model_was_not_trained_with_is_rejected(checkpoint, t
     record = data_record(tmp_path / "strong", episode_files(tmp_path / "strong"))
     assert record["task_options"] == {"image_size": 16, "torque_limit": 2} and record["files"] == 1
     # a checkpoint with no data record (trained before the option existed) counts as 1 N m
-    with pytest.raises(ValueError, match="trained on data collected with torque_limit=1 N m, but "
-                                         "this task has 2 N m"):
+    with pytest.raises(ValueError, match="trained on data collected with torque_limit=1, but "
+                                         "this task has 2"):
         run_control(RunSpec(checkpoint, "pendulum_balance", tmp_path / "a", episodes=1, steps=1,
                             task_options={"torque_limit": 2}, progress=False))
     strong = tmp_path / "strong.pt"
@@ -677,12 +679,12 @@ def test_a_torque_limit_the_model_was_not_trained_with_is_rejected(checkpoint, t
     assert read_episode(rows[0]["path"]).metadata["task_options"] == {"torque_limit": 2}
     assert main(["control", str(strong), "--task", "pendulum_balance", "--episodes", "1",
                  "--steps", "1", "--out", str(tmp_path / "c")]) == 2
-    assert "trained on data collected with torque_limit=2 N m, but this task has 1 N m" in \
+    assert "trained on data collected with torque_limit=2, but this task has 1" in \
         capsys.readouterr().err
     assert main(["control", str(strong), "--task", "pendulum_balance", "--episodes", "1",
                  "--steps", "1", "planner.horizon=3", "--option", "torque_limit=2",
                  "--out", str(tmp_path / "d")]) == 0
-    assert "not dm-control's pendulum" in capsys.readouterr().err
+    assert "is not task pendulum_balance's own bound (1)" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("ratio, floor", [

@@ -204,7 +204,7 @@ def test_swingup_with_the_shipped_model_reports_dm_controls_return(tmp_path):
     rows = run_control(RunSpec("pendulum", "pendulum_swingup", tmp_path, episodes=1, steps=5,
                                seed=3, progress=False), settings)
     (row,) = rows
-    assert row["control_kind"] == "swingup" and row["physics_steps"] == 15
+    assert row["control_kind"] == "swingup" and row["return_max"] == 15
     ep = read_episode(row["path"])
     assert ep.metadata["control"]["cost"] == "image"
     env = suite.load("pendulum", "swingup")
@@ -232,8 +232,8 @@ def test_control_cli_runs_the_pendulum_task_as_the_swing_up(tmp_path, capsys):
     assert cli_main(["control", "pendulum", "--task", "pendulum", "--episodes", "1", "--steps",
                      "3", "planner.horizon=6", "--out", str(tmp_path)]) == 0
     out, err = capsys.readouterr()
-    assert "runs the swing-up (task pendulum_swingup" in err
-    assert "swing-up: dm-control return" in out and "of 9 physics steps" in out
+    assert "--task pendulum runs task pendulum_swingup (task pendulum's control_task)" in err
+    assert "swing-up: return (dm-control's reward" in out and "of at most 9;" in out
     ep = read_episode(tmp_path / "control" / "episode_00000.mcap")
     assert ep.metadata["task"] == "pendulum_swingup" and ep.metadata["control"]["cost"] == "image"
     assert len(ep.topics["/reward"]) == 3
@@ -258,7 +258,7 @@ def test_the_shipped_2nm_pendulum_model_runs_only_at_its_torque_limit(tmp_path, 
     capsys.readouterr()
     assert cli_main(["control", "pendulum_2nm", "--task", "pendulum_balance", "--episodes", "1",
                      "--steps", "3", "--out", str(tmp_path / "bad")]) == 2
-    assert "torque_limit=2 N m, but this task has 1 N m" in capsys.readouterr().err
+    assert "torque_limit=2, but this task has 1" in capsys.readouterr().err
 
 
 def test_the_100k_pendulum_model_was_trained_from_scratch_on_the_benchmarks_budget():

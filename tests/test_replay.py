@@ -60,7 +60,7 @@ def test_replay_control_log_agrees_with_the_controller(run):
     assert m["same_checkpoint"] is True
     # tracking cost from the logged ground truth: the controller's own number, and by hand
     assert m["tracking_cost"] == pytest.approx(row["cost"], rel=1e-9)
-    dims, periodic = cost_spec("pendulum", ep.metadata["state_names"])
+    dims, periodic = cost_spec(ep.metadata["state_coordinates"])
     err = np.asarray(ep.metadata["goal_state"])[dims] - ep.states[:, dims]
     err[:, [dims.index(i) for i in periodic]] = (err[:, [dims.index(i) for i in periodic]] + np.pi) % (2 * np.pi) - np.pi
     assert m["tracking_cost"] == pytest.approx(float(np.square(err).sum()), rel=1e-9)

@@ -53,9 +53,15 @@ def test_probe_error_wraps_the_angle_and_averages_joints():
 
 
 def test_probe_rejects_bad_input():
-    with pytest.raises(ValueError, match="no state probe for task"):
-        StateProbe(np.zeros((2, 4, 4), np.uint8), np.zeros((2, 2)), "cartpole")
+    from lgssm_ppl.plugins import TASKS
+
+    unprobed = type("Unprobed", (TASKS.get("pendulum"),), {"name": "unprobed", "probe": None})
+    with pytest.raises(ValueError, match="task 'unprobed' declares no state probe.*ProbeSpec"):
+        StateProbe(np.zeros((2, 4, 4), np.uint8), np.zeros((2, 2)), unprobed)
     probe = StateProbe(np.zeros((2, 4, 4), np.uint8), np.zeros((2, 2)), "pendulum")
+    assert (probe.unit, probe.tolerance, probe.label) == ("rad", 0.2, "angle")
+    with pytest.raises(ValueError, match="2 state coordinates, the logged states 3"):
+        StateProbe(np.zeros((2, 4, 4), np.uint8), np.zeros((2, 3)), "pendulum")
     with pytest.raises(ValueError, match="expected"):
         probe(np.zeros((3, 5, 5), np.uint8))
 
@@ -138,6 +144,6 @@ def test_run_skill_mirror_keeps_the_better_explained_view_and_ignores_mirroring_
     np.testing.assert_allclose(res.mse["model"], expect, rtol=1e-5, atol=1e-9)
     assert res.mirrored == pytest.approx(chosen.mean()) and 0 < chosen.mean() < 1
     assert plain.mirrored is None and res.summary()["mirrored"] == res.mirrored
-    ur10_bank = np.zeros((4, 32, 32), np.uint8), np.zeros((4, 6))
+    ur10_bank = np.zeros((4, 32, 32), np.uint8), np.zeros((4, 4))
     with pytest.raises(ValueError, match="mirror=True needs a task .* 'ur10'"):
         run_skill(model, eps, StateProbe(*ur10_bank, "ur10"), mean_frame, cfg)

@@ -34,22 +34,18 @@ def _classes(text: str) -> list[tuple[int, int]]:
 
 
 def _run_task(args: argparse.Namespace) -> str:
-    """The task a run uses: the plain pendulum's control to upright is the swing-up, its
-    experiment balance."""
-    if args.task != "pendulum":
+    """The task a run uses: the one named, or the one it declares to run instead
+    (``Task.control_task``, and ``Task.experiment_task`` for ``--experiment``)."""
+    declared = TASKS.get(args.task)
+    target = declared.control_task
+    if args.experiment and declared.experiment_task is not None:
+        target = declared.experiment_task
+    if target is None or target == args.task:
         return args.task
-    if args.experiment:
-        # the plain task's starts are uniform in angle, mostly outside the set any controller
-        # can recover
-        print("lgssm control: --task pendulum --experiment runs balance (task "
-              "pendulum_balance: recoverable starts); the occlusion experiment is defined "
-              "on balance, where a tracking cost and falls compare with and without alpha",
-              file=sys.stderr)
-        return "pendulum_balance"
-    # run it as dm-control's benchmark does (at rest, uniform angle; its return)
-    print("lgssm control: --task pendulum runs the swing-up (task pendulum_swingup: "
-          "dm-control's starts and return)", file=sys.stderr)
-    return "pendulum_swingup"
+    which = "experiment_task" if args.experiment else "control_task"
+    print(f"lgssm control: --task {args.task}{' --experiment' if args.experiment else ''} "
+          f"runs task {target} (task {args.task}'s {which})", file=sys.stderr)
+    return target
 
 
 def run(args: argparse.Namespace) -> int:
@@ -77,10 +73,11 @@ def run(args: argparse.Namespace) -> int:
     out = args.out or (os.path.join("logs", f"{Path(checkpoint).stem}-control")
                        if is_pretrained(checkpoint) else
                        os.path.dirname(os.path.abspath(checkpoint)))
-    if task_options.get("torque_limit") not in (None, 1, 1.0):
-        print(f"lgssm control: torque_limit={task_options['torque_limit']} N m is not "
-              "dm-control's pendulum (1 N m): report these results apart from the benchmark's",
-              file=sys.stderr)
+    default_limit = TASKS.get(task).torque_limit
+    if task_options.get("torque_limit") not in (None, default_limit):
+        print(f"lgssm control: torque_limit={task_options['torque_limit']} is not task "
+              f"{task}'s own bound ({default_limit:g}): report these results apart from its "
+              "benchmark's", file=sys.stderr)
     spec = RunSpec(checkpoint, task, out, episodes=args.episodes, steps=args.steps,
                    seed=args.seed, goal=goal, corruption=corruption,
                    use_alpha=not args.no_alpha, task_options=task_options)
@@ -149,8 +146,9 @@ def add_cli(subparsers) -> None:
                    help="controller settings, e.g. planner.horizon=20 cost=latent "
                         "views.mirror=false catch.enabled=false (listed below)")
     p.add_argument("--task", required=True,
-                   help="task to control (pendulum runs the swing-up, or with --experiment "
-                        "balance); registered tasks")
+                   help="task to control (a task may declare another to run for it: "
+                        "pendulum runs the swing-up, or with --experiment balance); registered "
+                        "tasks")
     p.add_argument("--goal", default=None, metavar="STATE",
                    help="goal ground-truth state or positions, comma-separated (default: the "
                         "task's goal_state())")

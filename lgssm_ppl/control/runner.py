@@ -111,20 +111,19 @@ def _create_task(name: str, model, options: Mapping, meta: dict):
                          "option (the task renders at the model's size)")
     options.pop("image_size", None)
     task = TASKS.create(name, image_size=model.config.image_size, **options)
-    limit = getattr(task, "torque_limit", None)
+    limit = task.torque_limit
     if limit is not None:
-        # data recorded before the option existed was collected with the task's default
+        # data collected without the option has the task's own bound (the class's)
         trained = (meta.get("data") or {}).get("task_options", {}).get("torque_limit")
-        default = getattr(type(task), "default_torque_limit", None)
-        trained = default if trained is None else float(trained)
+        trained = type(task).torque_limit if trained is None else float(trained)
         if trained is not None and abs(trained - limit) > 1e-9:
             task.close()
             raise ValueError(
-                f"the checkpoint was trained on data collected with torque_limit={trained:g} N m, "
-                f"but this task has {limit:g} N m: the model has never seen controls beyond "
-                f"±{trained:g}. Collect with the same option (lgssm collect pendulum --option "
-                f"torque_limit={limit:g}) and train on it (the shipped pendulum_2nm is trained at "
-                f"2 N m), or drop the option")
+                f"the checkpoint was trained on data collected with torque_limit={trained:g}, "
+                f"but this task has {limit:g}: the model has never seen controls beyond "
+                f"±{trained:g}. Collect with the same option (lgssm collect "
+                f"{observation_task(name)} --option torque_limit={limit:g}) and train on it, "
+                f"or drop the option")
     return task
 
 
@@ -134,7 +133,7 @@ def goal_state_for(task, goal) -> np.ndarray:
     if goal is None:
         return np.asarray(task.goal_state(), dtype=np.float64)
     goal = np.asarray(goal, dtype=np.float64).reshape(-1)
-    dims, _ = cost_spec(task.name, task.state_names)
+    dims, _ = cost_spec([c.to_dict() for c in task.coordinates])
     n = len(task.state_names)
     if goal.shape == (n,):
         return goal
@@ -245,8 +244,7 @@ def run_control(spec: RunSpec, config: Optional[ControlConfig] = None) -> list[d
     s = _Session(spec, config)
     out_dir = os.fspath(spec.out_dir)
     try:
-        starts = s.task.start_configurations() if hasattr(s.task, "start_configurations") \
-            else None
+        starts = s.task.start_configurations()
         episodes = spec.episodes
         if episodes is None:
             episodes = len(starts) if starts is not None else 1
@@ -274,7 +272,7 @@ def run_control(spec: RunSpec, config: Optional[ControlConfig] = None) -> list[d
                 rows.append({"episode": i, "start": None if start is None else start.tolist(),
                              **row})
         history = s.config.history
-        plot_control_episodes(rows, s.task, out_dir)
+        plot_control_episodes(rows, s.task, s.goal, out_dir)
         if rows and spec.steps + 1 > history:  # the first episode as the model predicted it
             plot_controlled_prediction(s.model, read_episode(rows[0]["path"]),
                                        os.path.join(out_dir, "prediction_strip.png"),
@@ -290,15 +288,9 @@ def run_control(spec: RunSpec, config: Optional[ControlConfig] = None) -> list[d
 def _trials(env, experiment: ExperimentSpec, seed: int) -> np.ndarray:
     trials = experiment.trials
     if trials is None:
-        if hasattr(env, "start_configurations"):
-            trials = env.start_configurations()
-        elif hasattr(env, "trial_starts"):
-            trials = env.trial_starts(experiment.n_trials, seed)
-        else:
-            raise ValueError(
-                f"task {env.name!r} has neither start_configurations() nor trial_starts(n, seed): "
-                "pass trials (start states), or run the experiment on a task with them "
-                "(ur10; pendulum_balance for the pendulum)")
+        trials = env.start_configurations()
+    if trials is None:  # Task.trial_starts: an error naming the task where it has none
+        trials = env.trial_starts(experiment.n_trials, seed)
     trials = np.asarray(trials, float)
     if trials.ndim != 2 or trials.shape[1] != len(env.state_names):
         raise ValueError(f"trials: expected start states (N, {len(env.state_names)}), got "

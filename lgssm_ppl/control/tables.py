@@ -23,7 +23,7 @@ def format_table(rows: Sequence[dict]) -> str:
         lines.append(f"{r['episode']:>7}  {r['cost']:>13.4f}  {r['hold_cost']:>13.4f}  "
                      f"{r['final_error']:>13.4f}  {closest:>15}  {r['converged']:>9.2f}  "
                      f"{r['step_ms']:>7.2f}  {os.path.basename(r['path'])}"
-                     + ("  (infeasible start: no torque can balance it)"
+                     + ("  (infeasible start: no controller can recover it)"
                         if r.get("start_recoverable") is False
                         and r.get("control_kind") != "swingup" else ""))
     median = lambda key: np.median([r[key] for r in rows])  # noqa: E731
@@ -37,12 +37,13 @@ def format_table(rows: Sequence[dict]) -> str:
         # interval over 5 of them reached below 0
         ci = mean_ci(returns.astype(np.float64), method="bootstrap") if len(returns) > 1 else None
         ci = f" [95 % bootstrap CI {ci.low:.1f}, {ci.high:.1f}]" if ci is not None else ""
-        lines.append(f"swing-up: dm-control return (physics steps within 8 deg of upright) mean "
+        label = f" ({swingup[0]['reward_label']})" if swingup[0].get("reward_label") else ""
+        within = (f"; {100 * np.mean([r['upright_pi6'] for r in swingup]):.1f} % of frames "
+                  f"within pi/6" if "upright_pi6" in swingup[0] else "")
+        lines.append(f"swing-up: return{label} mean "
                      f"{returns.mean():.1f}{ci}, median {np.median(returns):.1f}, min "
-                     f"{returns.min():.0f}, max {returns.max():.0f} of "
-                     f"{swingup[0]['physics_steps']} physics steps; "
-                     f"{100 * np.mean([r['upright_pi6'] for r in swingup]):.1f} % of frames within "
-                     "pi/6")
+                     f"{returns.min():.0f}, max {returns.max():.0f} of at most "
+                     f"{swingup[0]['return_max']}{within}")
     if balance:
         def share(key):  # % of frames, with a 95 % interval over episodes (bootstrap)
             v = 100 * np.array([r[key] for r in balance], dtype=np.float64)
@@ -54,10 +55,10 @@ def format_table(rows: Sequence[dict]) -> str:
         fell = int(sum(bool(r["fell"]) for r in balance))
         falls = proportion_ci(fell, len(balance))
         lines.append(f"upright: {share('upright_pi6')} of frames within pi/6, "
-                     f"{share('upright_8deg')} within 8 deg; dm-control reward (frames within "
-                     f"8 deg) mean {np.mean([r['reward'] for r in balance]):.1f} of "
+                     f"{share('upright_8deg')} within 8 deg; frames within 8 deg (dm-control's "
+                     f"reward per frame) mean {np.mean([r['reward'] for r in balance]):.1f} of "
                      f"{balance[0]['frames']} frames; "
-                     f"{fell} of {len(balance)} episodes fell (|theta| > pi/2; "
+                     f"{fell} of {len(balance)} episodes fell (|{balance[0]['angle']}| > pi/2; "
                      f"{100 * falls.mean:.0f} %, 95 % CI {100 * falls.low:.0f}-"
                      f"{100 * falls.high:.0f} %)")
         if balance[0].get("lead_in"):
@@ -68,8 +69,8 @@ def format_table(rows: Sequence[dict]) -> str:
     judged = [r["start_recoverable"] for r in rows if r.get("start_recoverable") is not None
               and r.get("control_kind") != "swingup"]
     if judged:
-        lines.append(f"{len(judged) - sum(judged)} of {len(judged)} starts cannot be balanced by any "
-                     "controller (outside the recoverable set, linearised at upright)")
+        lines.append(f"{len(judged) - sum(judged)} of {len(judged)} starts cannot be recovered by "
+                     "any controller (outside the task's recoverable set)")
     return "\n".join(lines)
 
 

@@ -15,8 +15,9 @@ from lgssm_ppl.evaluation.prediction import initialised_prediction
 from lgssm_ppl.mcap_log import read_episode
 from lgssm_ppl.metrics import cost_spec, tracking_cost
 from lgssm_ppl.report import write_section
+from lgssm_ppl.tasks.base import Coordinate
 
-__all__ = ["goal_state_of", "tracking_cost_from_log", "episode_summary", "control_costs",
+__all__ = ["goal_state_of", "log_coordinates", "tracking_cost_from_log", "episode_summary", "control_costs",
            "record_control", "controlled_prediction", "plot_controlled_prediction",
            "plot_control_episodes"]
 
@@ -27,17 +28,28 @@ def goal_state_of(metadata: dict):
     return None if goal is None else np.asarray(goal, dtype=np.float64)
 
 
+def log_coordinates(metadata: dict) -> list[dict]:
+    """The ``/state`` coordinates of a log (``Coordinate.to_dict()`` each): those it records,
+    or its registered task's for a log that does not record them."""
+    coords = metadata.get("state_coordinates")
+    if coords is None:
+        from lgssm_ppl.plugins import TASKS
+
+        coords = [c.to_dict() for c in TASKS.get(str(metadata.get("task"))).coordinates]
+    return [Coordinate(**c).to_dict() for c in coords]
+
+
 def tracking_cost_from_log(episode) -> float | None:
     """``Σ_k ||q_goal - q_k||²`` over the logged frames (section IV-B), ``None`` without a goal.
 
-    ``q`` are the position entries of ``/state`` (:func:`lgssm_ppl.metrics.cost_spec`), wrapped
-    angles compared the short way round, exactly as the control run scored itself.
+    ``q`` are the position entries of ``/state`` (:func:`lgssm_ppl.metrics.cost_spec` of
+    :func:`log_coordinates`), wrapped angles compared the short way round, exactly as the
+    control run scored itself.
     """
     goal = goal_state_of(episode.metadata)
     if goal is None:
         return None
-    names = episode.metadata.get("state_names", [f"s{i}" for i in range(episode.states.shape[-1])])
-    dims, periodic = cost_spec(str(episode.metadata.get("task")), names)
+    dims, periodic = cost_spec(log_coordinates(episode.metadata))
     return float(tracking_cost(episode.states, goal, dims, periodic))
 
 
@@ -46,8 +58,11 @@ def episode_summary(rollout, task, goal: np.ndarray, plans: Sequence[dict]) -> d
     holding the start (the reference a controller must beat), the final and closest distances to
     the goal, and the plans' convergence and median step time (``plans``: its ``/mpc/plan``
     payloads)."""
-    dims, periodic = cost_spec(task.name, task.state_names)
+    dims, periodic = cost_spec([c.to_dict() for c in task.coordinates])
     lead_in = int(task.lead_in_frames)
+    report = task.control
+    # the upright measures: on a task with a pole's angle, controlled to its own goal
+    at_goal = np.allclose(goal, task.goal_state())
     converged = [p["converged"] for p in plans]
     states = np.asarray(rollout.states)
     # per-frame distances ||q_g - q_k||, as tracking_cost measures them
@@ -65,33 +80,51 @@ def episode_summary(rollout, task, goal: np.ndarray, plans: Sequence[dict]) -> d
         "converged": float(np.mean(converged)) if converged else float("nan"),
         "step_ms": float(np.median([p["timing_ms"]["step"] for p in plans])) if plans else
         float("nan"),
-        # "balance" (pendulum_balance), "swingup" (the pendulum's other tasks) or None
-        "control_kind": task.control_kind,
-        # dm-control's return where the task has its reward (summed over the physics steps)
-        **({} if getattr(rollout, "rewards", None) is None else
-           {"return": float(np.sum(rollout.rewards)),
-            "physics_steps": int(len(rollout.rewards) * getattr(task, "substeps", 1))}),
-        # balancing upright from a start no bounded torque can recover is infeasible, not a
-        # controller's failure (tasks that can tell: the pendulum; None elsewhere)
-        # judged where control starts: after the task's free lead-in frames, if any
-        "start_recoverable": (bool(task.recoverable(states[min(lead_in, len(states) - 1)]))
-                              if hasattr(task, "recoverable") and np.allclose(goal, 0.0) else None),
-        **(_balance_row(states, lead_in) if "angle" in task.state_names and np.allclose(goal, 0.0)
-           else {}),
+        # the task's ControlReport kind: "balance", "swingup", "reach" or None
+        "control_kind": report.kind,
+        # the return where the task has a reward (summed over the simulator steps), and the
+        # most an episode can score (one per simulator step)
+        **({} if rollout.rewards is None else
+           {"return": float(np.sum(rollout.rewards)), "reward_label": report.reward,
+            "return_max": int(len(rollout.rewards) * task.substeps)}),
+        # reaching the goal from a start no controller can recover is infeasible, not a
+        # controller's failure (Task.recoverable: None where the task cannot tell); judged
+        # where control starts: after the task's free lead-in frames, if any
+        "start_recoverable": (_optional_bool(task.recoverable(states[min(lead_in, len(states) - 1)]))
+                              if at_goal else None),
+        **(_balance_row(states, lead_in, *_angle_of(task, goal))
+           if report.angle is not None and at_goal else {}),
     }
+
+
+def _optional_bool(value) -> bool | None:
+    return None if value is None else bool(value)
+
+
+def _angle_of(task, goal: np.ndarray) -> tuple[int, float, str]:
+    """``(index, goal value, name)`` of the task's ``ControlReport.angle`` in its state."""
+    i = task.state_names.index(task.control.angle)
+    return i, float(goal[i]), task.control.angle
+
+
+def _off_goal(angles: np.ndarray, goal: float) -> np.ndarray:
+    """``angles - goal`` wrapped to [-pi, pi); values already inside are kept as they are."""
+    d = np.asarray(angles, dtype=np.float64) - goal
+    return np.where((d < -np.pi) | (d >= np.pi), (d + np.pi) % (2.0 * np.pi) - np.pi, d)
 
 
 def _share(mask: np.ndarray) -> float:
     return float(mask.mean()) if mask.size else float("nan")
 
 
-def _balance_row(states: np.ndarray, lead_in: int) -> dict:
-    """Upright balance measures of a pendulum episode (the anchors' and dm-control's): the
-    share of frames with |theta| <= pi/6 (PC3/PCC) and within 8 degrees (over every frame, and
-    as ``controlled_*`` over the frames after the ``lead_in`` free ones), dm-control's reward
-    (1 per frame within 8 degrees, summed), and whether the pole fell (|theta| > pi/2 after
-    the lead-in)."""
-    theta = np.abs(np.asarray(states)[:, 0])
+def _balance_row(states: np.ndarray, lead_in: int, index: int, goal: float, name: str) -> dict:
+    """Upright balance measures of an episode of a task with a pole's angle (entry ``index``
+    of the state, upright at ``goal``; the anchors' and dm-control's): the share of frames
+    with |theta| <= pi/6 (PC3/PCC) and within 8 degrees (over every frame, and as
+    ``controlled_*`` over the frames after the ``lead_in`` free ones), dm-control's reward (1
+    per frame within 8 degrees, summed), and whether the pole fell (|theta| > pi/2 after the
+    lead-in)."""
+    theta = np.abs(_off_goal(np.asarray(states)[:, index], goal))
     within8 = theta <= np.radians(8.0)
     controlled = theta[lead_in:]  # the frames after the free lead-in: what the controller did
     return {"upright_pi6": float((theta <= np.pi / 6).mean()), "upright_8deg": float(within8.mean()),
@@ -99,7 +132,7 @@ def _balance_row(states: np.ndarray, lead_in: int) -> dict:
             "controlled_pi6": _share(controlled <= np.pi / 6),
             "controlled_8deg": _share(controlled <= np.radians(8.0)), "lead_in": int(lead_in),
             "reward": float(within8.sum()), "fell": bool((theta[lead_in:] > np.pi / 2).any()),
-            "frames": int(theta.size)}
+            "frames": int(theta.size), "angle": name}
 
 
 def control_costs(episodes: Sequence) -> dict:
@@ -137,9 +170,9 @@ def record_control(costs: dict, run_dir, order: int = 40):
                      (bool(np.mean(w) < np.mean(wo)) if w and wo else None)])
     return write_section(
         run_dir, "control", "Closed-loop control under occlusions (IV-B)", order=order,
-        text="Cumulative squared tracking error of the logged ground-truth positions (UR10: joints; "
-             "pendulum: wrapped angle), per occlusion class, "
-             "with and without α under the same seeds.",
+        text="Cumulative squared tracking error of the logged ground-truth positions (the "
+             "task's position coordinates, wrapped angles the short way round), per occlusion "
+             "class, with and without α under the same seeds.",
         tables=[{"caption": "Tracking cost per occlusion class", "columns":
                  ["occlusion class", "runs", "with α mean", "with α sd", "without α mean", "without α sd",
                   "with α lower"], "rows": rows}],
@@ -187,17 +220,20 @@ def plot_controlled_prediction(model, episode, path: str, n_init: int, horizon: 
               f"{horizon} predicted under the controls the MPC applied; top: what happened")
 
 
-def plot_control_episodes(rows: Sequence[dict], task, out_dir) -> None:
+def plot_control_episodes(rows: Sequence[dict], task, goal: np.ndarray, out_dir) -> None:
     """``out_dir/swingup.png`` (every swing-up episode's distance from upright against time,
-    and the mean return) or ``out_dir/balance.png`` (every balance episode's angle), read back
-    from the logs; nothing for other tasks."""
-    if not rows:
+    and the mean return) or ``out_dir/balance.png`` (every balance episode's angle off the
+    goal's), read back from the logs; nothing for a task without a pole's angle
+    (``ControlReport.angle``)."""
+    if not rows or "upright_pi6" not in rows[0]:
         return
-    angles = lambda: [read_episode(r["path"]).states[:, 0] for r in rows]  # noqa: E731
+    index, upright, name = _angle_of(task, goal)
+    angles = lambda: [_off_goal(read_episode(r["path"]).states[:, index], upright)  # noqa: E731
+                      for r in rows]
     if rows[0].get("control_kind") == "swingup" and "return" in rows[0]:
         plots.plot_swingup(angles(), task.control_period, os.path.join(out_dir, "swingup.png"),
-                           [r["return"] for r in rows], rows[0].get("physics_steps"),
-                           title=task.name)
-    elif "upright_pi6" in rows[0]:
+                           [r["return"] for r in rows], rows[0].get("return_max"),
+                           title=task.name, angle=name)
+    else:
         plots.plot_balance(angles(), task.control_period, os.path.join(out_dir, "balance.png"),
-                           int(task.lead_in_frames), title=task.name)
+                           int(task.lead_in_frames), title=task.name, angle=name)

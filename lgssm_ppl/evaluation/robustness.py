@@ -62,6 +62,7 @@ class RobustnessResult:
     config: RobustnessConfig
     rows: list
     clean: dict
+    unit: str  # the state probe's error unit (StateProbe.unit)
 
 
 def corrupt_window(frames: np.ndarray, kind: str, at: Sequence[int], rng: np.random.Generator,
@@ -154,7 +155,7 @@ def robustness(model, train_episodes: Sequence, episodes: Sequence, task: str,
                          "err_alpha": float(err.mean()), "err_plain": float(plain.mean()),
                          "err_clean": clean_rows[p]["err_alpha"], "diff": float((err - plain).mean()),
                          "diff_ci": _paired_ci(err - plain, c), "blow_ups": bu, "blow_ups_plain": bu_plain})
-    return RobustnessResult(c, rows, clean_rows)
+    return RobustnessResult(c, rows, clean_rows, probe.unit)
 
 
 def robustness_rows(result: RobustnessResult) -> list:
@@ -189,7 +190,7 @@ def record_robustness(result: RobustnessResult, run_dir, order: int = 32) -> dic
         text=(f"{c.n_init} frames filtered (frames {', '.join(str(k + 1) for k in c.corrupt_at)} corrupted) "
               f"through model.filter_images with each novelty plugin, {c.horizon} steps predicted; "
               "AUROC of α separating the clean run's frames from the corrupted ones; state error "
-              f"(rad, state probe) at step {c.horizon}, with and without α, paired difference with a "
+              f"({result.unit}, state probe) at step {c.horizon}, with and without α, paired difference with a "
               f"{c.level:.0%} bootstrap CI over episodes."),
         tables=[{"caption": "Per kind and plugin", "columns": COLUMNS, "rows": robustness_rows(result)}],
         data={"rows": result.rows, "clean": result.clean})

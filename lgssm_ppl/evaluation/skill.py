@@ -16,8 +16,11 @@ Per step it reports the mean and median state error with 95 % bootstrap CIs, the
 frames within a tolerance, the pixel MSE, a skill score ``1 - err_model / err_best_trivial``
 (``> 0`` beats every trivial baseline) and a blow-up count.
 
-Errors: the pendulum's angle is wrapped, ``|wrap(θ̂ - θ)|``; the UR10's error of a frame is the
-mean absolute error over its actuated joints (:data:`PROBE_STATES`).
+What the probe reads and its tolerance are the task's declaration (``Task.probe``, a
+:class:`~lgssm_ppl.tasks.base.ProbeSpec`): a frame's error is the mean absolute error over the
+coordinates it reads, in their unit (periodic ones wrapped, ``|wrap(θ̂ - θ)|``), or, where they
+do not share one unit and one tolerance, the mean of each error over its tolerance (unit
+"tolerances"), with each coordinate's own error in its own unit beside it.
 """
 from __future__ import annotations
 
@@ -36,20 +39,10 @@ from lgssm_ppl.novelty import calibrated_plugin
 from lgssm_ppl.report import write_section
 from lgssm_ppl.tasks.base import require_mirror_symmetric
 
-__all__ = ["PROBE_STATES", "TOLERANCES", "StateProbe", "SkillConfig", "SkillResult",
+__all__ = ["probe_declaration", "StateProbe", "SkillConfig", "SkillResult",
            "BASELINES", "TRIVIAL", "SKILL_CONDITIONS", "run_skill", "blow_ups", "skill_score",
            "fit_probe", "skill_experiment", "skill_rows", "skill_headline_rows", "record_skill"]
 
-# Which entries of the logged /state a single frame shows (velocities need two frames), and
-# whether each is an angle to wrap.
-PROBE_STATES = {
-    "pendulum": ((0,), (True,)),
-    "pendulum_balance": ((0,), (True,)),
-    "ur10": ((0, 1), (False, False)),
-}
-# A predicted frame is "within" tolerance when its state error (rad: the pendulum's angle, the
-# UR10's mean joint error) is at most this.
-TOLERANCES = {"pendulum": 0.2, "pendulum_balance": 0.2, "ur10": 0.05}
 BASELINES = ("black", "mean frame", "last frame", "reconstruction")
 # A predicted frame is a blow-up when its pixel MSE is this many times the all-black frame's
 # (a frame that has left the data: near-white, or full of ghost poles).
@@ -69,19 +62,42 @@ def _as_pixels(frames) -> np.ndarray:
     return x if x.flags.writeable else x.copy()
 
 
+def probe_declaration(task):
+    """``(ProbeSpec, coordinates)`` of ``task`` (a registered task's name or a ``Task``
+    class): what its state probe reads and the coordinates of its state; a task that declares
+    no probe is a ``ValueError`` saying how to declare one."""
+    from lgssm_ppl.plugins import TASKS
+
+    cls = TASKS.get(task) if isinstance(task, str) else task
+    if cls.probe is None:
+        raise ValueError(
+            f"task {cls.name!r} declares no state probe, which the skill evaluation reads the state "
+            f"of predicted frames with: set probe = ProbeSpec(reads=(coordinates one frame "
+            f"shows), tolerance=(one per coordinate)) on the task class, or evaluate with "
+            f"--no-skill")
+    return cls.probe, tuple(cls.coordinates)
+
+
 class StateProbe:
     """Reads the state a frame shows by its nearest training frame (Euclidean, in pixels).
 
     Args:
         frames: uint8 ``(N, H, W)`` training frames (clean).
         states: ``(N, Ds)`` their logged ground truth.
-        task: ``"pendulum"`` or ``"ur10"`` (which entries to read: :data:`PROBE_STATES`).
+        task: the registered task's name, or its class (what to read: its ``probe``
+            declaration).
         max_frames: fit on at most this many frames (an even subsample), to bound memory.
+
+    Attributes:
+        names, units, tolerances: the coordinates read, their units and tolerances.
+        unit: the unit of :meth:`error` (the coordinates' shared one, or ``"tolerances"``).
+        tolerance: the error at which a frame is still within (1 in ``"tolerances"``).
+        label: what the error measures, for table labels.
     """
 
     def __init__(self, frames: np.ndarray, states: np.ndarray, task: str, max_frames: int = 40_000):
-        if task not in PROBE_STATES:
-            raise ValueError(f"no state probe for task {task!r}; known: {', '.join(PROBE_STATES)}")
+        spec, coordinates = probe_declaration(task)
+        by_name = {c.name: (i, c) for i, c in enumerate(coordinates)}
         frames, states = np.asarray(frames), np.asarray(states, dtype=np.float64)
         if frames.ndim != 3 or states.ndim != 2 or frames.shape[0] != states.shape[0]:
             raise ValueError(f"StateProbe needs frames (N, H, W) and states (N, Ds), got "
@@ -89,8 +105,21 @@ class StateProbe:
         if frames.shape[0] > max_frames:
             keep = np.linspace(0, frames.shape[0] - 1, max_frames).round().astype(int)
             frames, states = frames[keep], states[keep]
-        self.task = task
-        self.dims, self.wrap = PROBE_STATES[task]
+        if states.shape[1] != len(coordinates):
+            raise ValueError(f"StateProbe: task {task!r} has {len(coordinates)} state "
+                             f"coordinates, the logged states {states.shape[1]}")
+        self.task = task if isinstance(task, str) else task.name
+        self.dims = tuple(by_name[n][0] for n in spec.reads)
+        self.wrap = tuple(by_name[n][1].periodic for n in spec.reads)
+        self.names = tuple(spec.reads)
+        self.units = tuple(by_name[n][1].unit for n in spec.reads)
+        self.tolerances = tuple(float(t) for t in spec.tolerance)
+        # one unit and one tolerance: errors in that unit; otherwise each over its tolerance
+        self.normalised = len(set(self.units)) > 1 or len(set(self.tolerances)) > 1
+        self.unit = "tolerances" if self.normalised else self.units[0]
+        self.tolerance = 1.0 if self.normalised else self.tolerances[0]
+        self.label = spec.label or (self.names[0].replace("_", " ") if len(self.names) == 1
+                                    else "mean " + ", ".join(self.names))
         self.states = states[:, list(self.dims)]
         self._shape = tuple(frames.shape[-2:])
         self._bank = torch.from_numpy(_as_pixels(frames))
@@ -111,12 +140,22 @@ class StateProbe:
             idx[s:s + 1024] = d.argmin(1).numpy()
         return self.states[idx].reshape(*batch, len(self.dims))
 
-    def error(self, estimate: np.ndarray, truth: np.ndarray) -> np.ndarray:
-        """Per-frame state error ``(*b,)`` of ``estimate (*b, d)`` against logged ``truth (*b, Ds)``."""
+    def coordinate_errors(self, estimate: np.ndarray, truth: np.ndarray) -> np.ndarray:
+        """Absolute error ``(*b, d)`` of each coordinate read, in its own unit (wrapped ones
+        the short way round), of ``estimate (*b, d)`` against logged ``truth (*b, Ds)``."""
         t = np.asarray(truth, dtype=np.float64)[..., list(self.dims)]
         diff = np.asarray(estimate, dtype=np.float64) - t
         diff = np.where(np.asarray(self.wrap), _wrap(diff), diff)
-        return np.abs(diff).mean(-1)
+        return np.abs(diff)
+
+    def error(self, estimate: np.ndarray, truth: np.ndarray) -> np.ndarray:
+        """Per-frame state error ``(*b,)`` in :attr:`unit` of ``estimate (*b, d)`` against
+        logged ``truth (*b, Ds)``: the mean over the coordinates read, each over its
+        tolerance where they do not share one unit and one tolerance."""
+        err = self.coordinate_errors(estimate, truth)
+        if self.normalised:
+            err = err / np.asarray(self.tolerances)
+        return err.mean(-1)
 
 
 def skill_score(model_error, trivial_errors: dict) -> np.ndarray:
@@ -158,18 +197,26 @@ class SkillResult:
     Attributes:
         state_error: predictor -> ``(N, horizon)`` state error of each predicted frame.
         mse: predictor -> ``(N, horizon)`` pixel MSE against the true frames.
-        tolerance: the "within" threshold.
+        tolerance: the "within" threshold, in ``unit``.
         blow_ups: predictor -> number of sequences that blew up (:func:`blow_ups`).
+        task: the registered task's name.
+        unit: the unit of ``state_error`` (the probe's :attr:`StateProbe.unit`).
+        label: what the state error measures (``"angle"``), for table labels.
+        coordinates: where the probe reads coordinates of different units or tolerances,
+            name -> ``(unit, tolerance, predictor -> (N, horizon) error in that unit)``.
     """
 
     config: SkillConfig
     state_error: dict
     mse: dict
     tolerance: float
-    blow_ups: dict = field(default_factory=dict)
-    task: str = "pendulum"
+    blow_ups: dict
+    task: str
+    unit: str
+    label: str
     # with config.mirror: the share of sequences predicted in the mirrored view
     mirrored: Optional[float] = None
+    coordinates: dict = field(default_factory=dict)
 
     def step_table(self, steps: Sequence[int] = (1, 5, 10, 20)) -> list:
         """Rows ``[predictor, step, mean, mean CI, median, median CI, within, mse]``."""
@@ -202,6 +249,14 @@ class SkillResult:
         out["skill"] = skill_score(out["model"]["mean"], {b: out[b]["mean"] for b in TRIVIAL}).tolist()
         out["tolerance"] = self.tolerance
         out["task"] = self.task
+        out["unit"] = self.unit
+        out["label"] = self.label
+        if self.coordinates:
+            out["coordinates"] = {
+                name: {"unit": unit, "tolerance": tol,
+                       **{p: {"mean": e.mean(0).tolist(),
+                              "within_all": float((e <= tol).mean())} for p, e in errs.items()}}
+                for name, (unit, tol, errs) in self.coordinates.items()}
         out["mirrored"] = self.mirrored
         out["episodes"] = int(self.state_error["model"].shape[0])
         return out
@@ -280,15 +335,22 @@ def run_skill(model, episodes: Sequence, probe: StateProbe, mean_frame: np.ndarr
         "last frame": np.broadcast_to(clean[:, n - 1:n].astype(np.float32) / 255.0, truth.shape),
         "reconstruction": np.concatenate(recon_frames),
     }
-    state_error, mse = {}, {}
+    state_error, mse, per_coordinate = {}, {}, {}
     constant = {"black", "mean frame"}  # one frame for every step: read its state once
     for name, f in frames.items():
         mse[name] = ((f - truth) ** 2).mean((-2, -1)).astype(np.float64)
         est = probe(f[:1, :1]) if name in constant else probe(f)
-        state_error[name] = probe.error(np.broadcast_to(est, (*truth.shape[:2], est.shape[-1])), truth_states)
+        est = np.broadcast_to(est, (*truth.shape[:2], est.shape[-1]))
+        state_error[name] = probe.error(est, truth_states)
+        if probe.normalised:
+            per_coordinate[name] = probe.coordinate_errors(est, truth_states)
     bu = {name: int(blow_ups(m, mse["black"]).sum()) for name, m in mse.items()}
-    return SkillResult(c, state_error, mse, TOLERANCES[probe.task], bu, probe.task,
-                       float(np.concatenate(mirrored).mean()) if mirrored else None)
+    coordinates = {n: (u, t, {p: e[..., i] for p, e in per_coordinate.items()})
+                   for i, (n, u, t) in enumerate(zip(probe.names, probe.units, probe.tolerances))
+                   } if probe.normalised else {}
+    return SkillResult(c, state_error, mse, probe.tolerance, bu, probe.task, probe.unit,
+                       probe.label, float(np.concatenate(mirrored).mean()) if mirrored else None,
+                       coordinates)
 
 
 SKILL_CONDITIONS = ("clean", "corrupted, with α", "corrupted, without α")
@@ -362,26 +424,34 @@ def record_skill(results: dict, run_dir, order: int = 12) -> dict:
     cs = clean.summary()
     for b in BASELINES:
         curves[b] = (np.array(cs[b]["mean"]), np.array(cs[b]["mean_low"]), np.array(cs[b]["mean_high"]))
-    task = "angle" if clean.task.startswith("pendulum") else "mean joint"
     plots.plot_mse_curves(steps, curves, run_dir / "figures" / "skill.png",
                           title=f"State error of predicted frames over {clean.state_error['model'].shape[0]} episodes",
-                          ylabel=f"{task} error read by the state probe (rad)", level=c.level)
+                          ylabel=f"{clean.label} error read by the state probe ({clean.unit})",
+                          level=c.level)
     pick = [k for k in (1, 5, 10, 20) if k <= c.horizon]
     text = (f"{c.n_init} initial frames filtered, {c.horizon} steps predicted with the logged controls and "
             f"decoded; the state of every predicted frame is read by a nearest-neighbour probe fitted on the "
             f"training frames and their logged /state, and compared with the true state. Errors at steps "
             f"{', '.join(map(str, pick))}; 'within' is the share of predicted frames within "
-            f"{clean.tolerance} rad over all steps; a blow-up is a sequence with a predicted frame whose pixel "
+            f"{clean.tolerance} {clean.unit} over all steps; a blow-up is a sequence with a predicted frame whose pixel "
             f"MSE exceeds {BLOW_UP_FACTOR:g}x the all-black frame's. Skill against the best trivial baseline "
             f"(black, mean or last frame; 1 is perfect, <= 0 no skill) at those steps: "
             + " / ".join(f"{cs['skill'][k - 1]:.2f}" for k in pick) + ".")
     data = {cond: r.summary() for cond, r in results.items()}
+    tables = [{"caption": f"State error ({clean.unit}) at steps {' / '.join(map(str, pick))}, "
+                          f"mean and median over episodes",
+               "columns": ["predictor", "mean", "median", "within tolerance", "blow-ups"],
+               "rows": skill_rows(results, pick)}]
+    for name, (unit, tol, errs) in clean.coordinates.items():
+        tables.append({
+            "caption": f"{name.replace('_', ' ')} error ({unit}) at steps "
+                       f"{' / '.join(map(str, pick))}, mean over episodes, clean frames",
+            "columns": ["predictor", "mean", f"within {tol:g} {unit}"],
+            "rows": [[p, " / ".join(f"{e[:, k - 1].mean():.3f}" for k in pick),
+                      f"{(e <= tol).mean():.0%}"] for p, e in errs.items()]})
     return write_section(
         run_dir, "skill", "Predictive skill on the state, against trivial baselines", order=order, text=text,
-        tables=[{"caption": f"State error (rad) at steps {' / '.join(map(str, pick))}, "
-                            f"mean and median over episodes",
-                 "columns": ["predictor", "mean", "median", "within tolerance", "blow-ups"],
-                 "rows": skill_rows(results, pick)}],
+        tables=tables,
         figures=[{"path": "figures/skill.png", "caption": "Per-step state error with 95% bootstrap bands"}],
         data=data)
 
@@ -393,17 +463,17 @@ def skill_headline_rows(summaries: dict, steps: Sequence[int] = (5, 10, 20)) -> 
     predictions with and without α on the state."""
     results = summaries
     clean = summaries["clean"]
-    unit = "angle" if clean["task"].startswith("pendulum") else "joint"
+    what, unit = clean["label"], clean["unit"]
     H = len(clean["model"]["mean"])
     st = sorted({k for k in steps if k <= H} | {H})  # the last predicted step always (UR10: 9)
     fmt = lambda s, key: " / ".join(f"{s[key][k - 1]:.3f}" for k in st)  # noqa: E731
     ci = lambda s: " / ".join(f"[{s['mean_low'][k - 1]:.3f}, {s['mean_high'][k - 1]:.3f}]" for k in st)  # noqa: E731
     at = "/".join(map(str, st))
-    rows = [[f"{unit} error at step {at} (rad), clean, model: mean", fmt(clean["model"], "mean"), ci(clean["model"])],
-            [f"{unit} error at step {at}, clean, model: median", fmt(clean["model"], "median"), ""]]
-    rows += [[f"{unit} error at step {at}, baseline {b}: mean", fmt(clean[b], "mean"), ci(clean[b])]
+    rows = [[f"{what} error at step {at} ({unit}), clean, model: mean", fmt(clean["model"], "mean"), ci(clean["model"])],
+            [f"{what} error at step {at}, clean, model: median", fmt(clean["model"], "median"), ""]]
+    rows += [[f"{what} error at step {at}, baseline {b}: mean", fmt(clean[b], "mean"), ci(clean[b])]
              for b in BASELINES]
-    rows.append([f"predicted frames within {clean['tolerance']} rad (steps 1-{H}), clean, model / "
+    rows.append([f"predicted frames within {clean['tolerance']} {unit} (steps 1-{H}), clean, model / "
                  "last frame / reconstruction",
                  f"{clean['model']['within_all']:.0%} / {clean['last frame']['within_all']:.0%} / "
                  f"{clean['reconstruction']['within_all']:.0%}", ""])
@@ -412,6 +482,6 @@ def skill_headline_rows(summaries: dict, steps: Sequence[int] = (5, 10, 20)) -> 
     for cond in SKILL_CONDITIONS[1:]:
         if cond in results:
             s = results[cond]["model"]
-            rows.append([f"{unit} error at step {at}, {cond}: mean", fmt(s, "mean"), ci(s)])
+            rows.append([f"{what} error at step {at}, {cond}: mean", fmt(s, "mean"), ci(s)])
             rows.append([f"blow-ups, {cond}", s["blow_ups"], ""])
     return rows

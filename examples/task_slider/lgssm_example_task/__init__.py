@@ -9,7 +9,8 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from lgssm_ppl.tasks.base import GrayRenderer, Task, check_action, gaussian_exploration
+from lgssm_ppl.tasks.base import (ControlReport, Coordinate, GrayRenderer, ProbeSpec, Task,
+                                  check_action, gaussian_exploration)
 
 _MJCF = """
 <mujoco model="slider">
@@ -38,12 +39,20 @@ class SliderTask(Task):
         image_size: side of the square grayscale frame in pixels.
     """
 
+    # required: the registry name, the control's size, the ground-truth state's coordinates
+    # (name, unit, whether it wraps, whether it is a position), the timing
     name = "slider"
     action_dim = 1
-    state_names = ("position", "velocity")
+    coordinates = (Coordinate("position", "m"),
+                   Coordinate("velocity", "m/s", position=False))
     control_period = _SUBSTEPS * 0.01
+    substeps = _SUBSTEPS
     episode_length = 32
+    # optional: frames lgssm evaluate predicts, what its state probe reads from one frame (the
+    # position; the velocity needs two) and within what error, what lgssm control reports
     evaluation_horizon = 10
+    probe = ProbeSpec(reads=("position",), tolerance=(0.02,))
+    control = ControlReport(kind="reach")
 
     def __init__(self, image_size: int = 64, **options):
         super().__init__(image_size, **options)
