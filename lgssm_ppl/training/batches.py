@@ -74,6 +74,13 @@ def train_val_sets(config: RunConfig, root: Path, files: Sequence[Path]):
             f"{(config.model.channels, config.model.image_size, config.model.image_size)} and "
             f"model.u_dim={config.model.u_dim}; point --data at episodes of the recipe's task"
         )
+    from lgssm_ppl.plugins import observation_task
+
+    task = train_set.metadata.get("task")
+    if task is not None and observation_task(task) != observation_task(d.task):
+        raise ValueError(f"episodes in {root} are of task {task!r}, but the recipe's data.task is "
+                         f"{d.task!r}; pass data.task={task} (or --data a folder of {d.task!r} "
+                         "episodes)")
     return train_set, val_set
 
 
