@@ -151,3 +151,47 @@ def test_strided_ranking_keeps_the_full_cost_of_the_kept_plan():
     assert plan.cost == pytest.approx(full, rel=1e-9)
     with pytest.raises(ValueError, match="score_stride must be an integer >= 1"):
         MPCConfig(score_stride=0)
+
+
+def test_closest_ranking_keeps_the_candidate_nearest_the_goal_at_any_step():
+    """rank="closest" starts the line search from the initial plan whose lowest per-step cost
+    is least (brute force over the candidates' own rollouts), batched or not; the image cost's
+    step_values sum to its values, and an unknown ranking is refused."""
+    linearize, linearize_batch = smooth_model(seed=3)
+    goal = MeasurementGoal(np.array([0.5, -1.0]), np.diag([1.0, 2.0]), 1e-3)
+    cost = QuadraticCost(goal)
+    z0, zg = 2 * np.random.default_rng(0).normal(size=3), np.zeros(3)
+    cfg = MPCConfig(horizon=8, u_min=-1, u_max=1, R_mpc=0.05, initial_plans=6,
+                    switch_periods=(4, 6), rank="closest", max_iters=1)
+    mpc = LatentMPC(3, 1, cfg)
+    candidates = mpc._initial_plans(np.zeros((8, 1)))
+    closest, whole = [], []
+    for u in candidates:
+        A, B, C = linearize(z0, u)
+        z = [z0]
+        for k in range(8):
+            z.append(A[k] @ z[-1] + B[k] @ u[k])
+        a = np.einsum("kij,kj->ki", C, np.array(z[1:]))
+        closest.append(min(cost.value(a[k:k + 1]) for k in range(8)))
+        whole.append(cost.value(a) + 0.05 * float((u * u).sum()))
+    # the two rankings keep different plans here
+    assert np.argmin(closest) != np.argmin(whole)
+    kept = candidates[int(np.argmin(closest))]
+    for batch in (None, linearize_batch):
+        scored = LatentMPC(3, 1, cfg)
+        p = scored.plan(z0, zg, linearize, u_init=np.zeros((8, 1)), measurement=cost,
+                        linearize_batch=batch)
+        # one QP round from the kept plan: its first trial step or the kept plan itself
+        ref = LatentMPC(3, 1, dataclasses.replace(cfg, initial_plans=1, switch_periods=()))
+        q = ref.plan(z0, zg, linearize, u_init=kept, measurement=cost)
+        np.testing.assert_allclose(p.u, q.u, atol=1e-9)
+    decode = tiny_decoder()
+    with torch.no_grad():
+        image_goal = decode(torch.tensor([[0.3, -0.2]], dtype=torch.float64))[0]
+    image_cost = ImageGoalCost(decode, image_goal, 2, blur=0.2, scale=10.0)
+    a = np.random.default_rng(1).normal(size=(3, 4, 2))
+    np.testing.assert_allclose(image_cost.step_values(a).sum(1), image_cost.values(a), rtol=1e-12)
+    np.testing.assert_allclose(image_cost.step_values(a)[:, 2],
+                               [image_cost.value(x[2:3]) for x in a], rtol=1e-10)
+    with pytest.raises(ValueError, match="rank must be one of"):
+        MPCConfig(rank="best")

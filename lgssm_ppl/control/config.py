@@ -266,6 +266,7 @@ _HELP = {
     "polish": "OSQP polishing", "solver_max_iter": "OSQP iteration cap",
     "initial_plans": "initial plans, the cheapest kept (1-6)",
     "switch_periods": "more bang-bang initial plans, one per period (plan steps)",
+    "rank": "rank initial plans by: cost (the whole plan's) or closest (approach to the goal)",
     "score_stride": "rank initial plans on every n-th plan step",
     "ls_steps": "step halvings per line-search round",
     "cost_rtol": "relative cost decrease below which a plan converged",

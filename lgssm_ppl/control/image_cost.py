@@ -103,11 +103,14 @@ class ImageGoalCost(MeasurementCost):
         return self.scale * float(r.square().sum())
 
     def values(self, a) -> np.ndarray:
+        return self.step_values(a).sum(1)
+
+    def step_values(self, a) -> np.ndarray:
         a = np.asarray(a, dtype=np.float64)
         if a.ndim != 3 or a.shape[2] != self.da or not np.isfinite(a).all():
             raise ValueError(f"measurements: got shape {a.shape}, expected finite (N, T, {self.da})")
         r = self._features(a.reshape(-1, self.da)) - self._goal
-        return self.scale * r.square().sum(1).reshape(a.shape[:2]).sum(1).numpy()
+        return self.scale * r.square().sum(1).reshape(a.shape[:2]).numpy()
 
     def expand(self, a) -> MeasurementGoal:
         a = self._check(a)

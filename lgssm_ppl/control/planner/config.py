@@ -5,9 +5,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["MPCConfig", "BACKENDS"]
+__all__ = ["MPCConfig", "BACKENDS", "RANKINGS"]
 
 BACKENDS = ("osqp", "cvxpy")
+RANKINGS = ("cost", "closest")
 
 
 def _freeze(value):
@@ -46,6 +47,12 @@ class MPCConfig:
             either bound, and bang-bang switches between the bounds at mid-horizon (up to 6).
         switch_periods: more initial plans: bang-bang between the bounds, switching every
             ``P // 2`` plan steps, at 4 phases, for each period ``P`` (plan steps).
+        rank: how the initial plans are ranked: ``"cost"``, by the model's cost of the whole
+            plan; ``"closest"``, by the plan's closest approach to the goal, the lowest per-step
+            cost of a :class:`MeasurementCost` along it (for a goal beyond the horizon, as
+            the swing-up's from rest: pumping reaches nearer the goal by the horizon's end while
+            its summed cost is no lower than holding still). The line search then lowers the
+            whole plan's cost from the kept plan either way.
         score_stride: rank the initial plans of a :class:`MeasurementCost` on every
             ``score_stride``-th plan step only (the kept plan's cost is then taken in full).
         ls_steps: halvings of the step tried per line-search round.
@@ -67,6 +74,7 @@ class MPCConfig:
     solver_max_iter: int = 4000
     initial_plans: int = 1
     switch_periods: tuple = ()
+    rank: str = "cost"
     score_stride: int = 1
     ls_steps: int = 5
     cost_rtol: float = 1e-6
@@ -98,6 +106,8 @@ class MPCConfig:
                                                                  np.floating)) \
                     or not np.isfinite(value) or value <= 0:
                 raise ValueError(f"MPCConfig.{name} must be a positive number, got {value!r}")
+        if self.rank not in RANKINGS:
+            raise ValueError(f"MPCConfig.rank must be one of {RANKINGS}, got {self.rank!r}")
         if self.backend not in BACKENDS:
             raise ValueError(
                 f"MPCConfig.backend must be one of {BACKENDS}, got {self.backend!r}"

@@ -57,6 +57,12 @@ class MeasurementCost:
         (override it to do them at once)."""
         return np.array([self.value(ai) for ai in a])
 
+    def step_values(self, a: np.ndarray) -> np.ndarray:
+        """The per-step costs ``c(a_k)`` of ``N`` plans' measurements ``a (N, T, Da)``,
+        ``(N, T)`` (override it to do them at once)."""
+        a = np.asarray(a, dtype=np.float64)
+        return np.array([[self.value(ai[k:k + 1]) for k in range(a.shape[1])] for ai in a])
+
     def expand(self, a: np.ndarray) -> MeasurementGoal:
         """A per-step quadratic ``(a_k - t_k)ᵀ W_k (a_k - t_k)`` of ``c`` around ``a (T, Da)``:
         ``MeasurementGoal(t (T, Da), W (T, Da, Da), ridge)``."""

@@ -218,7 +218,13 @@ class LatentMPC(CondensedQP):
         for k in range(T):
             Z[:, k + 1] = np.einsum("nij,nj->ni", As[:, k], Z[:, k]) + \
                 np.einsum("nij,nj->ni", Bs[:, k], U[:, k])
-        if isinstance(measurement, MeasurementCost):
+        if isinstance(measurement, MeasurementCost) and self.config.rank == "closest":
+            a = np.einsum("nkij,nkj->nki", C, Z[:, 1:])
+            closest = np.asarray(measurement.step_values(a), dtype=np.float64).min(1)
+            best = int(np.argmin(closest))
+            costs = np.full(N, np.inf)
+            costs[best] = self._plan_cost(z0, z_goal, U[best], Z[best], lins[best], measurement)
+        elif isinstance(measurement, MeasurementCost):
             a = np.einsum("nkij,nkj->nki", C, Z[:, 1:])
             d = Z[:, 1:] - z_goal
             s = self.config.score_stride
@@ -258,6 +264,10 @@ class LatentMPC(CondensedQP):
             lin_time[0] += time.perf_counter() - t
         else:
             scored = [(u0, *model_cost(u0)) for u0 in candidates]
+            if cfg.rank == "closest" and isinstance(measurement, MeasurementCost) and len(scored) > 1:
+                closest = [float(np.min(measurement.step_values(
+                    np.einsum("kij,kj->ki", c[3][2], c[2][1:])[None]))) for c in scored]
+                scored = [scored[int(np.argmin(closest))]]
         u, cost, z, lin = min(scored, key=lambda c: c[1])
         deltas, statuses, times, iters = [], [], [], []
         reason = "max_iters"
