@@ -151,8 +151,7 @@ def test_import_matches_the_messages_written(recording, imported):
         ep = read_episode(f)
         meta = ep.metadata
         assert meta["task"] == "ros2" and meta["image_shape"] == [1, 64, 64]
-        assert meta["state_names"] == ["shoulder.position", "elbow.position",
-                                       "shoulder.velocity", "elbow.velocity"]
+        assert meta["state_names"] == ["shoulder", "elbow", "shoulder.velocity", "elbow.velocity"]
         assert meta["source"]["image_topic"] == "/camera/image_raw"
         assert meta["source"]["resampling"]["segments"] == 2
         start = meta["source"]["start_ns"]

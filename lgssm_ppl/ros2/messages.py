@@ -12,8 +12,8 @@
   ``sensor_msgs/msg/JointState``, or of the first point of a
   ``trajectory_msgs/msg/JointTrajectory`` (``velocities``, ``positions``, ``effort``);
   ``joints`` picks and orders joints by name.
-- **States** (:func:`state`): a ``sensor_msgs/msg/JointState``'s positions, then its
-  velocities where it has them.
+- **States** (:func:`state`): a ``sensor_msgs/msg/JointState``'s positions (named by their
+  joints), then its velocities where it has them (``JOINT.velocity``).
 """
 from __future__ import annotations
 
@@ -182,7 +182,7 @@ def state(msg: Any, joints: Sequence[str]) -> np.ndarray:
 
 def state_names(msg: Any, joints: Sequence[str]) -> list[str]:
     names = list(joints) or list(msg.name)
-    out = [f"{n}.position" for n in names]
+    out = list(names)
     if np.asarray(msg.velocity).size:
         out += [f"{n}.velocity" for n in names]
     return out
