@@ -129,7 +129,7 @@ def resample(image_t: np.ndarray, action_t: np.ndarray, state_t: np.ndarray | No
     image_t, action_t = np.asarray(image_t, np.int64), np.asarray(action_t, np.int64)
     cuts = np.flatnonzero(np.diff(image_t) > limit_ns) + 1
     bounds = list(zip(np.r_[0, cuts], np.r_[cuts, len(image_t)]))
-    episodes, grid_points, offsets, dropped_start, remainder = [], 0, [], 0, 0
+    episodes, grid_points, offsets, state_offsets, dropped_start, remainder = [], 0, [], [], 0, 0
     used = np.zeros(len(image_t), bool)
     for segment, (a, b) in enumerate(bounds):
         grid = np.arange(image_t[a], image_t[b - 1] + 1, period_ns, dtype=np.int64)
@@ -148,7 +148,10 @@ def resample(image_t: np.ndarray, action_t: np.ndarray, state_t: np.ndarray | No
                              "segment": segment})
             used[img[s]] = True
             offsets.append(np.abs(image_t[img[s]] - grid[s]))
+            if state_t is not None:
+                state_offsets.append(np.abs(state_t[st[s]] - grid[s]))
     offset = np.concatenate(offsets) if offsets else np.zeros(0)
+    state_offset = np.concatenate(state_offsets) if state_offsets else np.zeros(0)
     held = _held_ages(episodes, action_t, period_ns)
     stats = {
         "frame_gaps_s": gap_spread(image_t),
@@ -160,6 +163,7 @@ def resample(image_t: np.ndarray, action_t: np.ndarray, state_t: np.ndarray | No
         "frames_used": int(used.sum()),
         "frame_offset_max_s": float(offset.max() * 1e-9) if offset.size else 0.0,
         "frame_offset_mean_s": float(offset.mean() * 1e-9) if offset.size else 0.0,
+        "state_offset_max_s": float(state_offset.max() * 1e-9) if state_offset.size else None,
         "action_gaps_s": gap_spread(action_t),
         "action_held_max_s": held,
     }
@@ -257,7 +261,7 @@ def _source(bag_path: Path, settings: ImportSettings, types: dict, stats: dict, 
 def _check_out(out: Path) -> None:
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out} is a file; name a folder for the episodes")
-    if out.is_dir() and any(out.glob("*.mcap")) or out.is_dir() and any(out.glob("*.mcap.part")):
+    if out.is_dir() and (any(out.glob("*.mcap")) or any(out.glob("*.mcap.part"))):
         raise ValueError(f"--out {out} already holds episode logs; import into an empty folder "
                          "(a folder holds one collection)")
 
@@ -365,6 +369,8 @@ def summary_lines(result: dict, out: Path, settings: ImportSettings,
         f"dropped {s['dropped_before_first_action']} before the first command and "
         f"{s['dropped_remainder']} at segment ends; a command held up to {s['action_held_max_s']:.3f} s",
         f"actions ({len(result['action_names'])}): {', '.join(result['action_names'])}; "
-        f"state ({len(result['state_names'])}): {', '.join(result['state_names']) or 'none'}",
+        f"state ({len(result['state_names'])}): {', '.join(result['state_names']) or 'none'}"
+        + ("" if s["state_offset_max_s"] is None
+           else f", nearest message within {s['state_offset_max_s']:.4f} s"),
     ]
     return lines + list(train_hint)
