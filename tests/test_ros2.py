@@ -177,8 +177,9 @@ def test_import_reports_the_spread_of_frame_gaps(recording, imported):
     counts = [(times[-1] - times[0]) // 100_000_000 + 1 for times in (img[:50], img[50:])]
     assert stats["dropped_remainder"] == sum(c % 12 for c in counts)
     assert stats["frames_in_bag"] == 100 and stats["grid_points"] == sum(counts)
-    # joint states every 20 ms, camera jitter 3 ms: the nearest of each is within half a gap
-    assert stats["state_offset_max_s"] <= 0.010 + 1e-9 and stats["frame_offset_max_s"] <= 0.003
+    # joint states every 20 ms: the nearest within 10 ms; frames jitter by up to 3 ms about
+    # their 0.1 s marks and the grid starts at a stretch's first frame: within 6 ms
+    assert stats["state_offset_max_s"] <= 0.010 + 1e-9 and stats["frame_offset_max_s"] <= 0.006
 
 
 def test_the_smoke_recipe_trains_on_an_import(imported, tmp_path):
