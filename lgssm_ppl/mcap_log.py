@@ -5,7 +5,10 @@ schema, which Foxglove and any MCAP reader open without generated code:
 
 - ``/camera/image``: ``foxglove.RawImage``, ``mono8``, ``data`` base64 — what the model saw.
 - ``/camera/image_clean``: the same frame before corruption (only when a corruption was applied).
-- ``/camera/corruption``: per-frame corruption label (kind, occurrence, rectangle).
+- ``/camera/corruption``: per-frame corruption label (kind, occurrence, rectangle); for a
+  scene perturbation also what was perturbed (``scene``: the frame's settings) and the
+  system's pixels (``system_pixels``) and the shares of them it changed
+  (``system_changed_fraction``, ``system_visible_fraction``; :mod:`lgssm_ppl.tasks.scene.plan`).
 - ``/state``: ground truth ``{"step", "value": [...]}`` (names in the metadata), evaluation only.
 - ``/action``: ``{"step", "value": [...]}``, ``u_k`` logged halfway between ``x_k`` and ``x_{k+1}``.
 - any other topic (``/latent``, ``/alpha``, ``/mpc/plan``) through :meth:`EpisodeWriter.log`,

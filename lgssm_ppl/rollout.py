@@ -2,9 +2,11 @@
 exploration episodes (``lgssm collect``).
 
 An episode of ``T`` frames (section IV): for k = 0..T-1 the camera frame ``x_k`` is rendered,
-corrupted if a corruption is scheduled for it (the simulator never is), logged with its clean
-copy and the ground truth; for k < T-1 the policy sees the corrupted frame and returns ``u_k``,
-which advances the simulation by one control period to ``x_{k+1}``. Everything is a function
+corrupted if a corruption is scheduled for it (the simulator never is; a scene kind renders
+the same instant again in a perturbed scene, :mod:`lgssm_ppl.tasks.scene`), logged with its
+clean copy on ``/camera/image_clean``, its label (what was perturbed; for a scene kind the
+share of the system's pixels it changed) and the ground truth; for k < T-1 the policy sees
+the corrupted frame and returns ``u_k``, which advances the simulation by one control period to ``x_{k+1}``. Everything is a function
 of the episode's seed, so collection gives the same files whatever the number of workers.
 """
 from __future__ import annotations
@@ -119,15 +121,29 @@ def run_episode(
     Returns:
         a :class:`Rollout`.
     """
-    from lgssm_ppl.tasks.base import check_action, unit_frames
-
     if n_frames < 1:
         raise ValueError(f"an episode needs at least 1 frame, got n_frames={n_frames}")
     task_seed, corruption_seed = np.random.SeedSequence(seed).spawn(2)
+    _, H, W = task.image_shape
+    # drawn before the reset: a scene perturbation may rebuild the task's model with its
+    # additions (mocap bodies, textures), which a reset must follow
+    plan = (corruption.plan(n_frames, (H, W), np.random.default_rng(corruption_seed), task=task)
+            if corruption else None)
+    try:
+        return _run(task, policy, n_frames, path, seed, corruption, plan, task_seed, start_state,
+                    metadata)
+    finally:
+        if plan is not None:
+            plan.close()
+
+
+def _run(task, policy, n_frames, path, seed, corruption, plan, task_seed, start_state,
+         metadata) -> Rollout:
+    """:func:`run_episode` once the corruption plan is drawn."""
+    from lgssm_ppl.tasks.base import check_action, unit_frames
+
     task.reset(seed=int(task_seed.generate_state(1)[0]), state=start_state)
     policy.reset(task)
-    _, H, W = task.image_shape
-    plan = corruption.plan(n_frames, (H, W), np.random.default_rng(corruption_seed)) if corruption else None
     record = {
         "task": task.name,
         "seed": int(seed),
@@ -166,6 +182,8 @@ def run_episode(
                 for topic, payload in extra.items():
                     writer.log(topic, payload, t)
                 writer.log_vector(ACTION_TOPIC, k, u, t + 0.5 * dt)
+                if plan is not None:
+                    plan.before_step()
                 task.step(u)
                 actions.append(u)
                 reward = task.step_reward()

@@ -30,6 +30,15 @@ random without overlap in frames ``[first, T)``; one occurrence keeps one rectan
 frames (an object in front of the camera). ``N_o = None`` corrupts every frame from ``first``
 on, each with its own rectangle. Everything is a function of the seed; the clean frame is never
 modified (a corrupted copy is returned).
+
+Scene kinds (:data:`SCENE_KINDS`: ``occluder``, ``lighting``, ``camera_shake``, ``distractors``,
+``texture``, ``motion_blur``, ``sensor_noise``; :mod:`lgssm_ppl.tasks.scene.kinds`) are rendered
+by MuJoCo in the task's own scene, with the same schedule: one occurrence is one event (one
+pass of an occluder, one light, one texture), ``N_o = None`` gives every frame from ``first`` on
+its own. Their parameters are the ``scene`` field (``--corrupt kind=occluder,N_o=2,D=4,
+size_max=1``). They need the simulator at render time: :meth:`Corruption.plan` with ``task=``
+(``lgssm collect``, ``lgssm control`` and ``lgssm evaluate --scene-corrupt`` render them), never
+a finished frame, and never training or calibration data (:func:`refuse_scene_data`).
 """
 from __future__ import annotations
 
@@ -39,11 +48,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Corruption", "CorruptionPlan", "KINDS"]
+__all__ = ["Corruption", "CorruptionPlan", "KINDS", "IMAGE_KINDS", "SCENE_KINDS",
+           "refuse_scene_data"]
 
-KINDS = ("noise", "abs_noise", "obstruction", "drop", "occlusion_black", "occlusion_grey",
+IMAGE_KINDS = ("noise", "abs_noise", "obstruction", "drop", "occlusion_black", "occlusion_grey",
          "blur", "defocus", "overexpose", "underexpose", "gain", "salt_pepper", "stripes",
          "stale", "swap")
+SCENE_KINDS = ("occluder", "lighting", "camera_shake", "distractors", "texture", "motion_blur",
+               "sensor_noise")
+"""Kinds rendered in the task's scene (:mod:`lgssm_ppl.tasks.scene.kinds`, which keeps the same
+list; a third-party one registers under ``lgssm_ppl.scene_perturbations``)."""
+KINDS = IMAGE_KINDS + SCENE_KINDS
 # Per-kind noise defaults: plain zero-mean noise, the released code's |N(0.25, 0.25)|, gain's.
 _NOISE_DEFAULTS = {"noise": (0.0, 0.25), "abs_noise": (0.25, 0.25), "gain": (0.0, 0.08)}
 _RECTANGLES = ("obstruction", "occlusion_black", "occlusion_grey")
@@ -69,6 +84,8 @@ class Corruption:
         gain, offset: exposure kinds' ``gain x + offset``; radius: blur std / defocus disk radius
             in pixels at 32 px (scaled with the image); fraction: pixels (salt_pepper) or rows
             (stripes) hit; lag: frames back for ``stale`` / ``swap`` (``None``: kind default).
+        scene: a scene kind's parameters as sorted ``(name, value)`` pairs, defaults filled in
+            (:mod:`lgssm_ppl.tasks.scene.kinds`); empty for the image kinds.
     """
 
     kind: str = "obstruction"
@@ -85,10 +102,19 @@ class Corruption:
     radius: float | None = None
     fraction: float | None = None
     lag: int | None = None
+    scene: tuple = ()
 
     def __post_init__(self):
-        if self.kind not in KINDS:
-            raise ValueError(f"unknown corruption kind {self.kind!r}; known kinds: {', '.join(KINDS)}")
+        if self.kind not in KINDS and not _is_scene_kind(self.kind):
+            raise ValueError(f"unknown corruption kind {self.kind!r}; known kinds: "
+                             f"{', '.join(_known_kinds())}")
+        given = dict(self.scene.items() if isinstance(self.scene, dict) else self.scene)
+        if self.is_scene:
+            object.__setattr__(self, "scene", _perturbation(self.kind).check(given))
+        elif given:
+            raise ValueError(f"corruption kind {self.kind!r} is applied to the finished frame and "
+                             f"takes no scene parameters (got {', '.join(sorted(given))}); scene "
+                             f"kinds: {', '.join(SCENE_KINDS)}")
         for key, value in _DEFAULTS.get(self.kind, {}).items():
             if getattr(self, key) is None:
                 object.__setattr__(self, key, value)
@@ -121,21 +147,36 @@ class Corruption:
                 f"max_side={self.max_side}, max_offset={self.max_offset}"
             )
 
+    @property
+    def is_scene(self) -> bool:
+        """Whether the kind is rendered in the task's scene (needs the simulator)."""
+        return _is_scene_kind(self.kind)
+
     @classmethod
     def parse(cls, spec: str) -> "Corruption":
-        """From a CLI string ``"kind=obstruction,N_o=2,D=2"``; unknown keys and bad values raise."""
-        fields = {f.name: f for f in dataclasses.fields(cls)}
+        """From a CLI string ``"kind=obstruction,N_o=2,D=2"`` or ``"kind=occluder,size_max=1"``
+        (a scene kind's parameters are further keys); unknown keys and bad values raise."""
+        fields = {f.name: f for f in dataclasses.fields(cls) if f.name != "scene"}
+        items = [item for item in (s.strip() for s in spec.split(",")) if item]
+        kinds = [i.partition("=")[2].strip() for i in items if i.partition("=")[0].strip() == "kind"]
+        scene_kind = bool(kinds) and _is_scene_kind(kinds[-1])
         values: dict[str, object] = {}
-        for item in filter(None, (s.strip() for s in spec.split(","))):
+        scene: dict[str, str] = {}
+        for item in items:
             key, sep, text = item.partition("=")
             key, text = key.strip(), text.strip()
+            if sep and key not in fields and scene_kind:
+                scene[key] = text  # checked against the kind's parameters
+                continue
             if not sep or key not in fields:
+                extra = (f"; scene kinds ({', '.join(SCENE_KINDS)}) take their own parameters "
+                         "after kind=NAME") if not scene_kind else ""
                 raise ValueError(
                     f"bad corruption setting {item!r} in {spec!r}: expected KEY=VALUE with KEY one "
-                    f"of {', '.join(fields)}"
+                    f"of {', '.join(fields)}{extra}"
                 )
             values[key] = _parse_value(key, text, spec)
-        return cls(**values)
+        return cls(**values, scene=tuple(scene.items()))
 
     @classmethod
     def from_dict(cls, d: dict) -> "Corruption":
@@ -143,16 +184,22 @@ class Corruption:
         unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
         if unknown:
             raise ValueError(f"unknown corruption setting(s) {sorted(unknown)} in {d}")
+        d = dict(d)
+        d["scene"] = tuple((d.get("scene") or {}).items())
         return cls(**d)
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        out["scene"] = dict(self.scene)
+        return out
 
     def __str__(self) -> str:
-        return ",".join(f"{k}={'none' if v is None else v}" for k, v in self.to_dict().items())
+        items = {k: v for k, v in self.to_dict().items() if k != "scene"}
+        items.update(dict(self.scene))
+        return ",".join(f"{k}={'none' if v is None else v}" for k, v in items.items())
 
     def plan(self, n_frames: int, image_shape: tuple[int, int], rng: np.random.Generator,
-             donor: np.ndarray | None = None) -> "CorruptionPlan":
+             donor: np.ndarray | None = None, task=None):
         """Draw the schedule and the obstruction rectangles for an episode of ``n_frames``.
 
         Args:
@@ -160,27 +207,17 @@ class Corruption:
             image_shape: ``(H, W)``.
             rng: the only source of randomness (the plan also draws a seed for the noise).
             donor: uint8 ``(N, H, W)`` frames of other episodes for ``swap`` (one drawn per frame).
+            task: the task whose scene a scene kind renders in (required for those; made
+                before the task is reset: its model may be rebuilt with the kind's additions).
 
         Returns:
-            a :class:`CorruptionPlan`, applied frame by frame as frames arrive (closed loop).
+            a :class:`CorruptionPlan` (a :class:`~lgssm_ppl.tasks.scene.plan.ScenePlan` for a
+            scene kind), applied frame by frame as frames arrive (closed loop).
         """
         H, W = image_shape
-        span = n_frames - self.first
-        if self.N_o is None:
-            starts = list(range(self.first, n_frames))
-            duration = 1
-        else:
-            duration = self.D
-            free = span - self.N_o * self.D
-            if free < 0:
-                raise ValueError(
-                    f"{self.N_o} occurrences of {self.D} frames do not fit in frames "
-                    f"[{self.first}, {n_frames}); lower N_o or D, or use longer episodes"
-                )
-            # Uniform non-overlapping placement: choose which of the free + N_o slots are
-            # occurrences (stars and bars), then stretch each chosen slot to D frames.
-            chosen = np.sort(rng.choice(free + self.N_o, size=self.N_o, replace=False))
-            starts = [self.first + int(c) - i + i * self.D for i, c in enumerate(chosen)]
+        if self.is_scene:
+            return self._scene_plan(n_frames, rng, task)
+        starts, duration = self._starts(n_frames, rng, self.first)
         labels = [{"kind": "none", "occurrence": -1, "rect": None} for _ in range(n_frames)]
         for i, s in enumerate(starts):
             rect = self._rectangle(H, W, rng) if self.kind in _RECTANGLES else None
@@ -193,6 +230,35 @@ class Corruption:
                     if lab["kind"] == "swap":
                         lab["donor"] = int(rng.integers(donor.shape[0]))
         return CorruptionPlan(self, labels, int(rng.integers(2**63)), donor)
+
+    def _starts(self, n_frames: int, rng: np.random.Generator, first: int) -> tuple[list, int]:
+        """The occurrences' first frames and their duration."""
+        span = n_frames - first
+        if self.N_o is None:
+            return list(range(first, n_frames)), 1
+        free = span - self.N_o * self.D
+        if free < 0:
+            raise ValueError(
+                f"{self.N_o} occurrences of {self.D} frames do not fit in frames "
+                f"[{first}, {n_frames}); lower N_o or D, or use longer episodes"
+            )
+        # Uniform non-overlapping placement: choose which of the free + N_o slots are
+        # occurrences (stars and bars), then stretch each chosen slot to D frames.
+        chosen = np.sort(rng.choice(free + self.N_o, size=self.N_o, replace=False))
+        return [first + int(c) - i + i * self.D for i, c in enumerate(chosen)], self.D
+
+    def _scene_plan(self, n_frames: int, rng: np.random.Generator, task):
+        if task is None:
+            raise ValueError(
+                f"corruption kind {self.kind!r} is rendered in the task's scene by the simulator, "
+                "not painted on a finished frame: use it where frames are rendered (lgssm "
+                "collect --corrupt, lgssm control --corrupt, lgssm evaluate --scene-corrupt)")
+        from lgssm_ppl.tasks.scene.plan import ScenePlan
+
+        kind = _perturbation(self.kind)
+        starts, duration = self._starts(n_frames, rng, max(self.first, kind.first_frame))
+        return ScenePlan(self, kind, dict(self.scene), [(s, duration) for s in starts], n_frames,
+                         int(rng.integers(2**63)), task)
 
     def _rectangle(self, H: int, W: int, rng: np.random.Generator) -> list[int]:
         """``[top, left, height, width]`` clipped to the image."""
@@ -213,6 +279,8 @@ class Corruption:
             corrupted uint8 ``(T, H, W)`` and per-frame labels (see :class:`CorruptionPlan`).
         """
         images = _check_frames(images, ndim=3)
+        if self.is_scene:
+            self._scene_plan(images.shape[0], rng, None)
         plan = self.plan(images.shape[0], images.shape[1:], rng, donor)
         return np.stack([plan.apply(k, x) for k, x in enumerate(images)]), plan.labels
 
@@ -241,6 +309,12 @@ class CorruptionPlan:
     def corrupted(self) -> np.ndarray:
         """bool ``(T,)``: which frames the plan corrupts."""
         return np.array([lab["kind"] != "none" for lab in self.labels])
+
+    def before_step(self) -> None:
+        """Called before each step of the task; an image corruption keeps nothing of it."""
+
+    def close(self) -> None:
+        """Nothing to release (a scene plan releases its renderer)."""
 
     def apply(self, k: int, image: np.ndarray) -> np.ndarray:
         """Frame ``k`` as the model sees it: a corrupted copy of uint8 ``(H, W)`` ``image``."""
@@ -296,6 +370,39 @@ class CorruptionPlan:
             x = x.copy()
             x[rows] = 0.0
         return np.rint(np.clip(x, 0.0, 1.0) * 255.0).astype(np.uint8)
+
+
+def _is_scene_kind(kind) -> bool:
+    if kind in SCENE_KINDS:
+        return True
+    if kind in IMAGE_KINDS or not isinstance(kind, str):
+        return False
+    from lgssm_ppl.tasks.scene.kinds import SCENE_PERTURBATIONS
+
+    return kind in SCENE_PERTURBATIONS
+
+
+def _known_kinds() -> tuple:
+    from lgssm_ppl.tasks.scene.kinds import SCENE_PERTURBATIONS
+
+    return IMAGE_KINDS + tuple(dict.fromkeys(SCENE_KINDS + tuple(SCENE_PERTURBATIONS.names())))
+
+
+def _perturbation(kind: str):
+    from lgssm_ppl.tasks.scene.kinds import SCENE_PERTURBATIONS
+
+    return SCENE_PERTURBATIONS.create(kind)
+
+
+def refuse_scene_data(corruption: dict | None, path, what: str) -> None:
+    """A ``ValueError`` when an episode's recorded ``corruption`` (its metadata's) is a scene
+    kind: such episodes are for evaluation and never enter ``what`` ("training",
+    "calibration")."""
+    kind = (corruption or {}).get("kind")
+    if kind is not None and _is_scene_kind(kind):
+        raise ValueError(f"{path} was collected with the scene perturbation kind={kind}, which is "
+                         f"for evaluation only and never used in {what}; {what} reads episodes "
+                         "collected without --corrupt (or with an image corruption)")
 
 
 def _check_frames(images: np.ndarray, ndim: int) -> np.ndarray:

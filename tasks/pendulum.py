@@ -121,9 +121,30 @@ class PendulumTask(Task):
         self._upright_share = float(upright_share)
         self._swing_share = float(swing_share)
         super().__init__(image_size, **options)
+        self._torque_option, self._exploration_option = torque_limit, exploration_std
+        self._additions, self._renderer = (), None
+        self._build_scene(())
+        self.reset(seed=0)
+
+    def _build_scene(self, additions: tuple) -> None:
+        """Load dm-control's pendulum, compiled with the scene ``additions`` (:meth:`scene`),
+        and build the renderer, camera and render options on it."""
         from dm_control import suite
 
-        self._env = suite.load("pendulum", "swingup")
+        if additions:
+            # dm-control's own pendulum model, compiled with the additions
+            from dm_control.mujoco import wrapper
+            from dm_control.rl import control
+            from dm_control.suite import pendulum as dm_pendulum
+
+            from lgssm_ppl.tasks.scene.view import compile_scene
+
+            xml, assets = dm_pendulum.get_model_and_assets()
+            model = compile_scene(mujoco.MjSpec.from_string(xml, include=assets), additions)
+            physics = dm_pendulum.Physics.from_model(wrapper.MjModel(model))
+            self._env = control.Environment(physics, dm_pendulum.SwingUp(random=None))
+        else:
+            self._env = suite.load("pendulum", "swingup")
         self._physics = self._env.physics
         model, data = self._physics.model.ptr, self._physics.data.ptr
         if abs(model.opt.timestep * _SUBSTEPS - self.control_period) > 1e-12:
@@ -131,6 +152,7 @@ class PendulumTask(Task):
         self._model, self._data = model, data
         joint = model.joint(_HINGE).id
         self._q, self._qd = int(model.jnt_qposadr[joint]), int(model.jnt_dofadr[joint])
+        torque_limit, exploration_std = self._torque_option, self._exploration_option
         if torque_limit is not None:
             # the motor's gear is 1: its ctrlrange is the torque's range in N m
             model.actuator_ctrlrange[:] = [-float(torque_limit), float(torque_limit)]
@@ -147,6 +169,8 @@ class PendulumTask(Task):
             raise ValueError(f"exploration_std must be > 0, got {exploration_std!r}")
         # Multi-sampling is read when the renderer's framebuffer is made: set it first.
         model.vis.quality.offsamples = 0
+        if self._renderer is not None:
+            self._renderer.close()
         self._renderer = GrayRenderer(model, self.image_shape[-1])
         self._camera = mujoco.MjvCamera()
         self._camera.type = mujoco.mjtCamera.mjCAMERA_FREE
@@ -157,7 +181,24 @@ class PendulumTask(Task):
         self._option = mujoco.MjvOption()
         model.geom_group[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "floor")] = _HIDDEN_GROUP
         self._option.geomgroup[_HIDDEN_GROUP] = 0
-        self.reset(seed=0)
+        self._additions = tuple(additions)
+
+    def scene(self, additions: tuple = ()):
+        """The pendulum's scene (:meth:`Task.scene`): the pole's geoms are the system, the
+        hinge the centre of its 0.55 m reach; no floor in view. New ``additions`` rebuild the
+        model (call it before :meth:`reset`)."""
+        from lgssm_ppl.tasks.scene.view import SceneView
+
+        if tuple(additions) != self._additions:
+            self._build_scene(tuple(additions))
+            self.reset(seed=0)
+        model = self._model
+        pole = model.body("pole").id
+        return SceneView(task=self.name, model=model, data=self._data, camera=self._camera,
+                         option=self._option, system_geoms=tuple(
+                             int(g) for g in np.flatnonzero(model.geom_bodyid == pole)),
+                         floor_geom=None, center=tuple(_CAMERA["lookat"]), radius=0.55,
+                         substeps=self.substeps)
 
     def reset(self, seed: int | None = None, state: np.ndarray | None = None) -> None:
         if state is None:

@@ -65,6 +65,9 @@ SPEED_LIMIT = 0.5  # rad/s on joints 2 and 3 (section IV-B)
 # (docs/design/control-settings.md). About 11 % of the draws then exceed 0.3 rad/s.
 EXPLORATION_STD = 0.2
 ACTION_REPEAT = 3  # each exploration draw is held for 3 steps
+# Middle of the side camera's view in the arm's plane (y = 0), m: where scene perturbations
+# place what they put between the camera and the arm, or behind it.
+_SCENE_CENTER = (0.36, 0.0, 0.72)
 
 
 
@@ -110,7 +113,21 @@ class UR10ReacherTask(Task):
             raise ValueError(f"exploration_rest: got {exploration_rest!r}, expected the "
                              "probability in [0, 1) that an exploration block is zero (default 0)")
         self._exploration_rest = float(exploration_rest)
-        self.model = mujoco.MjModel.from_xml_path(str(SCENE_XML))
+        self._additions, self._renderer = (), None
+        self._build_scene(())
+        self._low = np.full(2, -SPEED_LIMIT)
+        self._high = np.full(2, SPEED_LIMIT)
+        self.reset(seed=0)
+
+    def _build_scene(self, additions: tuple) -> None:
+        """Compile the scene (with the scene ``additions``, :meth:`scene`), narrow the task's
+        joints and build the renderer on it."""
+        if additions:
+            from lgssm_ppl.tasks.scene.view import compile_scene
+
+            self.model = compile_scene(mujoco.MjSpec.from_file(str(SCENE_XML)), additions)
+        else:
+            self.model = mujoco.MjModel.from_xml_path(str(SCENE_XML))
         self.data = mujoco.MjData(self.model)
         m = self.model
         self._qpos = np.array([m.jnt_qposadr[m.joint(j).id] for j in JOINTS])
@@ -133,11 +150,27 @@ class UR10ReacherTask(Task):
         size = self.image_shape[1]
         m.vis.global_.offwidth = max(m.vis.global_.offwidth, size)
         m.vis.global_.offheight = max(m.vis.global_.offheight, size)
+        if self._renderer is not None:
+            self._renderer.close()
         self._renderer = GrayRenderer(m, size)
         self._camera = m.camera(CAMERA).id
-        self._low = np.full(2, -SPEED_LIMIT)
-        self._high = np.full(2, SPEED_LIMIT)
-        self.reset(seed=0)
+        self._additions = tuple(additions)
+
+    def scene(self, additions: tuple = ()):
+        """The UR10's scene (:meth:`Task.scene`): the arm's geoms (every body but the world)
+        are the system, centred in the side camera's view with a 0.7 m reach; the floor is in
+        view. New ``additions`` rebuild the model (call it before :meth:`reset`)."""
+        from lgssm_ppl.tasks.scene.view import SceneView
+
+        if tuple(additions) != self._additions:
+            self._build_scene(tuple(additions))
+            self.reset(seed=0)
+        m = self.model
+        arm = np.flatnonzero((m.geom_bodyid > 0) & (m.body_mocapid[m.geom_bodyid] < 0))
+        return SceneView(task=self.name, model=m, data=self.data, camera=self._camera,
+                         option=None, system_geoms=tuple(int(g) for g in arm),
+                         floor_geom=int(m.geom("floor").id), center=_SCENE_CENTER, radius=0.7,
+                         substeps=self.substeps)
 
     def reset(self, seed: int | None = None, state: np.ndarray | None = None) -> None:
         """Start at ``state = (q2, q3, q̇2, q̇3)``, or at a uniform random ``(q2, q3)`` at rest.
