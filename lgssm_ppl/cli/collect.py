@@ -24,7 +24,9 @@ def add_cli(subparsers) -> None:
         description="Collect random-exploration episodes of a task, one MCAP file per episode "
                     "(episode i uses seed SEED+i, whatever the number of workers).",
     )
-    p.add_argument("task", help="task name (pendulum, ur10, or a plugin)")
+    p.add_argument("task", help="task name (pendulum, ur10, a plugin), dmc:DOMAIN-TASK (a "
+                   "dm-control suite task, e.g. dmc:cartpole-swingup) or gym:ENV_ID (a "
+                   "Gymnasium environment, e.g. gym:Pendulum-v1)")
     p.add_argument("--episodes", type=int, required=True, help="number of episodes")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--seed", type=int, default=0, help="seed of episode 0 (default 0)")

@@ -122,7 +122,7 @@ class _Formatter(argparse.RawDescriptionHelpFormatter):
     def _get_help_string(self, action):
         text = super()._get_help_string(action)
         if action.dest == "task":
-            text += f": {', '.join(TASKS.names())}"
+            text += f": {', '.join(TASKS.names())}; or {', '.join(TASKS.patterns())}"
         return text
 
 
