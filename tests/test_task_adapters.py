@@ -167,3 +167,18 @@ def test_collect_inspect_and_train_smoke_by_name(name, tmp_path, capsys):
                      "train.checkpoint_every=2"]) == 0
     _, meta = load_checkpoint(run / "checkpoint.pt")
     assert meta["config"].data.task == name
+
+
+def test_a_prefixed_task_has_its_control_recipe_file(tmp_path, monkeypatch):
+    """dmc:cartpole-swingup's control recipe is recipes/control/dmc_cartpole_swingup.py (a
+    file name cannot hold ':' or '-' portably, a module name not at all)."""
+    import lgssm_ppl.recipes.control as recipes
+    from lgssm_ppl.control.config import ControlConfig, control_recipe
+
+    assert control_recipe(CARTPOLE) == ControlConfig()  # none shipped: the paper's settings
+    (tmp_path / "dmc_cartpole_swingup.py").write_text(
+        "from lgssm_ppl.control.config import ControlConfig\n"
+        "CONFIG = ControlConfig(goal_frames=3)\n")
+    monkeypatch.setattr(recipes, "__path__", [*recipes.__path__, str(tmp_path)])
+    assert control_recipe(CARTPOLE).goal_frames == 3
+    sys.modules.pop("lgssm_ppl.recipes.control.dmc_cartpole_swingup", None)

@@ -235,9 +235,12 @@ def _bound(value, fallback):
 
 def control_recipe(task_name: str) -> ControlConfig:
     """The ``CONFIG`` of the control recipe of ``task_name`` (``recipes/control/<task>.py``), or
-    ``ControlConfig()`` (the paper's settings) for a task without one."""
-    name = f"lgssm_ppl.recipes.control.{task_name}"
-    if not task_name.isidentifier() or importlib.util.find_spec(name) is None:
+    ``ControlConfig()`` (the paper's settings) for a task without one. A prefixed name's file
+    has ``_`` for what a module name cannot hold (``dmc:cartpole-swingup``:
+    ``recipes/control/dmc_cartpole_swingup.py``)."""
+    module = "".join(c if c.isalnum() or c == "_" else "_" for c in task_name)
+    name = f"lgssm_ppl.recipes.control.{module}"
+    if not module.isidentifier() or importlib.util.find_spec(name) is None:
         return ControlConfig()
     config = getattr(importlib.import_module(name), "CONFIG", None)
     if not isinstance(config, ControlConfig):
