@@ -159,6 +159,18 @@ class DMControlTask(Task):
         model = self._physics.model.ptr
         return np.concatenate([model.qpos0, np.zeros(model.nv + model.na)]).astype(np.float64)
 
+    def trial_starts(self, n: int, seed: int = 0) -> np.ndarray:
+        """``n`` of the suite's own random starts ``(n, Ds)`` for a paired experiment
+        (``lgssm control --experiment``): start ``i`` is the suite's start for the seed drawn
+        from ``(seed, i)``, so the same trials come back for the same seed, whatever ``n``."""
+        if not (isinstance(n, (int, np.integer)) and n >= 1):
+            raise ValueError(f"n: expected a number of trials >= 1, got {n!r}")
+        starts = []
+        for i in range(int(n)):
+            self.reset(seed=int(np.random.SeedSequence([int(seed), i]).generate_state(1)[0]))
+            starts.append(self.state())
+        return np.stack(starts)
+
     def warnings(self) -> dict[str, int]:
         """MuJoCo warnings raised since the last reset, by name (empty when none)."""
         return {mujoco.mjtWarning(i).name: int(w.number)

@@ -182,3 +182,12 @@ def test_a_prefixed_task_has_its_control_recipe_file(tmp_path, monkeypatch):
     monkeypatch.setattr(recipes, "__path__", [*recipes.__path__, str(tmp_path)])
     assert control_recipe(CARTPOLE).goal_frames == 3
     sys.modules.pop("lgssm_ppl.recipes.control.dmc_cartpole_swingup", None)
+
+
+def test_dmc_trial_starts_are_the_suites_seeded_starts(cartpole):
+    """The experiment's starts are the suite's own starts (cartpole swing-up: pole hanging,
+    cart near the centre), the same for the same seed whatever their number."""
+    starts = cartpole.trial_starts(3, seed=4)
+    np.testing.assert_array_equal(cartpole.trial_starts(2, seed=4), starts[:2])
+    assert not np.array_equal(cartpole.trial_starts(3, seed=5), starts)
+    assert np.all(np.abs(np.abs(starts[:, 1]) - np.pi) < 0.1)  # hanging, as the suite draws it
