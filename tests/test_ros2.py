@@ -228,8 +228,8 @@ def test_an_exported_bag_imports_back_to_its_episodes(imported, tmp_path):
         np.testing.assert_allclose(ea.states, eb.states)
 
 
-def test_an_alpha_and_a_plan_export_as_standard_messages(tmp_path):
-    from lgssm_ppl.mcap_log import ALPHA_TOPIC, PLAN_TOPIC, EpisodeWriter
+def test_alpha_plan_and_corruption_export_as_standard_messages(tmp_path):
+    from lgssm_ppl.mcap_log import ALPHA_TOPIC, CORRUPTION_TOPIC, PLAN_TOPIC, EpisodeWriter
     from lgssm_ppl.ros2.exporter import export_ros2
 
     meta = {"task": "t", "seed": 0, "policy": "mpc", "n_frames": 3, "image_shape": [1, 8, 8],
@@ -239,6 +239,7 @@ def test_an_alpha_and_a_plan_export_as_standard_messages(tmp_path):
             w.log_image("/camera/image", np.full((8, 8), 10 * k, np.uint8), 0.5 * k)
             w.log_vector("/state", k, [0.1 * k], 0.5 * k)
             w.log(ALPHA_TOPIC, {"step": k, "alpha": 0.25 * k, "used": True}, 0.5 * k)
+            w.log(CORRUPTION_TOPIC, {"step": k, "kind": "obstruction" if k else "none"}, 0.5 * k)
             if k < 2:
                 w.log(PLAN_TOPIC, {"step": k, "u": [[1.0 + k], [2.0]], "z": [[0.0]]}, 0.5 * k)
                 w.log_vector("/action", k, [1.0 + k], 0.5 * k + 0.25)
@@ -249,6 +250,8 @@ def test_an_alpha_and_a_plan_export_as_standard_messages(tmp_path):
     plan = got["/mpc/plan"][1][1]
     assert [d.label for d in plan.layout.dim] == ["horizon", "control"]
     assert [d.size for d in plan.layout.dim] == [2, 1] and list(plan.data) == [2.0, 2.0]
+    labels = [json.loads(msg.data) for _, msg, _ in got["/camera/corruption"]]
+    assert [label["kind"] for label in labels] == ["none", "obstruction", "obstruction"]
 
 
 # ---- encodings, command types, a single .mcap written by mcap-ros2-support ---------------

@@ -15,7 +15,8 @@ definitions, stored in the bag):
   ``horizon`` and ``control``); ``/latent``: the filtered mean; ``/reward``:
   ``std_msgs/msg/Float64`` (each where the episode logged it).
 - ``/episode``: ``std_msgs/msg/String`` at each episode's first frame: its file name and
-  metadata as JSON.
+  metadata as JSON; ``/camera/corruption``: ``std_msgs/msg/String``, each frame's corruption
+  label as JSON (where one was applied).
 
 Episodes follow one another in time: episode ``e`` starts :data:`EPISODE_GAP_S` (or ten
 control periods, the longer) after the last frame of episode ``e - 1``, so that ``lgssm
@@ -32,9 +33,9 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from lgssm_ppl.mcap_log import (ACTION_TOPIC, ALPHA_TOPIC, CLEAN_IMAGE_TOPIC, IMAGE_TOPIC,
-                                LATENT_TOPIC, PLAN_TOPIC, REWARD_TOPIC, STATE_TOPIC, jsonable,
-                                read_episode)
+from lgssm_ppl.mcap_log import (ACTION_TOPIC, ALPHA_TOPIC, CLEAN_IMAGE_TOPIC, CORRUPTION_TOPIC,
+                                IMAGE_TOPIC, LATENT_TOPIC, PLAN_TOPIC, REWARD_TOPIC, STATE_TOPIC,
+                                jsonable, read_episode)
 from lgssm_ppl.ros2.bag import require_ros2
 
 __all__ = ["export_ros2", "episode_files"]
@@ -45,7 +46,7 @@ _TYPES = {IMAGE_TOPIC: "sensor_msgs/msg/Image", CLEAN_IMAGE_TOPIC: "sensor_msgs/
           STATE_TOPIC: "sensor_msgs/msg/JointState", ACTION_TOPIC: "std_msgs/msg/Float64MultiArray",
           ALPHA_TOPIC: "std_msgs/msg/Float64", PLAN_TOPIC: "std_msgs/msg/Float64MultiArray",
           LATENT_TOPIC: "std_msgs/msg/Float64MultiArray", REWARD_TOPIC: "std_msgs/msg/Float64",
-          EPISODE_TOPIC: "std_msgs/msg/String"}
+          EPISODE_TOPIC: "std_msgs/msg/String", CORRUPTION_TOPIC: "std_msgs/msg/String"}
 
 
 def episode_files(sources: Sequence[str | os.PathLike]) -> list[Path]:
@@ -130,6 +131,8 @@ def _episode_messages(ep, m: _Messages, offset_ns: int) -> Iterable[tuple[str, i
     for t, p in ep.topics.get(LATENT_TOPIC, []):
         if isinstance(p, dict) and isinstance(p.get("mean"), list):
             yield LATENT_TOPIC, ns(t), m.array(p["mean"], ["latent"])
+    for t, p in ep.topics.get(CORRUPTION_TOPIC, []):
+        yield CORRUPTION_TOPIC, ns(t), m.string(json.dumps(jsonable(p, True)))
     for t, p in ep.topics.get(REWARD_TOPIC, []):
         if isinstance(p, dict) and isinstance(p.get("reward"), (int, float)):
             yield REWARD_TOPIC, ns(t), m.float64(p["reward"])
