@@ -191,3 +191,28 @@ def test_dmc_trial_starts_are_the_suites_seeded_starts(cartpole):
     np.testing.assert_array_equal(cartpole.trial_starts(2, seed=4), starts[:2])
     assert not np.array_equal(cartpole.trial_starts(3, seed=5), starts)
     assert np.all(np.abs(np.abs(starts[:, 1]) - np.pi) < 0.1)  # hanging, as the suite draws it
+
+
+class _NoFrames:
+    """A Gymnasium environment that renders nothing (a user's own, registered by id)."""
+
+    def __new__(cls, **kwargs):
+        import gymnasium
+
+        class NoFrames(gymnasium.Env):
+            metadata = {"render_modes": []}
+            action_space = gymnasium.spaces.Box(-1.0, 1.0, (1,))
+            observation_space = gymnasium.spaces.Box(-1.0, 1.0, (2,))
+
+        return NoFrames()
+
+
+def test_an_environment_without_rgb_array_is_refused():
+    import gymnasium
+
+    gymnasium.register(id="LgssmNoFrames-v0", entry_point=_NoFrames)
+    try:
+        with pytest.raises(ValueError, match="renders nothing, not rgb_array"):
+            TASKS.get("gym:LgssmNoFrames-v0")
+    finally:
+        gymnasium.registry.pop("LgssmNoFrames-v0")
