@@ -292,10 +292,16 @@ def data_record(root, files) -> dict:
     """What a checkpoint records of the episodes it was trained on: ``root`` (resolved),
     ``files`` (how many), ``listing`` (``[name, size]`` of each, in order), ``sha256`` (over
     each file's name and bytes, in order) and the ``task_options`` of the first episode (e.g.
-    a pendulum's ``torque_limit``)."""
+    a pendulum's ``torque_limit``), and what the episodes cost to collect: ``control_steps``
+    (actions) and ``environment_steps`` (simulator steps, :func:`environment_steps`)."""
     h = hashlib.sha256()
     listing = []
+    control, simulator = 0, 0
     for path in map(Path, files):
+        meta = read_metadata(path)
+        actions, substeps = episode_cost(meta)
+        control += actions
+        simulator = None if simulator is None or substeps is None else simulator + actions * substeps
         h.update(path.name.encode())
         size = 0
         with open(path, "rb") as f:
@@ -305,7 +311,42 @@ def data_record(root, files) -> dict:
         listing.append([path.name, size])
     options = read_metadata(files[0]).get("task_options") if files else None
     return {"root": str(Path(root).resolve()), "files": len(listing), "listing": listing,
-            "sha256": h.hexdigest(), "task_options": dict(options or {})}
+            "sha256": h.hexdigest(), "task_options": dict(options or {}),
+            "control_steps": control, "environment_steps": simulator}
+
+
+def episode_cost(meta: dict) -> tuple[int, int | None]:
+    """``(actions, substeps)`` of an episode from its metadata: the controls it applied
+    (``n_frames - 1``) and its task's simulator steps per control step (``Task.substeps``),
+    ``None`` where the task is not registered here (an imported recording)."""
+    from lgssm_ppl.plugins import TASKS
+
+    actions = max(int(meta.get("n_frames") or 0) - 1, 0)
+    name = meta.get("task")
+    try:
+        substeps = int(TASKS.get(name).substeps) if isinstance(name, str) else None
+    except (KeyError, ValueError, ImportError, AttributeError, TypeError):
+        substeps = None
+    return actions, substeps
+
+
+def environment_steps(data: dict | None, lineage=()) -> int | None:
+    """The simulator steps of every episode a checkpoint learned from: its data record's
+    ``environment_steps`` (:func:`data_record`), its extra folders' and those of the stages it
+    was fine-tuned from (``fine_tuned_from``), each data set counted once (by its SHA-256), as
+    the benchmarks count the environment steps of a method's data. ``None`` when a record does
+    not say (a checkpoint from before the count, or a recording from no registered task)."""
+    records = [data, *((data or {}).get("extra") or []),
+               *[(stage or {}).get("data") for stage in lineage or ()]]
+    seen, total = set(), 0
+    for record in records:
+        if not isinstance(record, dict) or record.get("environment_steps") is None:
+            return None
+        if record.get("sha256") in seen:
+            continue
+        seen.add(record.get("sha256"))
+        total += int(record["environment_steps"])
+    return total
 
 
 def require_split_folder(record, files, fix: str) -> None:

@@ -457,6 +457,41 @@ def test_extra_data_joins_the_training_windows_and_is_checked(straight, tmp_path
                     extra_data=[tmp_path / "missing"])
 
 
+def test_checkpoints_count_the_environment_steps_of_their_data(straight, tmp_path, capsys):
+    """meta["environment_steps"]: every episode's controls times its task's simulator steps
+    per control, counted here from the episodes themselves; lgssm export --data records the
+    count for a checkpoint written without it, once the folder is shown to be its data."""
+    from lgssm_ppl.mcap_log import read_episode
+    from lgssm_ppl.plugins import TASKS
+
+    files = sorted(straight["data"].glob("*.mcap"))
+    expected = 0
+    for f in files:
+        ep = read_episode(f)
+        expected += len(ep.actions) * TASKS.get(ep.metadata["task"]).substeps
+    src = straight["out"] / "checkpoint.pt"
+    meta = read_checkpoint(src)
+    assert expected > 0 and meta["environment_steps"] == expected
+    assert meta["data"]["environment_steps"] == expected
+    assert meta["data"]["control_steps"] == sum(len(read_episode(f).actions) for f in files)
+    # a checkpoint from before the count: export --data takes it from its own data only
+    raw = torch.load(src, weights_only=True)
+    raw.pop("environment_steps")
+    for key in ("control_steps", "environment_steps"):
+        raw["data"].pop(key)
+    old = tmp_path / "old.pt"
+    torch.save(raw, old)
+    out = tmp_path / "exported.pt"
+    assert cli_main(["export", str(old), str(out), "--data", str(straight["data"])]) == 0
+    assert read_checkpoint(out)["environment_steps"] == expected
+    other = tmp_path / "other"
+    other.mkdir()
+    shutil.copy(files[0], other / files[0].name)
+    capsys.readouterr()
+    assert cli_main(["export", str(old), str(tmp_path / "bad.pt"), "--data", str(other)]) == 2
+    assert "episodes" in capsys.readouterr().err and not (tmp_path / "bad.pt").exists()
+
+
 def test_an_empty_data_folder_names_the_collect_command(tmp_path, capsys):
     """Training never collects unasked: an empty folder is one line with the command that
     fills it (the same episodes --collect would have collected)."""

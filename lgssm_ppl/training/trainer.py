@@ -26,7 +26,7 @@ from lgssm_ppl.checkpoint import (CHECKPOINT_NAME, calibration_set, load_model_s
                                   measure_novelty, read_checkpoint, require_resumable, save_checkpoint,
                                   set_rng_state)
 from lgssm_ppl.config import RunConfig
-from lgssm_ppl.dataset import collate, data_record, finished_episode_files
+from lgssm_ppl.dataset import collate, data_record, environment_steps, finished_episode_files
 from lgssm_ppl.training.batches import (collect_episodes, extra_dataset, micro_batch_size, micro_batches,
                                         train_val_sets)
 from lgssm_ppl.training.metrics_log import METRICS_NAME, append_record, start_run
@@ -158,7 +158,10 @@ class Trainer:
         return True
 
     def _build_objective(self) -> None:
-        self.loss_module = ELBOLoss(self.model)
+        self.loss_module = ELBOLoss(self.model, fast=self.t.fast_step)
+        if self.proc.main and self.t.fast_step and self.loss_module.reason is not None:
+            print(f"lgssm train: the reference Trace_ELBO step runs: {self.loss_module.reason}",
+                  file=sys.stderr)
         if self.proc.distributed:
             dev = self.proc.device
             self.ddp = nn.parallel.DistributedDataParallel(
@@ -250,6 +253,7 @@ class Trainer:
                         distributed={"world_size": self.proc.world_size, "param_spread": spread})
             if self.lineage is not None:
                 meta.update(fine_tuned_from=self.lineage, steps_total=self.base_steps + step)
+            meta["environment_steps"] = environment_steps(self.data_info, self.lineage)
             if novelty is not None:  # every novelty score's training quantiles (lgssm calibrate's)
                 meta["novelty_calibration"] = novelty.to_dict()
             save_checkpoint(self.ckpt_path, self.model, self.config, optimizer=self.optimizer, **meta)
