@@ -151,7 +151,9 @@ def test_import_matches_the_messages_written(recording, imported):
         ep = read_episode(f)
         meta = ep.metadata
         assert meta["task"] == "ros2" and meta["image_shape"] == [1, 64, 64]
-        assert meta["state_names"] == ["shoulder", "elbow", "shoulder.velocity", "elbow.velocity"]
+        assert meta["state_names"] == ["shoulder", "elbow", "shoulder_velocity", "elbow_velocity"]
+        assert [c["unit"] for c in meta["state_coordinates"]] == ["rad", "rad", "rad/s", "rad/s"]
+        assert [c["position"] for c in meta["state_coordinates"]] == [True, True, False, False]
         assert meta["source"]["image_topic"] == "/camera/image_raw"
         assert meta["source"]["resampling"]["segments"] == 2
         start = meta["source"]["start_ns"]

@@ -14,7 +14,7 @@ def run(args: argparse.Namespace) -> int:
         state_topic=args.state_topic, image_size=args.image_size, max_gap=args.max_gap,
         frames=args.frames, crop=parse_crop(args.crop), action_field=args.action_field,
         action_joints=parse_names(args.action_joints), state_joints=parse_names(args.state_joints),
-        depth_max=args.depth_max, task=args.task)
+        depth_max=args.depth_max, task=args.task, state_unit=args.state_unit)
     result = import_bag(args.bag, args.out, settings)
     du = len(result["action_names"])
     hint = (f"train on them with a recipe of model.u_dim={du} and model.image_size="
@@ -65,6 +65,9 @@ def add_cli(subparsers) -> None:
                    help="the command's joints to keep, in this order (default: all)")
     p.add_argument("--state-joints", default=None, metavar="A,B",
                    help="the state's joints to keep, in this order (default: all)")
+    p.add_argument("--state-unit", default="rad",
+                   help="unit of the state's joint positions (default rad; m for prismatic "
+                        "joints, REP 103); velocities are in UNIT/s")
     p.add_argument("--depth-max", type=float, default=None, metavar="V",
                    help="16-bit images: the raw value drawn white (default: the largest of the "
                         "recording's resized frames)")

@@ -61,6 +61,7 @@ class ImportSettings:
     state_joints: tuple[str, ...] = ()
     depth_max: float | None = None
     task: str = "ros2"
+    state_unit: str = "rad"
 
     def __post_init__(self):
         _fail(np.isfinite(self.period) and self.period > 0,
@@ -77,6 +78,7 @@ class ImportSettings:
               f"--action-field must be one of {', '.join(M.ACTION_FIELDS)}, got {self.action_field!r}")
         _fail(self.depth_max is None or self.depth_max > 0,
               f"--depth-max must be > 0, got {self.depth_max}")
+        _fail(bool(self.state_unit.strip()), "--state-unit must name a unit, e.g. rad or m")
         _fail(bool(self.task) and "/" not in self.task and not self.task.startswith("."),
               f"--task must be a name (no '/'), got {self.task!r}")
 
@@ -208,23 +210,23 @@ def _sorted(times: np.ndarray, values: np.ndarray):
 
 
 def _read_states(bag: Bag, settings: ImportSettings):
-    """``(times, (N, Ds) states, names)`` of the state topic, or ``(None, (0, 0), [])``."""
+    """``(times, (N, Ds) states, coordinates)`` of the state topic, or ``(None, (0, 0), [])``."""
     if settings.state_topic is None:
         return None, np.zeros((0, 0)), []
-    times, values, names = [], [], None
+    times, values, coords = [], [], None
     for t, msg in bag.messages(settings.state_topic):
         s = M.state(msg, settings.state_joints)
-        if names is None:
-            names = M.state_names(msg, settings.state_joints)
-        if s.size != len(names):
+        if coords is None:
+            coords = M.state_coordinates(msg, settings.state_joints, settings.state_unit)
+        if s.size != len(coords):
             raise ValueError(f"--state-topic {settings.state_topic}: a message at {t} ns has "
-                             f"{s.size} values where the first had {len(names)}; pick joints "
+                             f"{s.size} values where the first had {len(coords)}; pick joints "
                              "with --state-joints")
         times.append(t)
         values.append(s)
     if not values:
         raise ValueError(f"--state-topic {settings.state_topic}: the bag holds no messages there")
-    return _sorted(np.asarray(times, np.int64), np.stack(values)) + (names,)
+    return _sorted(np.asarray(times, np.int64), np.stack(values)) + (coords,)
 
 
 def _read_frames(bag: Bag, settings: ImportSettings, msgtype: str, order: np.ndarray,
@@ -283,7 +285,8 @@ def import_bag(bag_path: str | os.PathLike, out: str | os.PathLike,
                              f"{stored_t.size} frames there, fewer than the 2 an episode needs")
         order = np.argsort(stored_t, kind="stable")
         action_t, actions, action_names = _read_commands(bag, settings, types["action"])
-        state_t, states, state_names = _read_states(bag, settings)
+        state_t, states, coordinates = _read_states(bag, settings)
+        state_names = [c["name"] for c in coordinates]
         plan = resample(stored_t[order], action_t, state_t, settings)
         if not plan.episodes:
             raise ValueError(_no_episode_reason(plan.stats, settings))
@@ -294,7 +297,8 @@ def import_bag(bag_path: str | os.PathLike, out: str | os.PathLike,
         "image_shape": [1, settings.image_size, settings.image_size],
         "action_dim": int(actions.shape[1]), "action_low": actions.min(0).tolist(),
         "action_high": actions.max(0).tolist(), "action_names": action_names,
-        "state_names": state_names, "control_period": float(settings.period),
+        "state_names": state_names, "state_coordinates": coordinates,
+        "control_period": float(settings.period),
         "start_state": None, "task_options": {},
     }
     paths = _write(out, plan, frames, actions, states, record,

@@ -13,17 +13,18 @@
   ``trajectory_msgs/msg/JointTrajectory`` (``velocities``, ``positions``, ``effort``);
   ``joints`` picks and orders joints by name.
 - **States** (:func:`state`): a ``sensor_msgs/msg/JointState``'s positions (named by their
-  joints), then its velocities where it has them (``JOINT.velocity``).
+  joints), then its velocities where it has them (``JOINT_velocity``).
 """
 from __future__ import annotations
 
 import io
+import re
 from typing import Any, Sequence
 
 import numpy as np
 
 __all__ = ["IMAGE_TYPES", "ACTION_TYPES", "STATE_TYPES", "ENCODINGS", "ACTION_FIELDS",
-           "frame", "to_uint8", "action", "action_names", "state", "state_names"]
+           "frame", "to_uint8", "action", "action_names", "state", "state_coordinates"]
 
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
 ACTION_TYPES = ("std_msgs/msg/Float64MultiArray", "std_msgs/msg/Float32MultiArray",
@@ -180,9 +181,20 @@ def state(msg: Any, joints: Sequence[str]) -> np.ndarray:
     return np.concatenate([position, velocity])
 
 
-def state_names(msg: Any, joints: Sequence[str]) -> list[str]:
-    names = list(joints) or list(msg.name)
-    out = list(names)
+def _identifier(name: str) -> str:
+    """A joint name as a state coordinate's name: characters outside ``[A-Za-z0-9_]`` become
+    ``_``, and a leading digit gets a ``j`` before it."""
+    out = re.sub(r"\W", "_", name, flags=re.ASCII) or "joint"
+    return f"j{out}" if out[0].isdigit() else out
+
+
+def state_coordinates(msg: Any, joints: Sequence[str], unit: str) -> list[dict]:
+    """The state's coordinates (``lgssm_ppl.tasks.base.Coordinate.to_dict()`` each): one per
+    joint position, named by its joint, in ``unit``; then one per velocity
+    (``JOINT_velocity``, ``unit/s``, not a position)."""
+    names = [_identifier(n) for n in (list(joints) or list(msg.name))]
+    out = [{"name": n, "unit": unit, "periodic": False, "position": True} for n in names]
     if np.asarray(msg.velocity).size:
-        out += [f"{n}.velocity" for n in names]
+        out += [{"name": f"{n}_velocity", "unit": f"{unit}/s", "periodic": False, "position": False}
+                for n in names]
     return out
