@@ -108,6 +108,10 @@ class Registry:
         (``"dmc:DOMAIN-TASK (any dm-control suite task)"``)."""
         return [pattern for _, pattern in self._prefixes.values()]
 
+    def _prefixed(self, name) -> bool:
+        """Whether ``name`` has the form ``PREFIX:ID`` of one of this registry's prefixes."""
+        return isinstance(name, str) and ":" in name and name.partition(":")[0] in self._prefixes
+
     def _resolve_prefixed(self, name: str) -> Any:
         """The plugin the factory of ``name``'s prefix builds for it (built once)."""
         if name not in self._bound:
@@ -122,7 +126,7 @@ class Registry:
     def get(self, name: str) -> Any:
         """The plugin registered as ``name``, or built for a prefixed ``name``."""
         self._load()
-        if isinstance(name, str) and name.partition(":")[0] in self._prefixes and ":" in name:
+        if self._prefixed(name):
             return self._resolve_prefixed(name)
         if name not in self._plugins:
             broken = "".join(f" Built-in module {m} failed to import ({type(e).__name__}: {e})."
@@ -153,7 +157,7 @@ class Registry:
     def __contains__(self, name: str) -> bool:
         """Whether ``get(name)`` gives a plugin (a prefixed name its factory can build here)."""
         self._load()
-        if isinstance(name, str) and name.partition(":")[0] in self._prefixes and ":" in name:
+        if self._prefixed(name):
             try:
                 self._resolve_prefixed(name)
             except (UnknownPluginError, ValueError):

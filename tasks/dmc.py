@@ -220,7 +220,9 @@ def suite_task(ident: str, name: str) -> type[DMControlTask]:
         "probe": _probe(coordinates),
         "control": _control_report(domain, task, coordinates),
     }
-    return type(f"DMC_{domain}_{task}", (DMControlTask,), attrs)
+    cls = type(f"DMC_{domain}_{task}", (DMControlTask,), attrs)
+    cls.check_declarations()
+    return cls
 
 
 def _probe(coordinates) -> ProbeSpec | None:

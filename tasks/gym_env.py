@@ -278,7 +278,9 @@ def gym_task(env_id: str, name: str) -> type[GymTask]:
         "control": ControlReport(kind=kind, angle=coordinates[0].name if kind else None,
                                  reward=f"Gymnasium's {env_id} reward, summed over its steps"),
     }
-    return type("Gym_" + "".join(c if c.isalnum() else "_" for c in env_id), (GymTask,), attrs)
+    cls = type("Gym_" + "".join(c if c.isalnum() else "_" for c in env_id), (GymTask,), attrs)
+    cls.check_declarations()
+    return cls
 
 
 def _state_layout(name, env, unwrapped, source):
