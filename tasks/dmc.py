@@ -98,8 +98,11 @@ class DMControlTask(Task):
                              f"{exploration_std!r}")
         self._camera = self._camera_id(model, camera)
         self._periodic = np.array([c.periodic for c in self.coordinates], dtype=bool)
+        size = self.image_shape[-1]
         model.vis.quality.offsamples = 0  # read when the framebuffer is made
-        self._renderer = GrayRenderer(model, self.image_shape[-1])
+        model.vis.global_.offwidth = max(model.vis.global_.offwidth, size)
+        model.vis.global_.offheight = max(model.vis.global_.offheight, size)
+        self._renderer = GrayRenderer(model, size)
         self._reward = 0.0
         self.reset(seed=0)
 
