@@ -54,9 +54,9 @@ def command(values):
                                                np.asarray(values, float))
 
 
-def write_rosbags(path: Path, streams: dict) -> Path:
+def write_rosbags(path: Path, streams: dict, storage=StoragePlugin.MCAP) -> Path:
     """A bag directory from ``{topic: (msgtype, [(ns, message), ...])}`` (rosbags' writer)."""
-    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+    with Writer(path, version=9, storage_plugin=storage) as w:
         for topic, (msgtype, msgs) in streams.items():
             conn = w.add_connection(topic, msgtype, typestore=TS)
             for ns, msg in msgs:
@@ -341,6 +341,22 @@ def test_a_trajectory_command_gives_its_first_point(tmp_path):
         action_field="position"))
     ep = read_episode(result["paths"][0])
     np.testing.assert_allclose(ep.actions, [[0.1 * k, -0.2 * k, 0.3 * k] for k in range(7)])
+
+
+def test_a_sqlite_bag_imports_like_an_mcap_one(tmp_path):
+    rng = np.random.default_rng(5)
+    frames = [rng.integers(0, 256, (16, 16), dtype=np.uint8) for _ in range(4)]
+    times = [T0 + k * 100_000_000 for k in range(4)]
+    bag = write_rosbags(tmp_path / "bag", {
+        "/cam": ("sensor_msgs/msg/Image", [(ns, image_msg(ns, f, "mono8")) for ns, f in zip(times, frames)]),
+        "/cmd": ("std_msgs/msg/Float64MultiArray", [(ns + 1000, command([k])) for k, ns in enumerate(times)]),
+    }, storage=StoragePlugin.SQLITE3)
+    assert list(bag.glob("*.db3"))
+    result = import_bag(bag, tmp_path / "o", _settings(image_topic="/cam", action_topic="/cmd",
+                                                       frames=4, image_size=16))
+    ep = read_episode(result["paths"][0])
+    np.testing.assert_array_equal(ep.images, np.stack(frames))
+    np.testing.assert_array_equal(ep.actions[:, 0], [0, 1, 2])
 
 
 # ---- bad input ---------------------------------------------------------------------------
