@@ -15,8 +15,10 @@
    episodes share one length); a remainder shorter than that is dropped and counted.
 5. **Frames** are cropped, grayed and resized (:mod:`lgssm_ppl.ros2.messages`) and written
    with the episode writer ``lgssm collect`` uses, one ``episode_NNNNN.mcap`` each (seed =
-   index, policy ``recorded``), under the folder's writer lock. The metadata's ``source``
-   records the bag, topics, period, crop and the spread of frame gaps.
+   index, policy ``recorded``), under the folder's writer lock. ``action_low`` and
+   ``action_high`` are the smallest and largest command values in the bag; ``state_coordinates``
+   name the state's entries. The metadata's ``source`` records the bag, topics, period, crop
+   and the spread of frame gaps.
 
 The episodes' task is ``settings.task`` (default ``ros2``), a name no built-in task has:
 a model trained on them says so (``data.task=ros2``), and is never mistaken for one of a
