@@ -164,13 +164,14 @@ def _axes(fig, n_cols: int, dims: int, index: int, prefix: str):
 
 
 def plot_latent_space(z, colours: Mapping[str, np.ndarray], path,
-                      title: str = "Smoothed latent space") -> Path:
+                      title: str = "Smoothed latent space", cyclic: Sequence[str] = ()) -> Path:
     """Latent points coloured by ground-truth quantities (fig. 2: angle left, velocity right).
 
     Args:
         z: ``(N, Dz)`` smoothed latent means (Dz > 3: the top 3 principal components are shown).
-        colours: label -> ``(N,)`` values, one panel each; a label containing "angle" uses a
-            cyclic colour map.
+        colours: label -> ``(N,)`` values, one panel each.
+        cyclic: the labels whose values are angles on the circle, in [-pi, pi): a cyclic colour
+            map over that range.
         path: output PNG.
     """
     pts, prefix = _to3(z)
@@ -180,9 +181,9 @@ def plot_latent_space(z, colours: Mapping[str, np.ndarray], path,
         if values.shape != (pts.shape[0],):
             raise ValueError(f"colour {label!r} has shape {values.shape}, expected ({pts.shape[0]},)")
         ax = _axes(fig, len(colours), pts.shape[1], i, prefix)
-        cyclic = "angle" in label.lower()
-        sc = _scatter(ax, pts, values, "twilight" if cyclic else "coolwarm",
-                      -np.pi if cyclic else None, np.pi if cyclic else None)
+        cyclic_ = label in set(cyclic)
+        sc = _scatter(ax, pts, values, "twilight" if cyclic_ else "coolwarm",
+                      -np.pi if cyclic_ else None, np.pi if cyclic_ else None)
         fig.colorbar(sc, ax=ax, shrink=0.65, pad=0.2 if pts.shape[1] >= 3 else 0.04, label=label)
         ax.set_title(f"coloured by {label}", fontsize=9)
     fig.suptitle(f"{title} ({pts.shape[0]} points)", fontsize=10)
@@ -190,13 +191,18 @@ def plot_latent_space(z, colours: Mapping[str, np.ndarray], path,
 
 
 def plot_predicted_latents(panels: Mapping[str, tuple], path,
-                           title: str = "Predicted latent states, coloured by ground-truth angle") -> Path:
+                           title: str = "Predicted latent states, coloured by ground-truth angle",
+                           colour_label: str = "ground-truth angle (rad)",
+                           periodic: bool = True) -> Path:
     """Predicted latents under different initialisations (fig. 4), on shared axes.
 
     Args:
-        panels: label -> ``(z (N, Dz), angle (N,))``, e.g. clean / obstructed without α /
-            obstructed with α.
+        panels: label -> ``(z (N, Dz), value (N,))``, e.g. clean / obstructed without α /
+            obstructed with α, coloured by a ground-truth coordinate's value.
         path: output PNG.
+        colour_label: the colour bar's label (the coordinate and its unit).
+        periodic: the coordinate is an angle in [-pi, pi) (a cyclic colour map over that
+            range); otherwise the colours span the values.
     """
     stacked = np.concatenate([np.asarray(z) for z, _ in panels.values()])
     pts_all, prefix = _to3(stacked)
@@ -204,19 +210,22 @@ def plot_predicted_latents(panels: Mapping[str, tuple], path,
     pad = 0.05 * (hi - lo + 1e-9)
     fig = plt.figure(figsize=(4.9 * len(panels) + 1.2, 4.4))
     start, sc = 0, None
+    values = np.concatenate([np.asarray(v, dtype=float) for _, v in panels.values()])
+    cmap, vmin, vmax = (("twilight", -np.pi, np.pi) if periodic else
+                        ("viridis", float(values.min()), float(values.max())))
     for i, (label, (z, angle)) in enumerate(panels.items(), start=1):
         n = len(z)
         pts = pts_all[start : start + n]
         start += n
         ax = _axes(fig, len(panels), pts.shape[1], i, prefix)
-        sc = _scatter(ax, pts, np.asarray(angle), "twilight", -np.pi, np.pi)
+        sc = _scatter(ax, pts, np.asarray(angle), cmap, vmin, vmax)
         ax.set_xlim(lo[0] - pad[0], hi[0] + pad[0])
         if pts.shape[1] > 1:
             ax.set_ylim(lo[1] - pad[1], hi[1] + pad[1])
         if pts.shape[1] > 2:
             ax.set_zlim(lo[2] - pad[2], hi[2] + pad[2])
         ax.set_title(label, fontsize=9)
-    fig.colorbar(sc, ax=fig.axes, shrink=0.6, pad=0.06, label="ground-truth angle (rad)")
+    fig.colorbar(sc, ax=fig.axes, shrink=0.6, pad=0.06, label=colour_label)
     fig.suptitle(title, fontsize=10)
     return _save(fig, path)
 

@@ -24,7 +24,8 @@ from typing import Callable, Optional
 
 import numpy as np
 
-__all__ = ["Task", "Coordinate", "ProbeSpec", "ControlReport", "CONTROL_KINDS", "ActionClipWarning", "require_mirror_symmetric", "GrayRenderer", "LUMA", "unit_frames", "check_action",
+__all__ = ["Task", "Coordinate", "ProbeSpec", "ControlReport", "CONTROL_KINDS", "logged_coordinates",
+           "ActionClipWarning", "require_mirror_symmetric", "GrayRenderer", "LUMA", "unit_frames", "check_action",
            "gaussian_exploration"]
 
 # ITU-R BT.601 luma weights: RGB -> grayscale.
@@ -445,6 +446,20 @@ class Task(abc.ABC):
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def logged_coordinates(metadata: dict) -> tuple[Coordinate, ...]:
+    """The ``/state`` coordinates an episode log's metadata records (``state_coordinates``),
+    or, for a log that does not record them, its registered task's (``metadata["task"]``)."""
+    coords = metadata.get("state_coordinates")
+    if coords is None:
+        from lgssm_ppl.plugins import TASKS
+
+        return tuple(TASKS.get(str(metadata.get("task"))).coordinates)
+    if not (isinstance(coords, list) and all(isinstance(c, dict) for c in coords)):
+        raise ValueError(f"episode metadata state_coordinates: expected a list of "
+                         f"{{name, unit, periodic, position}} objects, got {coords!r}")
+    return tuple(Coordinate(**c) for c in coords)
 
 
 def require_mirror_symmetric(task, what: str, subject: str | None = None,

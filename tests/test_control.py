@@ -546,13 +546,15 @@ def test_cli_experiment_table(checkpoint, tmp_path, capsys):
     finally:
         torch.set_num_threads(threads)
     assert "N_oxD pairs" in capsys.readouterr().err
-    rows = [{"N_o": 1, "D": 2, "use_alpha": flag, "cost": cost, "hold_cost": hold}
+    rows = [{"N_o": 1, "D": 2, "use_alpha": flag, "cost": cost, "hold_cost": hold,
+             "position_units": ["rad"]}
             for flag, cost, hold in ((True, 1.0, 5.0), (False, 3.0, 5.0), (True, 4.0, 7.0),
                                      (False, 2.5, 7.0))]
     table = format_experiment(rows).splitlines()
     # medians 2.5 / 2.75, means 2.5 / 2.75, one win of two, holding the start 6
     assert table[1].split() == ["1", "2", "2", "2.5000", "2.7500", "2.5000", "2.7500", "0.50",
                                 "6.0000"]
+    assert table[-1] == "units: tracking costs in rad^2"
 
 
 def test_measurement_cost_weighs_the_goal_measurement(task):

@@ -319,13 +319,13 @@ def page_ur10(runs: Path, out: Path, machine: dict) -> list[str]:
              "tracking cost is the summed squared joint error over the logged frames.", ""]
     folder = runs / UR10.folder
     if (folder / "control").is_dir() and (eps := episodes(folder)):
-        from lgssm_ppl.evaluation.control import log_coordinates
         from lgssm_ppl.metrics import cost_spec, tracking_cost
+        from lgssm_ppl.tasks.base import logged_coordinates
 
         rows = []
         for i, e in enumerate(eps):
             goal = np.asarray(e.metadata["goal_state"], dtype=np.float64)
-            dims, periodic = cost_spec(log_coordinates(e.metadata))
+            dims, periodic = cost_spec([c.to_dict() for c in logged_coordinates(e.metadata)])
             hold = np.repeat(e.states[:1], len(e.states), axis=0)
             rows.append([i, tracking_cost_from_log(e), float(tracking_cost(hold, goal, dims, periodic)),
                          float(np.sqrt(tracking_cost(e.states[-1:], goal, dims, periodic)))])

@@ -12,12 +12,23 @@ from lgssm_ppl.metrics import mean_ci, proportion_ci
 __all__ = ["format_table", "format_experiment"]
 
 
+def _units(rows: Sequence[dict]) -> tuple[str, str]:
+    """``(cost unit, distance unit)`` of the rows' positions ``q``: ``m^2`` and ``m`` where they
+    share a unit, the units named otherwise."""
+    units = list(dict.fromkeys(rows[0]["position_units"])) if rows else []
+    if len(units) == 1:
+        return f"{units[0]}^2", units[0]
+    mixed = "mixed: " + ", ".join(units)
+    return mixed, mixed
+
+
 def format_table(rows: Sequence[dict]) -> str:
-    """The per-episode table ``lgssm control`` prints."""
-    head = (f"{'episode':>7}  {'tracking cost':>13}  {'holding start':>13}  "
-            f"{'final |q_g-q|':>13}  {'closest (frame)':>15}  {'converged':>9}  "
-            f"{'step ms':>7}  file")
-    lines = [head]
+    """The per-episode table ``lgssm control`` prints, the units of the task's positions in
+    the header."""
+    cost_unit, unit = _units(rows)
+    lines = [f"{'episode':>7}  {'tracking cost':>13}  {'holding start':>13}  "
+             f"{'final |q_g-q|':>13}  {'closest (frame)':>15}  {'converged':>9}  "
+             f"{'step ms':>7}  file"]
     for r in rows:
         closest = f"{r['closest_error']:.4f} ({r['closest_step']})"
         lines.append(f"{r['episode']:>7}  {r['cost']:>13.4f}  {r['hold_cost']:>13.4f}  "
@@ -71,6 +82,8 @@ def format_table(rows: Sequence[dict]) -> str:
     if judged:
         lines.append(f"{len(judged) - sum(judged)} of {len(judged)} starts cannot be recovered by "
                      "any controller (outside the task's recoverable set)")
+    lines.append(f"units: tracking cost and holding start in {cost_unit}, distances |q_g-q| in "
+                 f"{unit}")
     return "\n".join(lines)
 
 
@@ -102,4 +115,5 @@ def format_experiment(rows: Sequence[dict]) -> str:
             lines.append(f"{N_o:>3} {D:>3}  {falls[True]:>10}  {falls[False]:>13}  "
                          f"{pct(True, 'upright_pi6'):>15.1f}%  {pct(False, 'upright_pi6'):>6.1f}%  "
                          f"{pct(True, 'upright_8deg'):>16.1f}%  {pct(False, 'upright_8deg'):>6.1f}%")
+    lines.append(f"units: tracking costs in {_units(rows)[0]}")
     return "\n".join(lines)

@@ -15,9 +15,9 @@ from lgssm_ppl.evaluation.prediction import initialised_prediction
 from lgssm_ppl.mcap_log import read_episode
 from lgssm_ppl.metrics import cost_spec, tracking_cost
 from lgssm_ppl.report import write_section
-from lgssm_ppl.tasks.base import Coordinate
+from lgssm_ppl.tasks.base import logged_coordinates
 
-__all__ = ["goal_state_of", "log_coordinates", "tracking_cost_from_log", "episode_summary", "control_costs",
+__all__ = ["goal_state_of", "tracking_cost_from_log", "episode_summary", "control_costs",
            "record_control", "controlled_prediction", "plot_controlled_prediction",
            "plot_control_episodes"]
 
@@ -28,28 +28,17 @@ def goal_state_of(metadata: dict):
     return None if goal is None else np.asarray(goal, dtype=np.float64)
 
 
-def log_coordinates(metadata: dict) -> list[dict]:
-    """The ``/state`` coordinates of a log (``Coordinate.to_dict()`` each): those it records,
-    or its registered task's for a log that does not record them."""
-    coords = metadata.get("state_coordinates")
-    if coords is None:
-        from lgssm_ppl.plugins import TASKS
-
-        coords = [c.to_dict() for c in TASKS.get(str(metadata.get("task"))).coordinates]
-    return [Coordinate(**c).to_dict() for c in coords]
-
-
 def tracking_cost_from_log(episode) -> float | None:
     """``Σ_k ||q_goal - q_k||²`` over the logged frames (section IV-B), ``None`` without a goal.
 
     ``q`` are the position entries of ``/state`` (:func:`lgssm_ppl.metrics.cost_spec` of
-    :func:`log_coordinates`), wrapped angles compared the short way round, exactly as the
-    control run scored itself.
+    :func:`~lgssm_ppl.tasks.base.logged_coordinates`), wrapped angles compared the short way
+    round, exactly as the control run scored itself.
     """
     goal = goal_state_of(episode.metadata)
     if goal is None:
         return None
-    dims, periodic = cost_spec(log_coordinates(episode.metadata))
+    dims, periodic = cost_spec([c.to_dict() for c in logged_coordinates(episode.metadata)])
     return float(tracking_cost(episode.states, goal, dims, periodic))
 
 
@@ -71,6 +60,8 @@ def episode_summary(rollout, task, goal: np.ndarray, plans: Sequence[dict]) -> d
     hold = np.repeat(states[:1], len(states), axis=0)
     return {
         "path": rollout.path,
+        # the units of q's entries (the tracking cost sums their squares)
+        "position_units": [task.coordinates[i].unit for i in dims],
         "cost": float(tracking_cost(states, goal, dims, periodic)),
         "hold_cost": float(tracking_cost(hold, goal, dims, periodic)),
         "final_error": float(errors[-1]),

@@ -15,6 +15,7 @@ from lgssm_ppl.evaluation.episodes import batches, clean_frames, corrupt_frames,
 from lgssm_ppl.evaluation.prediction import initialised_prediction
 from lgssm_ppl.filtering import smooth_sequential
 from lgssm_ppl.report import write_section
+from lgssm_ppl.tasks.base import logged_coordinates
 
 __all__ = ["LatentStructure", "latent_structure", "record_latent_structure"]
 
@@ -32,6 +33,8 @@ class LatentStructure:
         measurements: condition (clean / obstructed / noisy) -> ``(a_means (F, Da),
             covs (F, Da, Da))`` with ``cov = R / α_k`` (eq. 12).
         state_names: names of the ground-truth entries.
+        state_units: their units (``Coordinate.unit``).
+        state_periodic: whether each is an angle on the circle (``Coordinate.periodic``).
     """
 
     z_smooth: np.ndarray
@@ -40,6 +43,8 @@ class LatentStructure:
     states_pred: np.ndarray
     measurements: dict
     state_names: tuple
+    state_units: tuple
+    state_periodic: tuple
 
 
 def latent_structure(model, L_train: float, episodes: Sequence, n_init: int = 4, horizon: int = 20,
@@ -104,13 +109,16 @@ def latent_structure(model, L_train: float, episodes: Sequence, n_init: int = 4,
             # eq. 12: R_k = R / α_k
             measurements[label] = (a[:, 0].double().numpy(), R[None] / alpha[:, None, None])
     n_states = states.shape[-1]
+    coordinates = logged_coordinates(episodes[0].metadata)
     return LatentStructure(
         z_smooth=np.concatenate(z_s).reshape(-1, model.config.z_dim),
         states_smooth=states.reshape(-1, n_states),
         z_pred={k: np.concatenate(v).reshape(-1, model.config.z_dim) for k, v in z_pred.items()},
         states_pred=states[:, n_init : n_init + horizon].reshape(-1, n_states),
         measurements=measurements,
-        state_names=tuple(episodes[0].metadata.get("state_names", [f"s{i}" for i in range(n_states)])),
+        state_names=tuple(c.name for c in coordinates),
+        state_units=tuple(c.unit for c in coordinates),
+        state_periodic=tuple(c.periodic for c in coordinates),
     )
 
 
@@ -118,14 +126,17 @@ def record_latent_structure(ls: LatentStructure, run_dir, order: int = 20):
     """Draw the three latent figures and write the ``latent`` report section."""
     run_dir = Path(run_dir)
     names = [n.replace("_", " ") for n in ls.state_names]
-    units = ["(rad)" if "angle" in n or n.startswith("q") else "" for n in names]
-    colours = {f"{n} {u}".strip(): ls.states_smooth[:, i] for i, (n, u) in enumerate(zip(names, units))}
+    labels = [f"{n} ({u})" for n, u in zip(names, ls.state_units)]
+    colours = {label: ls.states_smooth[:, i] for i, label in enumerate(labels)}
     plots.plot_latent_space(ls.z_smooth, colours, run_dir / "figures" / "latent_space.png",
-                            title="RTS-smoothed latent means of clean episodes")
-    angle = ls.states_pred[:, 0]
-    plots.plot_predicted_latents({k: (v, angle) for k, v in ls.z_pred.items()},
+                            title="RTS-smoothed latent means of clean episodes",
+                            cyclic=[label for label, p in zip(labels, ls.state_periodic) if p])
+    first = ls.states_pred[:, 0]
+    plots.plot_predicted_latents({k: (v, first) for k, v in ls.z_pred.items()},
                                  run_dir / "figures" / "predicted_latents.png",
-                                 title=f"Predicted latents, coloured by ground-truth {names[0]}")
+                                 title=f"Predicted latents, coloured by ground-truth {names[0]}",
+                                 colour_label=f"ground-truth {names[0]} ({ls.state_units[0]})",
+                                 periodic=ls.state_periodic[0])
     plots.plot_measurements(ls.measurements, run_dir / "figures" / "measurements.png")
     rows = [[k, float(np.mean(np.trace(cov, axis1=1, axis2=2))), float(np.median(np.trace(cov, axis1=1, axis2=2)))]
             for k, (_, cov) in ls.measurements.items()]
