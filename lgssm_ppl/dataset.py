@@ -38,6 +38,7 @@ from torch.utils.data import Dataset
 from lgssm_ppl._atomic import atomic_write, atomic_write_text, file_lock, folder_busy
 from lgssm_ppl.mcap_log import read_episode, read_metadata
 from lgssm_ppl.tasks.base import unit_frames
+from lgssm_ppl.tasks.corruptions import refuse_scene_data
 
 __all__ = ["EpisodeDataset", "split_episodes", "episode_files", "finished_episode_files",
            "data_record", "require_split_folder", "require_recorded_episodes", "stack_windows",
@@ -108,6 +109,7 @@ def _build_cache(root: str, files: list[str], cache_dir: str) -> dict:
     for f in tqdm(files, desc=f"decode {root}", unit="ep", disable=len(files) < 64):
         ep = read_episode(f)
         key = {k: ep.metadata.get(k) for k in _SHARED}
+        refuse_scene_data(key["corruption"], f, "training or calibration")
         key["task_options"] = key["task_options"] or {}  # logs from before options were recorded
         if reference is None:
             reference = (f, key)

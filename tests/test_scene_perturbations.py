@@ -250,3 +250,13 @@ def test_scene_data_is_refused_for_training():
     refuse_scene_data(None, "e.mcap", "training")
     with pytest.raises(ValueError, match="kind=lighting, which is for evaluation only"):
         refuse_scene_data(Corruption.parse("kind=lighting").to_dict(), "e.mcap", "training")
+
+
+def test_training_data_with_a_scene_kind_is_refused(tmp_path):
+    from lgssm_ppl.dataset import EpisodeDataset
+    from lgssm_ppl.rollout import collect
+
+    collect("pendulum", 2, tmp_path, n_frames=4, task_options={"image_size": 16},
+            corruption=Corruption.parse("kind=sensor_noise"), progress=False)
+    with pytest.raises(ValueError, match="never used in training or calibration"):
+        EpisodeDataset(tmp_path, window=2, split="all")

@@ -34,7 +34,11 @@ def add_cli(subparsers) -> None:
     p.add_argument("--frames", type=int, default=None,
                    help="frames per episode (default: the task's episode_length)")
     p.add_argument("--corrupt", default=None, metavar="SPEC",
-                   help="corrupt what is logged as seen, e.g. 'kind=obstruction,N_o=2,D=2'")
+                   help="corrupt what is logged as seen, e.g. 'kind=obstruction,N_o=2,D=2', or "
+                        "perturb the scene the camera sees (never for training data), e.g. "
+                        "'kind=occluder,N_o=2,D=4' (kinds occluder, lighting, camera_shake, "
+                        "distractors, texture, motion_blur, sensor_noise; their parameters as "
+                        "further KEY=VALUE)")
     p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
                    help="task option, e.g. exploration_std=0.5 (repeatable)")
     p.set_defaults(func=run)

@@ -154,7 +154,10 @@ def add_cli(subparsers) -> None:
                         "task's goal_state())")
     p.add_argument("--corrupt", default=None, metavar="SPEC",
                    help="corrupt the images the controller sees, e.g. 'N_o=2,D=2' (obstruction) "
-                        "or 'kind=drop,N_o=1,D=3'")
+                        "or 'kind=drop,N_o=1,D=3', or perturb the scene its camera sees, e.g. "
+                        "'kind=occluder,N_o=2,D=3' (scene kinds: occluder, lighting, "
+                        "camera_shake, distractors, texture, motion_blur, sensor_noise; "
+                        "--experiment runs a kind with its default parameters)")
     p.add_argument("--no-alpha", action="store_true",
                    help="weigh every measurement by 1 (the paper's 'without')")
     p.add_argument("--episodes", type=int, default=None,

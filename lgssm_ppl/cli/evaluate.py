@@ -9,9 +9,38 @@ from pathlib import Path
 from lgssm_ppl.report import print_table
 
 
+def _run_scene(args: argparse.Namespace) -> int:
+    """``--scene-corrupt``: the held-out episodes rendered again in perturbed scenes."""
+    from lgssm_ppl.evaluation.scene import evaluate_scene
+    from lgssm_ppl.tasks.corruptions import Corruption
+
+    corruptions = [Corruption.parse(spec) for spec in args.scene_corrupt]
+    image = [c.kind for c in corruptions if not c.is_scene]
+    if image:
+        raise ValueError(f"--scene-corrupt takes scene kinds; {', '.join(image)} is applied to "
+                         "finished frames: pass it to --corruptions")
+    if args.data is None:
+        raise ValueError("--scene-corrupt needs --data DIR: the held-out episodes to render again")
+    out = args.out or str(Path("logs") / f"{Path(args.ckpt).stem}-scene")
+    results = evaluate_scene(args.ckpt, args.data, args.probe_data, corruptions, out,
+                             episodes=args.episodes)
+    rows = [[kind, r["detection"]["auc"], r["detection"]["auc_visible"],
+             r["prediction"]["perturbed, with α"]["median"],
+             r["prediction"]["perturbed, without α"]["median"],
+             r["prediction"]["clean, without α"]["median"]] for kind, r in results.items()]
+    print_table({"columns": ["kind", "AUC (all)", "AUC (visible)", "error with α",
+                             "error without α", "error clean"], "rows": rows})
+    print(json.dumps({"out_dir": out}))
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     # deferred: evaluation imports torch and Pyro
     import torch
+
+    if args.scene_corrupt:
+        torch.set_num_threads(max(1, min(torch.get_num_threads(), 4)))
+        return _run_scene(args)
 
     from lgssm_ppl.evaluation.evaluate import EvaluationConfig, evaluate, headline_table
     from lgssm_ppl.evaluation.prediction import PredictionConfig
@@ -55,6 +84,12 @@ def add_cli(subparsers) -> None:
     p.add_argument("--corruptions", default="2=noise,4=obstruction", metavar="SPEC",
                    help="corrupted initial frames, FRAME=KIND,... numbered from 1 ('' for none)")
     p.add_argument("--ci", choices=("t", "bootstrap"), default="t", help="confidence-interval method")
+    p.add_argument("--scene-corrupt", action="append", default=[], metavar="SPEC",
+                   help="instead of section IV's experiments: render the episodes of --data "
+                        "again in a perturbed scene (e.g. kind=occluder; repeatable) into "
+                        "RUN_DIR/scene/KIND/ and report alpha's AUROC (all frames, visibly "
+                        "changed ones) and prediction from frames 2 and 4 perturbed with and "
+                        "without alpha, on the state (needs --probe-data)")
     p.add_argument("--probe-data", default=None, metavar="DIR",
                    help="episodes to fit the state probe of the skill section on (default: the training "
                         "split of the checkpoint's folder)")

@@ -30,7 +30,7 @@ import numpy as np
 from lgssm_ppl.evaluation.episodes import clean_frames, load_episodes
 
 __all__ = ["VISIBLE_SHARE", "PERTURBED_FRAMES", "render_scene_episodes", "scene_detection",
-           "scene_prediction", "median_ci", "record_scene"]
+           "scene_prediction", "median_ci", "record_scene", "evaluate_scene"]
 
 VISIBLE_SHARE = 0.10
 """Share of the system's pixels a frame must change visibly to count as visibly perturbed."""
@@ -241,3 +241,45 @@ def record_scene(results: dict, run_dir, order: int = 40):
             "error with α", "error without α", "error clean", "with α / clean",
             "without / with α", "α's cost on clean"], "rows": rows}],
         data=results)
+
+
+def evaluate_scene(ckpt, data, probe_data, corruptions: Sequence, out_dir,
+                   episodes: int | None = None, progress: bool = True) -> dict:
+    """``lgssm evaluate CKPT --scene-corrupt SPEC``: the episodes of folder ``data`` (the first
+    ``episodes``) rendered again with each scene corruption into ``out_dir/scene/KIND/``,
+    scored by :func:`scene_detection` and :func:`scene_prediction` (the state probe fitted on
+    the clean frames of ``probe_data``); writes the ``scene`` report section of ``out_dir``.
+
+    Returns:
+        kind -> ``{"detection", "prediction", "corruption"}``.
+    """
+    from lgssm_ppl.checkpoint import load_checkpoint, resolve_checkpoint
+    from lgssm_ppl.evaluation.skill import fit_probe
+    from lgssm_ppl.plugins import TASKS
+
+    if not corruptions:
+        raise ValueError("--scene-corrupt: give at least one scene kind, e.g. kind=occluder")
+    if probe_data is None:
+        raise ValueError("--scene-corrupt needs --probe-data DIR: clean episodes of the task "
+                         "(not the evaluated ones) for the state probe")
+    model, meta = load_checkpoint(resolve_checkpoint(ckpt))
+    if meta.get("L_train") is None:
+        raise ValueError(f"checkpoint {os.fspath(ckpt)} has no α calibration (L_train); "
+                         "calibrate it first (lgssm calibrate)")
+    held_out = load_episodes([data], progress=progress)[:episodes]
+    if len(held_out) < 2:
+        raise ValueError(f"--scene-corrupt needs at least 2 episodes in {data}, got {len(held_out)}")
+    task = held_out[0].metadata["task"]
+    probe, mean_frame = fit_probe(load_episodes([probe_data], progress=progress), task)
+    horizon = min(int(TASKS.get(task).evaluation_horizon), held_out[0].n_frames - 4)
+    results = {}
+    for corruption in corruptions:
+        perturbed = render_scene_episodes(held_out, corruption,
+                                          Path(out_dir) / "scene" / corruption.kind, progress)
+        results[corruption.kind] = {
+            "detection": scene_detection(model, float(meta["L_train"]), perturbed),
+            "prediction": scene_prediction(model, float(meta["L_train"]), perturbed, probe,
+                                           mean_frame, horizon=horizon),
+            "corruption": str(corruption)}
+    record_scene(results, out_dir)
+    return results
