@@ -238,6 +238,11 @@ class TrainConfig:
         keep_checkpoints: also keep ``checkpoint_step%06d.pt`` for every checkpoint.
         calibrate: measure ``L̄_train`` (eq. 13) over the training set at the end.
         num_workers: DataLoader worker processes.
+        fast_step: compute the negative ELBO directly, with the ``gru_filtered`` filter and its
+            gradient in one C kernel each way (:mod:`lgssm_ppl.training.fast_step`; the same
+            loss and gradients as ``Trace_ELBO`` on the model's Pyro pair). A plugin it does
+            not cover runs the reference, with the reason on stderr. false: always Pyro's
+            ``Trace_ELBO`` on ``model.model`` / ``model.guide``.
     """
 
     seed: int = 0
@@ -262,6 +267,7 @@ class TrainConfig:
     keep_checkpoints: bool = False
     calibrate: bool = True
     num_workers: int = 0
+    fast_step: bool = True
 
     def __post_init__(self):
         for name in ("max_steps", "batch_size", "log_every", "eval_every", "checkpoint_every", "val_size"):
@@ -281,6 +287,8 @@ class TrainConfig:
                f"train.frame_dropout must be in [0, 1), got {self.frame_dropout}")
         _check(type(self.mirror) is bool,
                f"train.mirror must be true or false, got {self.mirror!r}")
+        _check(type(self.fast_step) is bool,
+               f"train.fast_step must be true or false, got {self.fast_step!r}")
         _check(type(self.frame_dropout_span) is int and self.frame_dropout_span >= 0,
                f"train.frame_dropout_span must be an int >= 0 (0: every frame), got "
                f"{self.frame_dropout_span!r}")
@@ -323,6 +331,7 @@ RESUMABLE_KEYS = frozenset(
         "train.keep_checkpoints",
         "train.calibrate",
         "train.num_workers",
+        "train.fast_step",  # the same loss and gradients either way
         "data.episodes",
         "data.collect_seed",
         # how filter_images runs, not what the model is

@@ -3,9 +3,10 @@
 Eager PyTorch spends about 3 µs dispatching each small operation, and a Kalman step is some
 16 of them, so a filter over small states is bound by dispatch, not arithmetic. The kernels
 run a whole loop in one call: a forward pass of :func:`lgssm_ppl.kalman.filter`
-(``kf_body.h``), and the mean-only rollout of the GRU dynamics that the MPC re-linearises
-around (``rollout_body.h``, :func:`lgssm_ppl.dynamics.rollout`). They have no backward: the
-callers use them only where no gradient is recorded.
+(``kf_body.h``), the mean-only rollout of the GRU dynamics that the MPC re-linearises
+around (``rollout_body.h``, :func:`lgssm_ppl.dynamics.rollout`), both without a backward, and
+the training step's log-marginal of the ``gru_filtered`` filter with its analytic adjoint
+(``gru_filter_body.h``, :mod:`lgssm_ppl.native.gru_filter`).
 
 The library is built with the system C compiler (``$CC``, else ``cc``) into
 ``$LGSSM_CACHE_DIR`` (default ``$XDG_CACHE_HOME/lgssm-ppl`` or ``~/.cache/lgssm-ppl``; where
@@ -34,7 +35,7 @@ from lgssm_ppl._atomic import file_lock
 __all__ = ["library", "unavailable_reason", "cache_dir", "check_private", "disabled"]
 
 _HERE = Path(__file__).resolve().parent
-_SOURCES = ("kernels.c", "kf_body.h", "rollout_body.h")
+_SOURCES = ("kernels.c", "kf_body.h", "rollout_body.h", "gru_filter_body.h")
 _FLAGS = ("-O3", "-std=c99", "-shared", "-fPIC")
 # tuned for the CPU that builds it (the GRU rollout's mat-vecs run ~25% faster with AVX);
 # the cache name hashes the CPU's model and flags, so a home folder shared by different
@@ -107,6 +108,12 @@ def _bind(lib: ctypes.CDLL) -> ctypes.CDLL:
         # Ab, Bb, Cb; seven output pointers; work
         fn.argtypes = [long] * 8 + [ptr] * 4 + [ptr] * 6 + [ptr] * 3 + [ptr] * 7 + [ptr]
         fn.restype = None
+    # N, T, Dz, Da, Du, H, K; a, u, alpha; 17 weights; ll and the tape (ms, Ps, hs, gates)
+    lib.gru_filter_fwd.argtypes = [long] * 7 + [ptr] * 3 + [ptr] * 17 + [ptr] * 5
+    lib.gru_filter_fwd.restype = long
+    # the same inputs, the tape and g; da, du, dgi, dgh, dl and 8 gradients
+    lib.gru_filter_bwd.argtypes = [long] * 7 + [ptr] * 3 + [ptr] * 17 + [ptr] * 5 + [ptr] * 13
+    lib.gru_filter_bwd.restype = long
     lib.kf_max_dim.restype = long
     return lib
 

@@ -2,7 +2,8 @@
  * mean rollout), compiled on first use by lgssm_ppl.native.
  *
  * Plain C99 with no Python or torch headers: the functions take raw pointers and element
- * strides and are called through ctypes, so the build needs only a C compiler.
+ * strides and are called through ctypes, so the build needs only a C compiler. The
+ * gru_filtered log-marginal and its adjoint (gru_filter_body.h) are double only.
  */
 #include <math.h>
 #include <stddef.h>
@@ -29,3 +30,5 @@ long kf_max_dim(void) { return KF_MAX; }
 #include "rollout_body.h"
 #undef REAL
 #undef FN
+
+#include "gru_filter_body.h"

@@ -6,12 +6,14 @@ Per sequence the ELBO is
     E_q(a|x) [ log p(x | a) + log p(a | u) - log q(a | x) ]
 
 with ``log p(a | u)`` the exact Kalman marginal (eq. 9), estimated by Pyro's ``Trace_ELBO``
-from one reparameterised sample of ``a``. Every random draw here comes from a generator seeded
+from one reparameterised sample of ``a``, or by the same sum computed directly
+(:mod:`lgssm_ppl.training.fast_step`, ``train.fast_step``). Every random draw here comes from a generator seeded
 by the run's seed and the step, so a resumed run draws what the uninterrupted one drew.
 """
 from __future__ import annotations
 
 import hashlib
+import sys
 from typing import Any, Optional
 
 import torch
@@ -22,25 +24,39 @@ __all__ = ["ELBOLoss", "derived_seed", "dropout_mask", "mirror_windows", "check_
 
 
 class ELBOLoss(nn.Module):
-    """``forward(x, u, kl_scale) -> -ELBO`` summed over the batch (eq. 8), by ``Trace_ELBO``.
+    """``forward(x, u, kl_scale) -> -ELBO`` summed over the batch (eq. 8).
 
     Args:
         model: a :class:`~lgssm_ppl.model.LatentDynamicsModel`; its ``model`` and ``guide`` are
-            the Pyro program pair.
+            the Pyro program pair, and ``Trace_ELBO`` on them is the definition.
+        fast: compute the same loss directly (:func:`~lgssm_ppl.training.fast_step.direct_loss`)
+            where :func:`~lgssm_ppl.training.fast_step.fast_step_reason` finds the model's
+            plugins covered; false (``train.fast_step=false``) always runs ``Trace_ELBO``.
+        announce: say on stderr why the reference runs where ``fast`` was asked for.
 
-    ``forward`` takes ``x (B, T, C, H, W)`` in [0, 1] and ``u (B, T-1, Du)`` and returns a scalar.
-    A module, so that DistributedDataParallel can wrap it.
+    ``reason`` says why the reference runs (None on the fast path). ``forward`` takes
+    ``x (B, T, C, H, W)`` in [0, 1] and ``u (B, T-1, Du)`` and returns a scalar. A module, so
+    that DistributedDataParallel can wrap it.
     """
 
-    def __init__(self, model: nn.Module):
+    def __init__(self, model: nn.Module, fast: bool = False, announce: bool = False):
         super().__init__()
         self.model = model
         import pyro.infer
 
+        from lgssm_ppl.training.fast_step import fast_step_reason
+
         self.elbo = pyro.infer.Trace_ELBO()
+        self.reason: Optional[str] = fast_step_reason(model) if fast else "train.fast_step=false"
+        if fast and announce and self.reason is not None:
+            print(f"lgssm train: the reference Trace_ELBO step runs: {self.reason}", file=sys.stderr)
 
     def forward(self, x: torch.Tensor, u: torch.Tensor, kl_scale: float = 1.0,
                 mask: Optional[torch.Tensor] = None) -> torch.Tensor:
+        if self.reason is None:
+            from lgssm_ppl.training.fast_step import direct_loss
+
+            return direct_loss(self.model, x, u, kl_scale, mask)
         return self.elbo.differentiable_loss(self.model.model, self.model.guide, x, u,
                                              mask=mask, kl_scale=kl_scale)
 

@@ -158,10 +158,7 @@ class Trainer:
         return True
 
     def _build_objective(self) -> None:
-        self.loss_module = ELBOLoss(self.model, fast=self.t.fast_step)
-        if self.proc.main and self.t.fast_step and self.loss_module.reason is not None:
-            print(f"lgssm train: the reference Trace_ELBO step runs: {self.loss_module.reason}",
-                  file=sys.stderr)
+        self.loss_module = ELBOLoss(self.model, fast=self.t.fast_step, announce=self.proc.main)
         if self.proc.distributed:
             dev = self.proc.device
             self.ddp = nn.parallel.DistributedDataParallel(
