@@ -1,0 +1,166 @@
+"""Write docs/results/scene-perturbations.md from the outputs of bench/scene_perturbations.py.
+
+Usage::
+
+    python docs/scripts/scene_perturbations_page.py RUN [--out docs/results] [--assets docs/assets]
+
+``RUN`` is the ``--out`` of ``bench/scene_perturbations.py``: its ``results.json`` gives the
+per-kind table, its perturbed logs (``RUN/TASK/KIND/episode_00000.mcap``, clean render on
+``/camera/image_clean``) the strips of what the camera saw, written as PNG into the assets
+folder. The page is stamped with the command, the CPU, the commit and the date of the outputs
+(as ``docs/scripts/results_pages.py`` stamps the other results pages), and says which of the
+targets each kind meets. ``RUN/control.json`` (optional) adds the control rows.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from results_pages import commit, cpu_model, table  # noqa: E402
+
+COMMAND = "nice -n 10 python bench/scene_perturbations.py --out RUN --episodes 24 --probe-episodes 150"
+STRIP_FRAMES = 8
+# the issue's targets: detection on visibly changed frames, prediction with α within 1.5x of
+# clean, without α at least 2x worse than with it, α's cost on clean frames at most 2 %
+AUC_TARGET, WITH_TARGET, WITHOUT_TARGET, CLEAN_COST = 0.95, 1.5, 2.0, 0.02
+
+
+def strip(run: Path, task: str, kinds: list[str], dst: Path) -> bool:
+    """Clean frames on top, then one row per kind: the same instants as perturbed."""
+    from PIL import Image, ImageDraw
+
+    from lgssm_ppl.mcap_log import read_episode
+
+    rows, names = [], []
+    for kind in kinds:
+        path = run / task / kind / "episode_00000.mcap"
+        if not path.is_file():
+            continue
+        ep = read_episode(path)
+        if not rows:
+            rows.append(ep.clean_images[:STRIP_FRAMES])
+            names.append("clean")
+        rows.append(ep.images[:STRIP_FRAMES])
+        names.append(kind)
+    if not rows:
+        return False
+    H, W = rows[0].shape[-2:]
+    scale = max(1, 96 // W)
+    label_w, gap = 110, 2
+    canvas = Image.new("L", (label_w + STRIP_FRAMES * (W * scale + gap), len(rows) * (H * scale + gap)), 40)
+    draw = ImageDraw.Draw(canvas)
+    for r, (frames, name) in enumerate(zip(rows, names)):
+        y = r * (H * scale + gap)
+        draw.text((6, y + H * scale // 2 - 6), name, fill=255)
+        for c, frame in enumerate(frames):
+            img = Image.fromarray(np.asarray(frame)).resize((W * scale, H * scale), Image.NEAREST)
+            canvas.paste(img, (label_w + c * (W * scale + gap), y))
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    canvas.save(dst)
+    return True
+
+
+def _ci(d: dict, key: str, low: str, high: str) -> str:
+    if d.get(key) is None:
+        return "–"
+    return f"{d[key]:.3f} [{d[low]:.3f}, {d[high]:.3f}]"
+
+
+def _err(p: dict) -> str:
+    return f"{p['median']:.3f} [{p['low']:.3f}, {p['high']:.3f}]"
+
+
+def task_section(task: str, rows: dict) -> list[str]:
+    unit = next(iter(rows.values()))["prediction"]["unit"]
+    head = ["kind", "AUC all [95 % CI]", "AUC visible [95 % CI]", "visible / perturbed frames",
+            f"error with α ({unit})", "error without α", "error clean", "with α / clean",
+            "without / with α", "α's cost on clean"]
+    body, verdicts = [], []
+    for kind, r in rows.items():
+        d, p = r["detection"], r["prediction"]
+        body.append([kind, _ci(d, "auc", "auc_low", "auc_high"),
+                     _ci(d, "auc_visible", "auc_visible_low", "auc_visible_high"),
+                     f"{d['visible_frames']} / {d['frames']}", _err(p["perturbed, with α"]),
+                     _err(p["perturbed, without α"]), _err(p["clean, without α"]),
+                     p["ratio with α / clean"], p["ratio without / with α"],
+                     f"{100 * p['clean cost of α']:+.1f} %"])
+        auc = d["auc_visible"]
+        verdicts.append([kind, None if auc is None else auc >= AUC_TARGET,
+                         p["ratio with α / clean"] <= WITH_TARGET,
+                         p["ratio without / with α"] >= WITHOUT_TARGET,
+                         p["clean cost of α"] <= CLEAN_COST])
+    lines = [f"## {task}", "", f"![{task}: clean frames, then each kind](../assets/"
+             f"scene_perturbations_{task}.png)", "",
+             f"*First held-out episode, frames 1-{STRIP_FRAMES}: the top row is the task's own "
+             "render, each row below the same instants in the perturbed scene.*", ""]
+    lines += table(head, body)
+    lines += ["Targets met (AUC >= 0.95 on visibly changed frames; with α within 1.5x of clean; "
+              "without α at least 2x worse than with; α's cost on clean frames <= 2 %):", ""]
+    lines += table(["kind", "detection", "with α <= 1.5x clean", "without α >= 2x with",
+                    "clean cost <= 2 %"], verdicts)
+    return lines
+
+
+def control_section(path: Path) -> list[str]:
+    if not path.is_file():
+        return ["## Control", "", "Not measured: `lgssm control ... --experiment --corrupt "
+                "kind=occluder` runs the occlusion classes with the scene occluder.", ""]
+    data = json.loads(path.read_text())
+    lines = ["## Control", "", data.get("text", ""), ""]
+    return lines + table(data["columns"], data["rows"])
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("run")
+    p.add_argument("--out", default=str(ROOT / "docs" / "results"))
+    p.add_argument("--assets", default=str(ROOT / "docs" / "assets"))
+    args = p.parse_args(argv)
+    run = Path(args.run)
+    results = json.loads((run / "results.json").read_text())
+    settings = results.pop("settings")
+    written = dt.datetime.fromtimestamp((run / "results.json").stat().st_mtime, dt.timezone.utc)
+    lines = ["# Scene perturbations", "",
+             "Perturbations rendered by MuJoCo in each task's own scene "
+             "(`--corrupt kind=NAME`, `lgssm_ppl.tasks.scene`), scored with the shipped models "
+             "(`recipes/pretrained/pendulum.pt`, `ur10.pt`).", "",
+             "!!! info \"How these figures were made\"", f"    `{COMMAND}`", "",
+             f"    then `python docs/scripts/scene_perturbations_page.py RUN`. CPU: {cpu_model()}; "
+             f"commit `{commit()}`; outputs written {written:%Y-%m-%d %H:%M UTC}.", "",
+             f"Per task, {settings['episodes']} held-out exploration episodes (seeds from "
+             f"{settings['held_out_seed']}) are rendered again with each kind at its default "
+             "parameters, every frame perturbed (each its own draw), the clean render logged "
+             "beside it. **Detection**: ROC AUC of α (eq. 13, frame by frame) separating the "
+             "clean frames from the perturbed ones, over all perturbed frames and over the "
+             "*visibly changed* ones: at least 10 % of the system's pixels (MuJoCo's "
+             "segmentation of the clean view) changed by at least 16 gray levels (6 %). 95 % "
+             "intervals resample episodes. **Prediction**: the paper's setting, 4 initial "
+             "frames of which frames 2 and 4 are perturbed, filtered with and without α, "
+             "predicted over the task's horizon (pendulum 20, UR10 9 steps) with the logged "
+             "controls; the error is the state a nearest-frame probe (fitted on "
+             f"{settings['probe_episodes']} other clean episodes) reads from each predicted "
+             "frame, averaged over the horizon per episode; medians over episodes with "
+             "bootstrap 95 % intervals. *Clean* is the prediction from the clean initial "
+             "frames without α; α's cost on clean is the clean prediction with α against it.",
+             ""]
+    for task, rows in results.items():
+        strip(run, task, list(rows), Path(args.assets) / f"scene_perturbations_{task}.png")
+        lines += task_section(task, rows)
+    lines += control_section(run / "control.json")
+    out = Path(args.out) / "scene-perturbations.md"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text("\n".join(lines).rstrip() + "\n")
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
