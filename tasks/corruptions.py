@@ -189,13 +189,17 @@ class Corruption:
         return cls(**d)
 
     def to_dict(self) -> dict:
+        """The fields as JSON values; ``scene`` (a dict) only for a scene kind, so an image
+        corruption's record is what it was before scene kinds existed."""
         out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        out["scene"] = dict(self.scene)
+        out.pop("scene")
+        if self.scene:
+            out["scene"] = dict(self.scene)
         return out
 
     def __str__(self) -> str:
         items = {k: v for k, v in self.to_dict().items() if k != "scene"}
-        items.update(dict(self.scene))
+        items.update(self.scene)
         return ",".join(f"{k}={'none' if v is None else v}" for k, v in items.items())
 
     def plan(self, n_frames: int, image_shape: tuple[int, int], rng: np.random.Generator,

@@ -260,3 +260,9 @@ def test_training_data_with_a_scene_kind_is_refused(tmp_path):
             corruption=Corruption.parse("kind=sensor_noise"), progress=False)
     with pytest.raises(ValueError, match="never used in training or calibration"):
         EpisodeDataset(tmp_path, window=2, split="all")
+
+
+def test_image_corruption_records_keep_their_keys():
+    # logs written before scene kinds existed hold these keys only: a resumed run matches them
+    assert "scene" not in Corruption.parse("kind=obstruction,N_o=1,D=2").to_dict()
+    assert Corruption.from_dict(Corruption(kind="noise").to_dict()) == Corruption(kind="noise")

@@ -2,14 +2,16 @@
 
 Usage::
 
-    python docs/scripts/scene_perturbations_page.py RUN [--out docs/results] [--assets docs/assets]
+    python docs/scripts/scene_perturbations_page.py RUN [RUN ...] [--out docs/results]
+        [--assets docs/assets] [--control TASK=DIR ...]
 
 ``RUN`` is the ``--out`` of ``bench/scene_perturbations.py``: its ``results.json`` gives the
 per-kind table, its perturbed logs (``RUN/TASK/KIND/episode_00000.mcap``, clean render on
 ``/camera/image_clean``) the strips of what the camera saw, written as PNG into the assets
 folder. The page is stamped with the command, the CPU, the commit and the date of the outputs
 (as ``docs/scripts/results_pages.py`` stamps the other results pages), and says which of the
-targets each kind meets. ``RUN/control.json`` (optional) adds the control rows.
+targets each kind meets. ``--control TASK=DIR`` adds the occluder classes of an ``lgssm control
+--experiment --corrupt kind=occluder`` run.
 """
 from __future__ import annotations
 
@@ -109,25 +111,75 @@ def task_section(task: str, rows: dict) -> list[str]:
     return lines
 
 
-def control_section(path: Path) -> list[str]:
-    if not path.is_file():
-        return ["## Control", "", "Not measured: `lgssm control ... --experiment --corrupt "
-                "kind=occluder` runs the occlusion classes with the scene occluder.", ""]
-    data = json.loads(path.read_text())
-    lines = ["## Control", "", data.get("text", ""), ""]
-    return lines + table(data["columns"], data["rows"])
+CONTROL_COMMANDS = {
+    "pendulum": "lgssm control pendulum --task pendulum --experiment --corrupt kind=occluder "
+                "--classes 0x1,2x3 --trials 4 --repeats 1 --out CONTROL_PENDULUM",
+    "ur10": "lgssm control ur10 --task ur10 --experiment --corrupt kind=occluder --classes "
+            "1x2,2x2 --repeats 1 --out CONTROL_UR10",
+}
+
+
+def _median_ci(values) -> str:
+    from lgssm_ppl.evaluation.scene import median_ci
+
+    if not len(values):
+        return "–"
+    m, lo, hi = median_ci(values)
+    return f"{m:.3f} [{lo:.3f}, {hi:.3f}]"
+
+
+def control_section(folders: dict) -> list[str]:
+    """The occluder classes of ``lgssm control --experiment`` runs (``task -> --out``)."""
+    lines = ["## Control", "",
+             "The occlusion experiment of section IV-B with the scene occluder in place of the "
+             "painted rectangle: every start x occluder class (N_o passes of D frames; 0x1 is "
+             "the clean run from the same starts), with and without α under the same seed, so "
+             "the same occluder paths. Cost: the tracking cost sum_k ||q_goal - q_k||^2 "
+             "(rad^2); medians over runs with bootstrap 95 % intervals; *with < without*: the "
+             "share of paired runs where α's cost is lower.", ""]
+    if not folders:
+        return lines + ["Not measured: " + "; ".join(f"`{c}`" for c in CONTROL_COMMANDS.values()), ""]
+    rows = []
+    for task, folder in folders.items():
+        path = Path(folder) / "control" / "experiment.json"
+        if not path.is_file():
+            rows.append([task, "not measured", "", "", "", "", ""])
+            continue
+        data = json.loads(path.read_text())["rows"]
+        classes = sorted({(r["N_o"], r["D"]) for r in data})
+        for n_o, d in classes:
+            pick = [r for r in data if (r["N_o"], r["D"]) == (n_o, d)]
+            w = {(r["trial"], r["repeat"]): r for r in pick if r["use_alpha"]}
+            wo = {(r["trial"], r["repeat"]): r for r in pick if not r["use_alpha"]}
+            pairs = [k for k in w if k in wo]
+            wins = float(np.mean([w[k]["cost"] < wo[k]["cost"] for k in pairs])) if pairs else None
+            falls = [sum(bool(r.get("fell")) for r in group.values()) if any("fell" in r for r in group.values())
+                     else None for group in (w, wo)]
+            rows.append([task, f"{n_o}x{d}", len(pairs), _median_ci([r["cost"] for r in w.values()]),
+                         _median_ci([r["cost"] for r in wo.values()]), wins,
+                         "–" if falls[0] is None else f"{falls[0]} / {falls[1]}"])
+        lines += [f"`{CONTROL_COMMANDS.get(task, task)}`", ""]
+    return lines + table(["task", "class N_oxD", "paired runs", "cost with α", "cost without α",
+                          "with < without", "falls with / without"], rows)
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("run")
+    p.add_argument("run", nargs="+", help="bench outputs (a task in a later one replaces it)")
     p.add_argument("--out", default=str(ROOT / "docs" / "results"))
     p.add_argument("--assets", default=str(ROOT / "docs" / "assets"))
+    p.add_argument("--control", action="append", default=[], metavar="TASK=DIR",
+                   help="the --out of an `lgssm control --experiment --corrupt kind=occluder` run")
     args = p.parse_args(argv)
-    run = Path(args.run)
-    results = json.loads((run / "results.json").read_text())
-    settings = results.pop("settings")
-    written = dt.datetime.fromtimestamp((run / "results.json").stat().st_mtime, dt.timezone.utc)
+    results, where, settings, newest = {}, {}, None, 0.0
+    for run in map(Path, args.run):
+        found = json.loads((run / "results.json").read_text())
+        settings = settings or found.pop("settings")
+        found.pop("settings", None)
+        for task, rows in found.items():
+            results[task], where[task] = rows, run
+        newest = max(newest, (run / "results.json").stat().st_mtime)
+    written = dt.datetime.fromtimestamp(newest, dt.timezone.utc)
     lines = ["# Scene perturbations", "",
              "Perturbations rendered by MuJoCo in each task's own scene "
              "(`--corrupt kind=NAME`, `lgssm_ppl.tasks.scene`), scored with the shipped models "
@@ -152,9 +204,9 @@ def main(argv=None) -> int:
              "frames without α; α's cost on clean is the clean prediction with α against it.",
              ""]
     for task, rows in results.items():
-        strip(run, task, list(rows), Path(args.assets) / f"scene_perturbations_{task}.png")
+        strip(where[task], task, list(rows), Path(args.assets) / f"scene_perturbations_{task}.png")
         lines += task_section(task, rows)
-    lines += control_section(run / "control.json")
+    lines += control_section(dict(item.split("=", 1) for item in args.control))
     out = Path(args.out) / "scene-perturbations.md"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text("\n".join(lines).rstrip() + "\n")
