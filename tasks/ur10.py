@@ -95,7 +95,7 @@ class UR10ReacherTask(Task):
     episode_length = 15
     # a frame shows both joint angles; a mean error of 0.05 rad over them counts as within
     probe = ProbeSpec(reads=("shoulder_lift_angle", "elbow_angle"), tolerance=(0.05, 0.05),
-                      label="mean joint")
+                      label="joint")
     control = ControlReport(kind="reach")
     # the 9-step MPC horizon: 4 filtered + 9 predicted frames fit a 15-frame episode
     evaluation_horizon = 9
