@@ -124,8 +124,8 @@ class ProbeSpec:
             frames).
         tolerance: per coordinate of ``reads``, in its unit: the error at which a frame is
             still "within".
-        label: what the probe's error measures, for table labels (``"angle"``, ``"mean
-            joint"``); empty: the coordinate's name, or "mean" and the names.
+        label: what the probe's error measures, for table labels (``"angle"``, the UR10's
+            ``"joint"``); empty: the coordinate's name, or "mean" and the names.
 
     A frame's error is the mean absolute error over ``reads`` (wrapped ones the short way
     round) in their unit when they share one unit and one tolerance, and the mean of each
