@@ -1,8 +1,18 @@
 """Time one SVI step (forward + backward + Adam) of the paper's model at its training shapes,
-against a baseline measured in the same run.
+against a baseline measured in the same run, and the CPU recipes' steps against their FLOP
+limit.
 
     python bench/train_step.py --quick          # ~1 min: pendulum, batch 8 x 31, 2 steps
     python bench/train_step.py [--steps 3] [--batch 64] [--shapes pendulum ur10] [--bf16] [--parts]
+    python bench/train_step.py --limit [--recipes pendulum_cpu ur10_cpu] [--limit-steps 20]
+
+``--limit`` times, for each recipe at its own batch and window (random frames), the step as
+``lgssm train`` runs it (``train.fast_step``: :mod:`lgssm_ppl.training.fast_step`) and the
+reference ``Trace_ELBO`` step, interleaved in one process (the median of ``--limit-steps``
+steps, two rounds), counts the reference step's FLOPs with torch's ``FlopCounterMode``,
+measures the machine's fp32 GEMM rate (2048 x 2048 ``torch.mm``) in the same run, and prints
+the FLOP limit (GFLOP / GEMM rate) and the share of it each step reaches. The ``--shapes``
+table gains a ``fast`` row (the default nets with the fast step).
 
 The baseline stands in for the authors' released code: the same model with a plain fp32
 NCHW build of the paper's conv encoder and decoder (``nn.Sequential`` of ``nn.Conv2d`` /
@@ -47,6 +57,7 @@ from lgssm_ppl.config import ModelConfig  # noqa: E402
 from lgssm_ppl.distributions import CollapsedLGSSM  # noqa: E402
 from lgssm_ppl.model import LatentDynamicsModel  # noqa: E402
 from lgssm_ppl.networks import probe_nets  # noqa: E402
+from lgssm_ppl.training.objective import ELBOLoss  # noqa: E402
 
 SHAPES = {
     # windows of 31 frames, Dz=3, Da=2, Du=1, K=15, GRU 128 (recipes/pendulum.py)
@@ -94,8 +105,23 @@ def _build(setting: str, cfg: ModelConfig) -> LatentDynamicsModel:
     if setting == "baseline":
         return LatentDynamicsModel(cfg, encoder=PlainEncoder(cfg.a_dim),
                                    decoder=PlainDecoder(cfg.a_dim))
-    value = {"default": "auto", "fp32": "false", "bf16": "true"}[setting]
+    value = {"default": "auto", "fast": "auto", "fp32": "false", "bf16": "true"}[setting]
     return LatentDynamicsModel(ModelConfig.from_dict({**cfg.to_dict(), "conv_bf16": value}))
+
+
+class _FastStep:
+    """``step(x, u)`` as ``lgssm train`` runs it: the fast loss, backward, torch Adam."""
+
+    def __init__(self, model: LatentDynamicsModel, lr: float, fast: bool = True):
+        self.model, self.loss = model, ELBOLoss(model, fast=fast)
+        self.opt = torch.optim.Adam(model.parameters(), lr=lr)
+
+    def step(self, x, u) -> float:
+        self.opt.zero_grad(set_to_none=True)
+        loss = self.loss(x, u) / x.shape[0]
+        loss.backward()
+        self.opt.step()
+        return float(loss.detach())
 
 
 def _timed(fn) -> float:
@@ -135,6 +161,8 @@ def bench_shape(name: str, batch: int, steps: int, settings: list[str], parts: b
         runs[s] = dict(model=model, store=store,
                        svi=SVI(model.model, model.guide, pyro.optim.Adam({"lr": 3e-4}),
                                Trace_ELBO()), t=[], parts=[])
+        if s == "fast":
+            runs[s]["svi"] = _FastStep(model, 3e-4)
     for r in range(steps + 1):  # pass 0: warm-up
         for s, run in runs.items():
             pyro.get_param_store().set_state(run["store"])
@@ -158,6 +186,73 @@ def bench_shape(name: str, batch: int, steps: int, settings: list[str], parts: b
     return rows
 
 
+def gemm_rate(threads: int, n: int = 2048, reps: int = 10) -> float:
+    """GFLOP/s of an fp32 ``n x n`` matrix product (the best of ``reps``, after a warm-up)."""
+    torch.set_num_threads(threads)
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    torch.mm(a, b)
+    best = min(_timed(lambda: torch.mm(a, b)) for _ in range(reps))
+    return 2 * n ** 3 / best / 1e9
+
+
+def step_gflop(step, x, u) -> float:
+    """GFLOP of one ``step(x, u)`` (forward, backward, optimiser) by torch's FlopCounterMode."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as counter:
+        step(x, u)
+    return counter.get_total_flops() / 1e9
+
+
+def limit_rows(recipe: str, steps: int) -> dict:
+    """The fast and the reference step of ``recipe`` at its batch and window, interleaved in
+    one process: two rounds of ``steps`` timed steps each (medians), after two warm-up steps."""
+    from lgssm_ppl.config import load_recipe
+
+    cfg = load_recipe(recipe)
+    c, B, T = cfg.model, cfg.train.batch_size, cfg.data.window
+    torch.manual_seed(0)
+    x = torch.rand(B, T, c.channels, c.image_size, c.image_size)
+    u = 0.3 * torch.randn(B, T - 1, c.u_dim)
+    runs = {}
+    for name, fast in (("fast", True), ("reference", False)):
+        torch.manual_seed(0)
+        pyro.clear_param_store()
+        runs[name] = _FastStep(LatentDynamicsModel(c), 1e-5, fast=fast)
+    gflop = step_gflop(runs["reference"].step, x, u)
+    rounds = []
+    for _ in range(2):
+        times = {k: [] for k in runs}
+        for i in range(steps + 2):
+            for k, run in runs.items():
+                dt = _timed(lambda: run.step(x, u))
+                if i >= 2:
+                    times[k].append(dt)
+        rounds.append({k: statistics.median(v) for k, v in times.items()})
+    return {"recipe": recipe, "shape": f"{B}x{T}", "gflop": gflop, "rounds": rounds,
+            "reason": runs["fast"].loss.reason}
+
+
+def report_limits(recipes, steps: int, threads: int) -> None:
+    torch.set_num_threads(threads)
+    rate = gemm_rate(threads)
+    print(f"fp32 GEMM 2048^2 on {threads} threads: {rate:.0f} GFLOP/s (best of 10, this run); "
+          f"load average {os.getloadavg()[0]:.1f}")
+    print(f"{'recipe':13} {'B x T':>6} {'GFLOP':>6} {'limit ms':>8}  round  {'fast ms':>8} "
+          f"{'ref ms':>8} {'speed-up':>8} {'fast % of limit':>15}")
+    for recipe in recipes:
+        row = limit_rows(recipe, steps)
+        limit = row["gflop"] / rate
+        for i, r in enumerate(row["rounds"]):
+            head = (f"{recipe:13} {row['shape']:>6} {row['gflop']:6.3f} {1e3 * limit:8.2f}" if not i
+                    else " " * 37)
+            print(f"{head}  {i + 1:>5}  {1e3 * r['fast']:8.1f} {1e3 * r['reference']:8.1f} "
+                  f"{r['reference'] / r['fast']:7.2f}x {100 * limit / r['fast']:14.1f}%", flush=True)
+        if row["reason"] is not None:
+            print(f"  ({recipe}: the fast step is not used: {row['reason']})")
+    print(f"load average {os.getloadavg()[0]:.1f}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=3, help="timed steps per setting")
@@ -169,6 +264,10 @@ def main() -> None:
                         help="also time encoder / decoder / Kalman forward+backward alone")
     parser.add_argument("--quick", action="store_true",
                         help="pendulum at batch 8, 2 timed steps (about a minute)")
+    parser.add_argument("--limit", action="store_true",
+                        help="the CPU recipes' steps against their FLOP limit (module docstring)")
+    parser.add_argument("--recipes", nargs="+", default=["pendulum_cpu", "ur10_cpu"])
+    parser.add_argument("--limit-steps", type=int, default=20, help="timed steps per round")
     args = parser.parse_args()
     if args.quick:
         args.batch, args.steps, args.shapes = 8, 2, ["pendulum"]
@@ -181,7 +280,10 @@ def main() -> None:
           f"interleaved steps after one warm-up, OMP_WAIT_POLICY={os.environ['OMP_WAIT_POLICY']}, "
           f"load average {os.getloadavg()[0]:.1f}")
     print(precision.describe(choice))
-    settings = ["baseline", "default", "fp32"] + (["bf16"] if args.bf16 else [])
+    if args.limit:
+        report_limits(args.recipes, args.limit_steps, args.threads)
+        return
+    settings = ["baseline", "default", "fast", "fp32"] + (["bf16"] if args.bf16 else [])
     head = (f"{'shape':9} {'setting':9} {'B x T':>7} {'s/step':>7} {'seq/s':>6} {'frames/s':>8} "
             f"{'vs baseline':>11}")
     if args.parts:

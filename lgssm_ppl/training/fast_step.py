@@ -13,6 +13,7 @@ the same distributions the guide and model build, draws ``a`` with the same ``rs
 (so a seeded step draws the same sample) and sums the same log densities. ``log p(a | u)`` of
 the ``gru_filtered`` dynamics comes from one C kernel call forward and one backward with an
 analytic adjoint (:mod:`lgssm_ppl.native.gru_filter`); other dynamics use the torch filter.
+The Bernoulli likelihood's density is written out (:func:`_recon_log_prob`).
 Measurements: docs/design/fast-training-step.md.
 """
 from __future__ import annotations
@@ -86,6 +87,24 @@ def prior_log_prob(dynamics, a: Tensor, u: Tensor, alpha: Optional[Tensor]) -> T
     return CollapsedLGSSM(dynamics, u, alpha).log_prob(a)
 
 
+def _recon_log_prob(likelihood, x_mean: Tensor, x: Tensor, mask: Optional[Tensor]) -> Tensor:
+    """``sum log p(x | a)`` over the observed frames. The Bernoulli plugin's density is written
+    out, ``x log p + (1 - x) log(1 - p)`` with ``p`` clamped as the plugin clamps it: the value
+    of its ``Bernoulli(probs=p).log_prob`` (which goes through logits and back) in half the
+    elementwise passes over the frames, which dominate the step after the filter."""
+    from lgssm_ppl.likelihoods import _EPS, BernoulliLikelihood
+
+    if type(likelihood) is BernoulliLikelihood:
+        p = x_mean.clamp(_EPS, 1 - _EPS)
+        log_q = torch.log1p(-p)
+        frames = (x * (p.log() - log_q) + log_q).sum((-3, -2, -1))
+        return (frames if mask is None else torch.where(mask, frames, 0.0)).sum()
+    px = likelihood(x_mean)
+    if mask is not None:
+        px = px.mask(mask)
+    return px.to_event(1).log_prob(x).sum()
+
+
 def direct_loss(model: nn.Module, x: Tensor, u: Tensor, kl_scale: float = 1.0,
                 mask: Optional[Tensor] = None) -> Tensor:
     """``Trace_ELBO().differentiable_loss(model.model, model.guide, x, u, mask=mask,
@@ -100,10 +119,7 @@ def direct_loss(model: nn.Module, x: Tensor, u: Tensor, kl_scale: float = 1.0,
         q = q.mask(mask)
     q = q.to_event(1)
     a = q.rsample()
-    px = model.likelihood(model.decode(a))
-    if mask is not None:
-        px = px.mask(mask)
-    elbo = c.recon_weight * px.to_event(1).log_prob(x).sum()
+    elbo = c.recon_weight * _recon_log_prob(model.likelihood, model.decode(a), x, mask)
     if scale > 0:
         log_prior = prior_log_prob(model.dynamics, a, u, weights)
         elbo = elbo + scale * (log_prior.sum() - q.log_prob(a).sum())
