@@ -9,6 +9,10 @@ training time.
 
     python bench/skill_curve.py --run logs/pendulum_cpu --train-data DATA --val-data VAL \
         --out skill_curve.png CKPT [CKPT ...]
+
+``--collect-s`` adds the seconds the training episodes took to collect (``lgssm collect``'s wall
+time, or ``timings_s.collect`` of a demo's ``results/demo.json``) to every point, so the curve
+reads as time from an empty folder, collection included.
 """
 from __future__ import annotations
 
@@ -46,6 +50,8 @@ def main(argv=None) -> int:
     p.add_argument("--out", default="skill_curve.png")
     p.add_argument("--json", default=None, help="also write the table as JSON")
     p.add_argument("--replot", default=None, metavar="JSON", help="draw a table --json wrote; evaluate nothing")
+    p.add_argument("--collect-s", type=float, default=0.0,
+                   help="collection seconds added to every time (the curve from an empty folder)")
     args = p.parse_args(argv)
 
     import numpy as np
@@ -70,7 +76,8 @@ def main(argv=None) -> int:
         step = int(meta["step"])
         t = min(times.items(), key=lambda kv: abs(kv[0] - step))[1] if times else float("nan")
         s = run_skill(model, val, probe, mean_frame, SkillConfig()).summary()
-        rows.append({"checkpoint": str(ck), "step": step, "train_s": t,
+        rows.append({"checkpoint": str(ck), "step": step, "train_s": t + args.collect_s,
+                     "collect_s": args.collect_s,
                      **{f"{name}@{k}": s[name]["mean"][k - 1] for name in ("model", "last frame", "mean frame",
                                                                            "reconstruction") for k in (10, 20)},
                      "within": s["model"]["within_all"], "blow_ups": s["model"]["blow_ups"],
@@ -100,7 +107,9 @@ def _plot(rows, out, episodes) -> int:
         ax.plot(minutes, [r[f"mean frame@{k}"] for r in rows], style, color="C7", lw=1, label=f"mean frame, step {k}")
         ax.plot(minutes, [r[f"reconstruction@{k}"] for r in rows], style, color="C2", lw=1,
                 label=f"own reconstruction (bound), step {k}")
-    ax.set_xlabel("training time on this machine (min)")
+    collect = rows[0].get("collect_s", 0.0) if rows else 0.0
+    ax.set_xlabel("training time on this machine (min)" if not collect else
+                  f"time from an empty folder on this machine (min; collection {collect / 60:.1f})")
     ax.set_ylabel("mean state error of predicted frames (rad)")
     ax.set_ylim(bottom=0)
     ax.grid(alpha=0.3)
