@@ -74,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
                        if is_pretrained(checkpoint) else
                        os.path.dirname(os.path.abspath(checkpoint)))
     default_limit = TASKS.get(task).torque_limit
-    if task_options.get("torque_limit") not in (None, default_limit):
+    if default_limit is not None and task_options.get("torque_limit") not in (None, default_limit):
         print(f"lgssm control: torque_limit={task_options['torque_limit']} is not task "
               f"{task}'s own bound ({default_limit:g}): report these results apart from its "
               "benchmark's", file=sys.stderr)
