@@ -208,8 +208,9 @@ def limit_rows(recipe: str, steps: int) -> dict:
     """The fast and the reference step of ``recipe`` at its batch and window, interleaved in
     one process: two rounds of ``steps`` timed steps each (medians), after two warm-up steps."""
     from lgssm_ppl.config import load_recipe
+    from lgssm_ppl.demo import FULL, demo_config
 
-    cfg = load_recipe(recipe)
+    cfg = demo_config(FULL) if recipe == "demo" else load_recipe(recipe)
     c, B, T = cfg.model, cfg.train.batch_size, cfg.data.window
     torch.manual_seed(0)
     x = torch.rand(B, T, c.channels, c.image_size, c.image_size)
@@ -266,7 +267,9 @@ def main() -> None:
                         help="pendulum at batch 8, 2 timed steps (about a minute)")
     parser.add_argument("--limit", action="store_true",
                         help="the CPU recipes' steps against their FLOP limit (module docstring)")
-    parser.add_argument("--recipes", nargs="+", default=["pendulum_cpu", "ur10_cpu"])
+    parser.add_argument("--recipes", nargs="+", default=["pendulum_cpu", "ur10_cpu"],
+                        help="recipes for --limit; 'demo' is lgssm demo's model, 'pendulum' the "
+                             "paper's conv shape (B64 x 31, 64 x 64: seconds per step)")
     parser.add_argument("--limit-steps", type=int, default=20, help="timed steps per round")
     args = parser.parse_args()
     if args.quick:
