@@ -98,6 +98,7 @@ nav:
       - The mirror view: design/mirror.md
       - Novelty thresholds: design/novelty.md
       - Precision: design/precision.md
+      - The fast training step: design/fast-training-step.md
       - ROS 2 bags: design/ros2-import.md
   - Reference:
       - Architecture: architecture.md
