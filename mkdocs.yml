@@ -83,6 +83,7 @@ nav:
       - Balance: results/balance.md
       - Swing-up: results/swingup.md
       - UR10 control: results/ur10.md
+      - Scene perturbations: results/scene-perturbations.md
   - Model cards:
       - models/index.md
       - pendulum: models/pendulum.md

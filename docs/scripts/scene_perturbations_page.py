@@ -28,7 +28,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from results_pages import commit, cpu_model, table  # noqa: E402
 
-COMMAND = "nice -n 10 python bench/scene_perturbations.py --out RUN --episodes 24 --probe-episodes 150"
+COMMAND = ("nice -n 10 python bench/scene_perturbations.py --out RUN_TASK --tasks TASK --episodes 24 "
+           "--probe-episodes 150")
 STRIP_FRAMES = 8
 # the issue's targets: detection on visibly changed frames, prediction with α within 1.5x of
 # clean, without α at least 2x worse than with it, α's cost on clean frames at most 2 %
@@ -55,7 +56,7 @@ def strip(run: Path, task: str, kinds: list[str], dst: Path) -> bool:
     if not rows:
         return False
     H, W = rows[0].shape[-2:]
-    scale = max(1, 96 // W)
+    scale = max(2, 128 // W)
     label_w, gap = 110, 2
     canvas = Image.new("L", (label_w + STRIP_FRAMES * (W * scale + gap), len(rows) * (H * scale + gap)), 40)
     draw = ImageDraw.Draw(canvas)
@@ -113,7 +114,7 @@ def task_section(task: str, rows: dict) -> list[str]:
 
 CONTROL_COMMANDS = {
     "pendulum": "lgssm control pendulum --task pendulum --experiment --corrupt kind=occluder "
-                "--classes 0x1,2x3 --trials 4 --repeats 1 --out CONTROL_PENDULUM",
+                "--classes 0x1,1x2,2x3 --trials 5 --repeats 1 --out CONTROL_PENDULUM",
     "ur10": "lgssm control ur10 --task ur10 --experiment --corrupt kind=occluder --classes "
             "1x2,2x2 --repeats 1 --out CONTROL_UR10",
 }
@@ -185,7 +186,9 @@ def main(argv=None) -> int:
              "(`--corrupt kind=NAME`, `lgssm_ppl.tasks.scene`), scored with the shipped models "
              "(`recipes/pretrained/pendulum.pt`, `ur10.pt`).", "",
              "!!! info \"How these figures were made\"", f"    `{COMMAND}`", "",
-             f"    then `python docs/scripts/scene_perturbations_page.py RUN`. CPU: {cpu_model()}; "
+             "    for TASK in pendulum and ur10, then `python docs/scripts/"
+             "scene_perturbations_page.py RUN_PENDULUM RUN_UR10 --control pendulum=CONTROL_PENDULUM "
+             f"--control ur10=CONTROL_UR10` (the control commands below). CPU: {cpu_model()}; "
              f"commit `{commit()}`; outputs written {written:%Y-%m-%d %H:%M UTC}.", "",
              f"Per task, {settings['episodes']} held-out exploration episodes (seeds from "
              f"{settings['held_out_seed']}) are rendered again with each kind at its default "
@@ -195,7 +198,9 @@ def main(argv=None) -> int:
              "*visibly changed* ones: at least 10 % of the system's pixels (MuJoCo's "
              "segmentation of the clean view) changed by at least 16 gray levels (6 %). 95 % "
              "intervals resample episodes. **Prediction**: the paper's setting, 4 initial "
-             "frames of which frames 2 and 4 are perturbed, filtered with and without α, "
+             "frames of which frames 2 and 4 are perturbed, filtered with α (the model's own "
+             "robust pipeline: its calibrated novelty plugin, as in `lgssm evaluate`'s skill "
+             "section) and without (every frame weighed 1), "
              "predicted over the task's horizon (pendulum 20, UR10 9 steps) with the logged "
              "controls; the error is the state a nearest-frame probe (fitted on "
              f"{settings['probe_episodes']} other clean episodes) reads from each predicted "
