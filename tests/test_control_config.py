@@ -19,7 +19,9 @@ from lgssm_ppl.plugins import TASKS
 # the value each key is set to (text, as on the command line), where its type alone does not
 # give one the config accepts
 _SPECIAL = {"cost": ("latent", "latent"), "planner.backend": ("cvxpy", "cvxpy"),
-            "catch.planner.backend": ("cvxpy", "cvxpy"), "planner.switch_periods": ("8,12", (8, 12)),
+            "catch.planner.backend": ("cvxpy", "cvxpy"),
+            "planner.rank": ("closest", "closest"), "catch.planner.rank": ("closest", "closest"),
+            "planner.switch_periods": ("8,12", (8, 12)),
             "catch.planner.switch_periods": ("8,12", (8, 12)),
             "planner.initial_plans": ("4", 4), "catch.planner.initial_plans": ("4", 4),
             "planner.u_min": ("-0.5", -0.5), "catch.planner.u_min": ("-0.5", -0.5),
