@@ -42,6 +42,16 @@ training frames, so that clean frames get ``alpha = 1`` with probability ``quant
 
 ``alpha_k < ALPHA_FLOOR`` becomes exactly 0 (the frame is skipped): a weight that small only
 moves the state by noise.
+
+- ``combined_share``: ``combined`` with its per-frame scores read as the *share* of the
+  correction a frame keeps. ``R_k = R / alpha_k`` keeps nearly all of a frame's correction
+  where the prediction is wide (the gain along a direction ``l`` times the noise is
+  ``l / (l + 1 / alpha)``: after one pendulum frame ``l ~ 200``, and a frame weighed 0.1 still
+  moves the state by 95 % of its correction); :func:`correction_alpha` turns the share into the
+  ``alpha_k`` that moves it by that share whatever the prediction's spread. Each map is raised
+  to :data:`SHARPNESS` past its threshold, ``recon``'s flat up to :data:`RECON_KNEE` times it;
+  the gate's weight stays a weight on ``R``. Measurements and its cost on clean frames:
+  docs/design/alpha-share.md.
 """
 from __future__ import annotations
 
@@ -55,7 +65,9 @@ from torch import Tensor
 from lgssm_ppl.filtering import filter_sequential
 from lgssm_ppl.plugins import NOVELTY
 
-__all__ = ["MAX_ALPHA", "ALPHA_FLOOR", "QUANTILE", "RECON_QUANTILE", "INNOVATION_STEPS", "check_quantile", "paper_score", "released_score",
+__all__ = ["MAX_ALPHA", "ALPHA_FLOOR", "QUANTILE", "RECON_QUANTILE", "INNOVATION_STEPS", "SHARPNESS",
+           "RECON_KNEE", "check_quantile", "paper_score", "released_score", "prior_ratio",
+           "correction_alpha",
            "FrameStatistics", "NoveltyCalibration", "Novelty", "as_novelty", "mahalanobis_sq",
            "fit_calibration", "measure_novelty_calibration"]
 
@@ -102,6 +114,15 @@ ALPHA_FLOOR = 0.02
 QUANTILE = 0.99
 """Default calibration quantile of ``scale`` and ``innovation``: 99 % of clean training frames
 get ``alpha = 1`` from each."""
+
+SHARPNESS = 2.0
+"""``combined_share``: power of each score's map past its threshold, ``min(1, tau / s) ** 2``
+(a score at twice its threshold leaves a quarter)."""
+
+RECON_KNEE = 2.0
+"""``combined_share``: its ``recon`` map is flat up to this many times the threshold (the
+:data:`RECON_QUANTILE` of the training ``L``, which held-out clean frames pass on about a fifth
+of frames and twice of it on about 1 %)."""
 
 INNOVATION_STEPS = 12
 """Frames at the start of a window whose innovation threshold may be raised to its own index's
@@ -212,6 +233,31 @@ def _inverse_weight(s: Tensor, tau: float) -> Tensor:
     return (float(tau) / s).clamp(max=1.0)
 
 
+def prior_ratio(pred_cov: Tensor, C: Tensor, R: Tensor) -> Tensor:
+    """``lambda (*b,)``: the largest eigenvalue of ``L^{-1} C P^- C^T L^{-T}`` (``R = L L^T``),
+    how many times the measurement noise the prediction's spread is along the measurement
+    direction it is least sure of (``~ 10^3`` at frame 1 under a wide prior, ``~ 1`` once the
+    filter has settled)."""
+    L = torch.linalg.cholesky(R)
+    X = torch.linalg.solve_triangular(L, C @ pred_cov @ C.mT, upper=False)
+    M = torch.linalg.solve_triangular(L, X.mT, upper=False)
+    return torch.linalg.eigvalsh(0.5 * (M + M.mT))[..., -1].clamp(min=0.0)
+
+
+def correction_alpha(share: Tensor, pred_cov: Tensor, C: Tensor, R: Tensor) -> Tensor:
+    """The filter's weight ``alpha`` (``R_k = R / alpha``, eq. 12) under which a frame moves the
+    state by ``share`` (in [0, 1]) of the correction it makes with ``alpha = 1``:
+    ``alpha = share / (1 + (1 - share) lambda)``, ``lambda`` the :func:`prior_ratio`.
+
+    Along an eigen-direction ``l`` of ``L^{-1} C P^- C^T L^{-T}`` the gain is
+    ``alpha l / (alpha l + 1)``: this ``alpha`` makes it ``share * l / (l + 1)`` exactly at
+    ``l = lambda``, and less than that share along the others. ``share = 1`` gives 1,
+    ``share = 0`` gives 0 (the frame skipped)."""
+    share = share.clamp(0.0, 1.0)
+    lam = prior_ratio(pred_cov, C, R).to(share.dtype)
+    return share / (1.0 + (1.0 - share) * lam)
+
+
 def recon_alpha(stats: FrameStatistics, cal: NoveltyCalibration) -> Tensor:
     """``min(1, log(1 + tau_L / L_k) / log 2)``: eq. 13 with its threshold calibrated."""
     cal.need("recon")
@@ -233,6 +279,16 @@ def scale_alpha(stats: FrameStatistics, cal: NoveltyCalibration) -> Tensor:
     return _inverse_weight(scale_statistic(stats.log_scale, cal), cal.scale)
 
 
+def share_frame(stats: FrameStatistics, cal: NoveltyCalibration) -> Tensor:
+    """``combined_share``'s per-frame share: the minimum of
+    ``min(1, log(1 + k tau_L / L_k) / log 2) ** SHARPNESS`` (``k`` the :data:`RECON_KNEE`) and
+    ``min(1, tau_s / s_k) ** SHARPNESS``."""
+    cal.need("recon", "scale")
+    recon = (torch.log1p(RECON_KNEE * float(cal.recon) / stats.L) / math.log(2.0)).clamp(max=1.0)
+    scale = _inverse_weight(scale_statistic(stats.log_scale, cal), cal.scale)
+    return torch.minimum(recon, scale) ** SHARPNESS
+
+
 def innovation_statistic(pred_mean: Tensor, pred_cov: Tensor, a: Tensor, C: Tensor,
                          R: Tensor) -> Tensor:
     """``d^2 = r^T S^{-1} r``, ``r = a - C m^-``, ``S = C P^- C^T + R`` ``(*b,)``."""
@@ -250,11 +306,15 @@ class Novelty:
         frame: ``(FrameStatistics, NoveltyCalibration) -> alpha (*b, T)`` computed before
             filtering, or None.
         gate: whether the innovation gate weighs each frame inside the filter.
+        share: whether ``frame`` is the share of the correction each frame keeps, turned into
+            the filter's weight against its one-step prediction (:func:`correction_alpha`);
+            otherwise it is the weight itself.
     """
 
     name: str
     frame: Optional[Callable[[FrameStatistics, NoveltyCalibration], Tensor]] = None
     gate: bool = False
+    share: bool = False
 
     def frame_alpha(self, stats: FrameStatistics, cal: NoveltyCalibration) -> Optional[Tensor]:
         return None if self.frame is None else _floor(self.frame(stats, cal))
@@ -263,6 +323,8 @@ class Novelty:
         """The filter's :data:`lgssm_ppl.dynamics.AlphaFn` for the gate (None without one):
         ``min(alpha_in, min(1, tau_k / d_k^2))``, ``tau_k`` of
         :meth:`NoveltyCalibration.innovation_threshold` for the k-th frame it is called on."""
+        if self.share:
+            return self._share_fn(cal)
         if not self.gate:
             return None
         cal.need("innovation", "innovation_first")
@@ -273,6 +335,27 @@ class Novelty:
             count[0] += 1
             g = _floor(_inverse_weight(innovation_statistic(pred_mean, pred_cov, a, C, R), tau))
             return g if alpha is None else torch.minimum(g, alpha)
+
+        return alpha_fn
+
+    def _share_fn(self, cal: NoveltyCalibration):
+        """``alpha_k = min(correction_alpha(share_k), min(1, tau_k / d_k^2) ** SHARPNESS)``
+        with the gate, ``correction_alpha(share_k)`` without: the share is evidence about the
+        frame alone, the gate's Student-t weight judges it against a prediction that is wide
+        early in a window, so it stays a weight on ``R``."""
+        if self.gate:
+            cal.need("innovation", "innovation_first")
+        count = [0]
+
+        def alpha_fn(pred_mean, pred_cov, a, C, R, alpha):
+            share = torch.ones(pred_mean.shape[:-1], dtype=pred_mean.dtype) if alpha is None else alpha
+            out = correction_alpha(share, pred_cov, C, R)
+            if self.gate:
+                tau = cal.innovation_threshold(count[0])
+                d2 = innovation_statistic(pred_mean, pred_cov, a, C, R)
+                out = torch.minimum(_floor(_inverse_weight(d2, tau) ** SHARPNESS), out)
+            count[0] += 1
+            return out
 
         return alpha_fn
 
@@ -306,6 +389,7 @@ NOVELTY.register("innovation", Novelty("innovation", gate=True))
 NOVELTY.register("scale", Novelty("scale", scale_alpha))
 NOVELTY.register("recon", Novelty("recon", recon_alpha))
 NOVELTY.register("combined", Novelty("combined", _min_frame, gate=True))
+NOVELTY.register("combined_share", Novelty("combined_share", share_frame, gate=True, share=True))
 
 
 def _quantile(x: Tensor, q: float) -> float:

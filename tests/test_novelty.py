@@ -50,5 +50,5 @@ def test_bad_inputs(name):
 
 
 def test_unknown_novelty_lists_known():
-    with pytest.raises(UnknownPluginError, match="combined, innovation, paper, recon, released, scale"):
+    with pytest.raises(UnknownPluginError, match="combined, combined_share, innovation, paper, recon, released, scale"):
         NOVELTY.get("entropy")
