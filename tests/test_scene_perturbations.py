@@ -266,3 +266,29 @@ def test_image_corruption_records_keep_their_keys():
     # logs written before scene kinds existed hold these keys only: a resumed run matches them
     assert "scene" not in Corruption.parse("kind=obstruction,N_o=1,D=2").to_dict()
     assert Corruption.from_dict(Corruption(kind="noise").to_dict()) == Corruption(kind="noise")
+
+
+def test_evaluate_renders_held_out_episodes_again_and_scores_them(tmp_path, capsys):
+    from lgssm_ppl.cli import main
+    from lgssm_ppl.rollout import collect
+
+    data, probe, out = tmp_path / "data", tmp_path / "probe", tmp_path / "out"
+    collect("pendulum", 2, data, seed=5, n_frames=25, task_options={"image_size": 32},
+            progress=False)
+    collect("pendulum", 2, probe, seed=7, n_frames=25, task_options={"image_size": 32},
+            progress=False)
+    assert main(["evaluate", "pendulum", "--data", str(data), "--probe-data", str(probe),
+                 "--scene-corrupt", "kind=sensor_noise,photons=20", "--out", str(out)]) == 0
+    section = json.loads((out / "results" / "scene.json").read_text())
+    assert section["data"]["sensor_noise"]["detection"]["frames"] == 2 * 25
+    for i in range(2):
+        rendered = read_episode(out / "scene" / "sensor_noise" / f"episode_{i:05d}.mcap")
+        original = read_episode(data / f"episode_{i:05d}.mcap")
+        np.testing.assert_array_equal(rendered.clean_images, original.images)
+        np.testing.assert_array_equal(rendered.states, original.states)
+        assert np.any(rendered.images != original.images)
+    assert "sensor_noise" in capsys.readouterr().out
+    assert main(["evaluate", "pendulum", "--data", str(data), "--probe-data", str(probe),
+                 "--scene-corrupt", "kind=noise", "--out", str(out)]) != 0
+    assert "--scene-corrupt takes scene kinds; noise is applied to finished frames" in \
+        capsys.readouterr().err
