@@ -13,6 +13,7 @@ them from a :class:`~lgssm_ppl.dynamics.GRUFilteredDynamics`.
 from __future__ import annotations
 
 import concurrent.futures
+import os
 from typing import Optional, Sequence
 
 import torch
@@ -24,6 +25,16 @@ from lgssm_ppl.kalman_ops import not_pd_error
 __all__ = ["log_marginal", "unusable"]
 
 _pool: Optional[concurrent.futures.ThreadPoolExecutor] = None
+
+
+def _forget_pool() -> None:
+    """A forked child has none of the parent's threads: it starts its own pool."""
+    global _pool
+    _pool = None
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_pool)
 
 
 def unusable(tensors: Sequence[Optional[Tensor]]) -> Optional[str]:
