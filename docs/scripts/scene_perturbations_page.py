@@ -164,6 +164,29 @@ def control_section(folders: dict) -> list[str]:
                           "with < without", "falls with / without"], rows)
 
 
+SWINGUP_COMMAND = ("lgssm control pendulum --task pendulum --episodes 2 --steps 333 --corrupt "
+                   "kind=occluder,N_o=4,D=4 [--no-alpha] --out SWINGUP_WITH (SWINGUP_WITHOUT)")
+
+
+def swingup_section(folders: list) -> list[str]:
+    """dm-control's swing-up return with the scene occluder, with α and without."""
+    from lgssm_ppl.evaluation.episodes import load_episodes
+    from lgssm_ppl.mcap_log import REWARD_TOPIC
+
+    if len(folders) != 2:
+        return []
+    rows = []
+    for label, folder in zip(("with α", "without α"), folders):
+        eps = load_episodes([Path(folder) / "control"], progress=False)
+        returns = [sum(p["reward"] for _, p in ep.topics.get(REWARD_TOPIC, [])) for ep in eps]
+        rows.append([label, len(returns), ", ".join(f"{r:.0f}" for r in returns),
+                     float(np.median(returns))])
+    return (["### Swing-up", "", f"`{SWINGUP_COMMAND}`: dm-control's return (physics steps "
+             "within 8 degrees of upright, of 999) of each episode, 4 occluder passes of 4 "
+             "frames each; too few episodes for an interval.", ""]
+            + table(["controller", "episodes", "returns", "median return"], rows))
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("run", nargs="+", help="bench outputs (a task in a later one replaces it)")
@@ -171,6 +194,8 @@ def main(argv=None) -> int:
     p.add_argument("--assets", default=str(ROOT / "docs" / "assets"))
     p.add_argument("--control", action="append", default=[], metavar="TASK=DIR",
                    help="the --out of an `lgssm control --experiment --corrupt kind=occluder` run")
+    p.add_argument("--swingup", nargs=2, default=[], metavar=("WITH", "WITHOUT"),
+                   help="the --out of the swing-up runs with the occluder, with α and without")
     args = p.parse_args(argv)
     results, where, settings, newest = {}, {}, None, 0.0
     for run in map(Path, args.run):
@@ -212,6 +237,7 @@ def main(argv=None) -> int:
         strip(where[task], task, list(rows), Path(args.assets) / f"scene_perturbations_{task}.png")
         lines += task_section(task, rows)
     lines += control_section(dict(item.split("=", 1) for item in args.control))
+    lines += swingup_section(args.swingup)
     out = Path(args.out) / "scene-perturbations.md"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text("\n".join(lines).rstrip() + "\n")
