@@ -17,7 +17,8 @@ from lgssm_ppl import kalman
 from lgssm_ppl.dynamics import (AlphaFn, DynamicsState, LinearGaussianDynamics, check_sequence,
                                 filter_step)
 
-__all__ = ["SequentialFiltered", "filter_sequential", "filter_relinearized", "smooth_sequential"]
+__all__ = ["SequentialFiltered", "filter_sequential", "filter_relinearized", "smooth_sequential",
+           "prior_ratio", "kept_share"]
 
 
 class SequentialFiltered(NamedTuple):
@@ -106,10 +107,31 @@ def filter_sequential(dynamics: LinearGaussianDynamics, a: Tensor, u: Tensor,
                               torch.stack(used, -1) if used else None)
 
 
+def prior_ratio(pred_cov: Tensor, C: Tensor, R: Tensor) -> Tensor:
+    """``lambda (*b,)``: the largest eigenvalue of ``L^{-1} C P^- C^T L^{-T}`` (``R = L L^T``),
+    how many times the measurement noise the prediction's spread is along the measurement
+    direction it is least sure of (``~ 10^3`` at frame 1 under a wide prior, ``~ 1`` once the
+    filter has settled)."""
+    L = torch.linalg.cholesky(R)
+    X = torch.linalg.solve_triangular(L, C @ pred_cov @ C.mT, upper=False)
+    M = torch.linalg.solve_triangular(L, X.mT, upper=False)
+    return torch.linalg.eigvalsh(0.5 * (M + M.mT))[..., -1].clamp(min=0.0)
+
+
+def kept_share(alpha: Tensor, pred_cov: Tensor, C: Tensor, R: Tensor) -> Tensor:
+    """The share of its full (``alpha = 1``) correction a frame filtered with ``R / alpha``
+    keeps along the prediction's widest measurement direction:
+    ``alpha (1 + lambda) / (1 + alpha lambda)``, ``lambda`` the :func:`prior_ratio` (1 at
+    ``alpha = 1``, 0 at 0, near 1 for any ``alpha >> 1 / lambda``)."""
+    a = alpha.clamp(0.0, 1.0)
+    lam = prior_ratio(pred_cov, C, R).to(a.dtype)
+    return a * (1.0 + lam) / (1.0 + a * lam)
+
+
 def filter_relinearized(dynamics: LinearGaussianDynamics, a: Tensor, u: Tensor,
                         alpha: Optional[Tensor] = None, alpha_fn: Optional[AlphaFn] = None,
                         passes: int = 1, damping: float = 0.0,
-                        tol: float = 0.0) -> SequentialFiltered:
+                        tol: float = 0.0, by_share: bool = False) -> SequentialFiltered:
     """:func:`filter_sequential`, then up to ``passes`` re-filterings in which the dynamics
     network reads, at each down-weighted frame, the smoothed mean instead of the filtered one.
 
@@ -137,6 +159,9 @@ def filter_relinearized(dynamics: LinearGaussianDynamics, a: Tensor, u: Tensor,
         passes: the most re-filterings (0: the plain filter).
         damping: in [0, 1); 0 puts the points at the blend itself each pass.
         tol: >= 0; 0 always runs ``passes``.
+        by_share: blend by the share of its correction each frame kept (:func:`kept_share`)
+            instead of ``alpha``: for weights chosen as that share (NOVELTY ``combined_share``),
+            where a small ``alpha`` early in a window still keeps most of the correction.
     """
     if type(passes) is not int or passes < 0:
         raise ValueError(f"filter_relinearized: passes must be an int >= 0, got {passes!r}")
@@ -151,6 +176,9 @@ def filter_relinearized(dynamics: LinearGaussianDynamics, a: Tensor, u: Tensor,
     batch = post.means.shape[:-2]
     used = used.expand(*batch, a.shape[-2])
     w = used.clamp(0.0, 1.0).unsqueeze(-1).to(post.means.dtype)
+    if by_share:  # a weight on R that leaves a wide prediction's correction whole used the frame
+        w = kept_share(w.squeeze(-1), post.pred_covs, post.C,
+                       dynamics.R.to(w.dtype)).unsqueeze(-1)
     if bool((w == 1).all()):
         return post
     u = u.expand(*batch, *u.shape[-2:])

@@ -298,7 +298,7 @@ class LatentDynamicsModel(nn.Module):
         passes = self.config.relinearize_passes if relinearize_passes is None else relinearize_passes
         c = self.config
         post = filter_relinearized(self.dynamics, a, u, alpha, plugin.alpha_fn(cal), passes,
-                                   c.relinearize_damping, c.relinearize_tol)
+                                   c.relinearize_damping, c.relinearize_tol, by_share=plugin.share)
         used = post.alpha if post.alpha is not None else alpha
         return post, used.expand_as(stats.L)
 

@@ -62,11 +62,11 @@ from typing import Callable, Optional
 import torch
 from torch import Tensor
 
-from lgssm_ppl.filtering import filter_sequential
+from lgssm_ppl.filtering import filter_sequential, prior_ratio
 from lgssm_ppl.plugins import NOVELTY
 
 __all__ = ["MAX_ALPHA", "ALPHA_FLOOR", "QUANTILE", "RECON_QUANTILE", "INNOVATION_STEPS", "SHARPNESS",
-           "RECON_KNEE", "check_quantile", "paper_score", "released_score", "prior_ratio",
+           "RECON_KNEE", "check_quantile", "paper_score", "released_score",
            "correction_alpha",
            "FrameStatistics", "NoveltyCalibration", "Novelty", "as_novelty", "mahalanobis_sq",
            "fit_calibration", "measure_novelty_calibration"]
@@ -231,17 +231,6 @@ def _floor(alpha: Tensor) -> Tensor:
 def _inverse_weight(s: Tensor, tau: float) -> Tensor:
     # alpha = min(1, tau / s); s = 0 divides to inf, clamped to 1
     return (float(tau) / s).clamp(max=1.0)
-
-
-def prior_ratio(pred_cov: Tensor, C: Tensor, R: Tensor) -> Tensor:
-    """``lambda (*b,)``: the largest eigenvalue of ``L^{-1} C P^- C^T L^{-T}`` (``R = L L^T``),
-    how many times the measurement noise the prediction's spread is along the measurement
-    direction it is least sure of (``~ 10^3`` at frame 1 under a wide prior, ``~ 1`` once the
-    filter has settled)."""
-    L = torch.linalg.cholesky(R)
-    X = torch.linalg.solve_triangular(L, C @ pred_cov @ C.mT, upper=False)
-    M = torch.linalg.solve_triangular(L, X.mT, upper=False)
-    return torch.linalg.eigvalsh(0.5 * (M + M.mT))[..., -1].clamp(min=0.0)
 
 
 def correction_alpha(share: Tensor, pred_cov: Tensor, C: Tensor, R: Tensor) -> Tensor:
