@@ -33,7 +33,7 @@ __all__ = ["RobustnessConfig", "RobustnessResult", "robustness", "robustness_row
 DEFAULT_KINDS = ("noise", "obstruction", "drop", "occlusion_black", "occlusion_grey", "blur",
                  "defocus", "overexpose", "underexpose", "gain", "salt_pepper", "stripes", "stale",
                  "swap")
-DEFAULT_PLUGINS = ("paper", "released", "recon", "scale", "innovation", "combined")
+DEFAULT_PLUGINS = ("paper", "released", "recon", "scale", "innovation", "combined", "combined_share")
 
 
 @dataclass(frozen=True)
