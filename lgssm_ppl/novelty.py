@@ -50,7 +50,7 @@ moves the state by noise.
   moves the state by 95 % of its correction); :func:`correction_alpha` turns the share into the
   ``alpha_k`` that moves it by that share whatever the prediction's spread. Each map is raised
   to :data:`SHARPNESS` past its threshold, ``recon``'s flat up to :data:`RECON_KNEE` times it;
-  the gate's weight stays a weight on ``R``. Measurements and its cost on clean frames:
+  the gate's weight is ``combined``'s, a weight on ``R``. Measurements and its cost on clean frames:
   docs/design/alpha-share.md.
 """
 from __future__ import annotations
@@ -328,8 +328,8 @@ class Novelty:
         return alpha_fn
 
     def _share_fn(self, cal: NoveltyCalibration):
-        """``alpha_k = min(correction_alpha(share_k), min(1, tau_k / d_k^2) ** SHARPNESS)``
-        with the gate, ``correction_alpha(share_k)`` without: the share is evidence about the
+        """``alpha_k = min(correction_alpha(share_k), min(1, tau_k / d_k^2))`` with the gate
+        (``combined``'s), ``correction_alpha(share_k)`` without: the share is evidence about the
         frame alone, the gate's Student-t weight judges it against a prediction that is wide
         early in a window, so it stays a weight on ``R``."""
         if self.gate:
@@ -342,7 +342,7 @@ class Novelty:
             if self.gate:
                 tau = cal.innovation_threshold(count[0])
                 d2 = innovation_statistic(pred_mean, pred_cov, a, C, R)
-                out = torch.minimum(_floor(_inverse_weight(d2, tau) ** SHARPNESS), out)
+                out = torch.minimum(_floor(_inverse_weight(d2, tau)), out)
             count[0] += 1
             return out
 
