@@ -98,6 +98,7 @@ nav:
       - Filter window and catch: design/swingup.md
       - The mirror view: design/mirror.md
       - Novelty thresholds: design/novelty.md
+      - α as a share of the correction: design/alpha-share.md
       - Precision: design/precision.md
       - The fast training step: design/fast-training-step.md
       - ROS 2 bags: design/ros2-import.md
