@@ -49,8 +49,9 @@ moves the state by noise.
   ``l / (l + 1 / alpha)``: after one pendulum frame ``l ~ 200``, and a frame weighed 0.1 still
   moves the state by 95 % of its correction); :func:`correction_alpha` turns the share into the
   ``alpha_k`` that moves it by that share whatever the prediction's spread. Each map is raised
-  to :data:`SHARPNESS` past its threshold, ``recon``'s flat up to :data:`RECON_KNEE` times it;
-  the gate's weight is ``combined``'s, a weight on ``R``. Measurements and its cost on clean frames:
+  to :data:`SHARPNESS` past its threshold, ``recon``'s flat up to :data:`RECON_KNEE` times it,
+  and the share decided at :data:`DECISION` (0 or 1: a partial share of a frame met by a wide
+  prediction leaves a confident, wrong state); the gate's weight is ``combined``'s, on ``R``. Measurements and its cost on clean frames:
   docs/design/alpha-share.md.
 """
 from __future__ import annotations
@@ -66,7 +67,7 @@ from lgssm_ppl.filtering import filter_sequential, prior_ratio
 from lgssm_ppl.plugins import NOVELTY
 
 __all__ = ["MAX_ALPHA", "ALPHA_FLOOR", "QUANTILE", "RECON_QUANTILE", "INNOVATION_STEPS", "SHARPNESS",
-           "RECON_KNEE", "check_quantile", "paper_score", "released_score",
+           "RECON_KNEE", "DECISION", "check_quantile", "paper_score", "released_score",
            "correction_alpha",
            "FrameStatistics", "NoveltyCalibration", "Novelty", "as_novelty", "mahalanobis_sq",
            "fit_calibration", "measure_novelty_calibration"]
@@ -123,6 +124,9 @@ RECON_KNEE = 2.0
 """``combined_share``: its ``recon`` map is flat up to this many times the threshold (the
 :data:`RECON_QUANTILE` of the training ``L``, which held-out clean frames pass on about a fifth
 of frames and twice of it on about 1 %)."""
+
+DECISION = 0.5
+"""``combined_share``: a frame whose share is below this is skipped, the others are used whole."""
 
 INNOVATION_STEPS = 12
 """Frames at the start of a window whose innovation threshold may be raised to its own index's
@@ -278,6 +282,15 @@ def share_frame(stats: FrameStatistics, cal: NoveltyCalibration) -> Tensor:
     return torch.minimum(recon, scale) ** SHARPNESS
 
 
+def share_decision(stats: FrameStatistics, cal: NoveltyCalibration) -> Tensor:
+    """``combined_share``'s per-frame share: 1 where :func:`share_frame` is at least
+    :data:`DECISION`, else 0. A partial share of a frame met by a wide prediction leaves the
+    state part way to the prediction with a covariance that says it is sure; a frame the
+    scores judge more likely wrong than not is skipped, the others are used whole."""
+    s = share_frame(stats, cal)
+    return (s >= DECISION).to(s.dtype)
+
+
 def innovation_statistic(pred_mean: Tensor, pred_cov: Tensor, a: Tensor, C: Tensor,
                          R: Tensor) -> Tensor:
     """``d^2 = r^T S^{-1} r``, ``r = a - C m^-``, ``S = C P^- C^T + R`` ``(*b,)``."""
@@ -378,7 +391,7 @@ NOVELTY.register("innovation", Novelty("innovation", gate=True))
 NOVELTY.register("scale", Novelty("scale", scale_alpha))
 NOVELTY.register("recon", Novelty("recon", recon_alpha))
 NOVELTY.register("combined", Novelty("combined", _min_frame, gate=True))
-NOVELTY.register("combined_share", Novelty("combined_share", share_frame, gate=True, share=True))
+NOVELTY.register("combined_share", Novelty("combined_share", share_decision, gate=True, share=True))
 
 
 def _quantile(x: Tensor, q: float) -> float:

@@ -5,8 +5,9 @@ import pytest
 import torch
 from filterpy.kalman import KalmanFilter
 
-from lgssm_ppl.novelty import (ALPHA_FLOOR, SHARPNESS, NoveltyCalibration, correction_alpha,
-                               measure_novelty_calibration, prior_ratio, share_frame)
+from lgssm_ppl.filtering import prior_ratio
+from lgssm_ppl.novelty import (DECISION, SHARPNESS, NoveltyCalibration, correction_alpha,
+                               measure_novelty_calibration, share_decision, share_frame)
 from lgssm_ppl.plugins import NOVELTY
 from test_model import batch, small_model
 
@@ -69,7 +70,7 @@ def test_r_over_share_keeps_nearly_all_the_correction_where_the_prediction_is_wi
 def test_combined_share_filters_with_the_weights_it_returns_and_skips_what_it_rejects():
     """filter_images with combined_share returns the weights the filter used (the plain
     filter with them gives the same posterior, relinearisation off); a frame whose share is
-    below the floor is skipped exactly; every weight is <= the share of its frame."""
+    below DECISION is skipped exactly, the others keep combined's gate weight."""
     model = small_model(dynamics="constant")
     x, u = batch(B=4, T=8)
     cal = measure_novelty_calibration(model, [(x, u)], 0.9, 0.9)
@@ -78,18 +79,20 @@ def test_combined_share_filters_with_the_weights_it_returns_and_skips_what_it_re
     x_bad[:, 3] = 0.0  # an all-black frame
     with torch.no_grad():
         post, alpha = model.filter_images(x_bad, u, novelty="combined_share", relinearize_passes=0)
+        _, gated = model.filter_images(x_bad, u, novelty="innovation", relinearize_passes=0)
         a, _, stats = model.frame_statistics(x_bad)
-        share = share_frame(stats, cal)
+        soft = share_frame(stats, cal)
         want = model.filter(a, u, alpha)
     torch.testing.assert_close(post.means, want.means)
     torch.testing.assert_close(post.covs, want.covs)
-    shares = torch.where(share < ALPHA_FLOOR, torch.zeros_like(share), share)
-    assert (alpha <= shares + 1e-6).all()
-    assert (alpha[shares == 0] == 0).all()
-    assert (alpha > 0).any()
-    # the black frame keeps less of its correction than the share its score gives it says
-    # only where the prediction is wide; it never keeps more
-    assert (alpha[:, 3] < shares[:, 3]).any()
+    skipped = soft < DECISION
+    assert skipped.any() and (~skipped).any()
+    assert (alpha[skipped] == 0).all()
+    # the gate judges each frame against the prediction of the frames before it: equal to
+    # innovation's alone up to the first skipped frame of each window
+    for b in range(x.shape[0]):
+        first = int(skipped[b].nonzero()[0]) if skipped[b].any() else x.shape[1]
+        torch.testing.assert_close(alpha[b, :first], gated[b, :first])
 
 
 def test_share_frame_is_one_below_the_thresholds_and_falls_as_a_power_past_them():
@@ -102,5 +105,9 @@ def test_share_frame_is_one_below_the_thresholds_and_falls_as_a_power_past_them(
 
     assert float(share_frame(stats(0.5 * L_tau, 0.5 * s_tau), cal)) == 1.0
     assert float(share_frame(stats(0.1, 2 * s_tau), cal)) == pytest.approx(0.5 ** SHARPNESS)
+    # decided: used whole up to the scale at which the share is DECISION, skipped past it
+    edge = s_tau * DECISION ** (-1.0 / SHARPNESS)
+    assert float(share_decision(stats(0.1, 0.99 * edge), cal)) == 1.0
+    assert float(share_decision(stats(0.1, 1.01 * edge), cal)) == 0.0
     assert NOVELTY.get("combined_share").share and NOVELTY.get("combined_share").gate
     assert not NOVELTY.get("combined").share
