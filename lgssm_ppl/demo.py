@@ -1,4 +1,4 @@
-"""``lgssm demo``: the whole pipeline on a CPU, from simulator to report, in about 8 minutes on 2 cores.
+"""``lgssm demo``: the whole pipeline on a CPU, from simulator to report, in about 4 minutes on 2 cores.
 
 1. collect pendulum exploration episodes (training), held-out clean validation episodes, and
    validation episodes with logged obstructions (MCAP, ``/camera/image_clean`` alongside);
@@ -9,8 +9,8 @@
 4. replay the obstructed logs offline with and without α;
 5. write every figure, ``results/*.json`` and ``report.md`` under ``logs/demo-<time>/``.
 
-On a 2-core AMD EPYC (AVX2) the full run takes 464 s (collection 51 s, training 386 s,
-experiments 27 s); the training steps take most of it, so a busy machine is slower. ``--quick`` is the same pipeline at CI size, about 2 minutes: it trains for 35 s (at
+On a 2-core AMD EPYC (AVX2) the full run takes 225 s (collection 26 s, training 168 s,
+experiments 32 s); the training steps take most of it, so a busy machine is slower. ``--quick`` is the same pipeline at CI size, about 2 minutes: it trains for 35 s (at
 most 400 steps), so its numbers follow the machine's speed.
 """
 from __future__ import annotations

@@ -22,7 +22,7 @@ def run(args: argparse.Namespace) -> int:
 def add_cli(subparsers) -> None:
     p = subparsers.add_parser(
         "demo", help="collect, train, calibrate α, predict with/without α, write logs, plots and a report",
-        description="The whole pipeline on the pendulum in about 8 minutes on 2 CPU cores, most of "
+        description="The whole pipeline on the pendulum in about 4 minutes on 2 CPU cores, most of "
                     "it training 3000 steps (--quick: about 2 minutes), writing MCAP logs, figures "
                     "and report.md under logs/demo-<time>/.",
     )
