@@ -31,7 +31,7 @@ from results_pages import commit, cpu_model, table  # noqa: E402
 COMMAND = ("nice -n 10 python bench/scene_perturbations.py --out RUN_TASK --tasks TASK --episodes 24 "
            "--probe-episodes 150")
 STRIP_FRAMES = 8
-# the issue's targets: detection on visibly changed frames, prediction with α within 1.5x of
+# the thresholds each table marks: detection on visibly changed frames, prediction with α within 1.5x of
 # clean, without α at least 2x worse than with it, α's cost on clean frames at most 2 %
 AUC_TARGET, WITH_TARGET, WITHOUT_TARGET, CLEAN_COST = 0.95, 1.5, 2.0, 0.02
 
@@ -105,7 +105,7 @@ def task_section(task: str, rows: dict) -> list[str]:
              f"*First held-out episode, frames 1-{STRIP_FRAMES}: the top row is the task's own "
              "render, each row below the same instants in the perturbed scene.*", ""]
     lines += table(head, body)
-    lines += ["Targets met (AUC >= 0.95 on visibly changed frames; with α within 1.5x of clean; "
+    lines += ["Each kind against the thresholds (AUC >= 0.95 on visibly changed frames; with α within 1.5x of clean; "
               "without α at least 2x worse than with; α's cost on clean frames <= 2 %):", ""]
     lines += table(["kind", "detection", "with α <= 1.5x clean", "without α >= 2x with",
                     "clean cost <= 2 %"], verdicts)
