@@ -492,6 +492,18 @@ def test_checkpoints_count_the_environment_steps_of_their_data(straight, tmp_pat
     assert "episodes" in capsys.readouterr().err and not (tmp_path / "bad.pt").exists()
 
 
+def test_episodes_of_another_shape_name_the_overrides_that_fit_them(straight, tmp_path):
+    """A recipe whose model takes other frames than the data's is refused before training, and
+    the message names the overrides that would train on the data (here 64-px frames, which the
+    conv nets take: no net change is named)."""
+    small = CONFIG.override("data.image_size=32", "model.image_size=32", "model.encoder=mlp",
+                            "model.decoder=mlp")
+    with pytest.raises(ValueError, match=r"images \(1, 64, 64\).*train on these with "
+                                         r"data.image_size=64 model.image_size=64$"):
+        train_model(small, straight["data"], tmp_path / "run", progress=False)
+    assert not (tmp_path / "run" / "checkpoint.pt").exists()
+
+
 def test_an_empty_data_folder_names_the_collect_command(tmp_path, capsys):
     """Training never collects unasked: an empty folder is one line with the command that
     fills it (the same episodes --collect would have collected)."""

@@ -68,11 +68,21 @@ def train_val_sets(config: RunConfig, root: Path, files: Sequence[Path]):
     if du != config.model.u_dim or tuple(sample["x"].shape[-3:]) != (
         config.model.channels, config.model.image_size, config.model.image_size
     ):
+        C, H, W = tuple(sample["x"].shape[-3:])
+        task = train_set.metadata.get("task")
+        fit = [f"data.task={task}"] if task is not None and task != d.task else []
+        m = config.model
+        fit += [f"{k}={v}" for k, v, now in (
+            ("data.image_size", H, d.image_size), ("model.image_size", H, m.image_size),
+            ("model.channels", C, m.channels), ("model.u_dim", du, m.u_dim)) if v != now]
+        if H != 64 and "conv" in (config.model.encoder, config.model.decoder):
+            fit += ["model.encoder=mlp", "model.decoder=mlp"]  # the conv nets take 64 px
         raise ValueError(
-            f"episodes in {root} have images {tuple(sample['x'].shape[-3:])} and controls of "
+            f"episodes in {root} have images {(C, H, W)} and controls of "
             f"dimension {du}, but the model expects images "
             f"{(config.model.channels, config.model.image_size, config.model.image_size)} and "
-            f"model.u_dim={config.model.u_dim}; point --data at episodes of the recipe's task"
+            f"model.u_dim={config.model.u_dim}; point --data at episodes of the recipe's task, "
+            f"or train on these with {' '.join(fit)}"
         )
     from lgssm_ppl.plugins import observation_task
 
