@@ -38,6 +38,7 @@ import math
 import os
 import warnings
 import zlib
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -48,6 +49,7 @@ from lgssm_ppl._atomic import open_part, publish_part
 from lgssm_ppl.mcap_records import CorruptLogError, iter_records
 
 __all__ = [
+    "episode_logs",
     "EpisodeWriter",
     "Episode",
     "read_episode",
@@ -541,3 +543,23 @@ def read_episode(path: str | os.PathLike) -> Episode:
         lost_frames=lost,
     )
 
+
+def episode_logs(sources) -> list[Path]:
+    """The episode logs ``sources`` name: each file as given, and every ``*.mcap`` of each
+    folder in name order.
+
+    Raises:
+        FileNotFoundError: a folder holds no ``*.mcap`` file, or a source does not exist.
+    """
+    files: list[Path] = []
+    for source in map(Path, sources):
+        if source.is_dir():
+            found = sorted(source.glob("*.mcap"))
+            if not found:
+                raise FileNotFoundError(f"no *.mcap episode logs in {source}")
+            files += found
+        elif source.exists():
+            files.append(source)
+        else:
+            raise FileNotFoundError(f"no episode log or folder at {str(source)!r}")
+    return files

@@ -6,12 +6,11 @@ and the training windows see them).
 """
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
-from lgssm_ppl.mcap_log import read_episode
+from lgssm_ppl.mcap_log import episode_logs, read_episode
 from lgssm_ppl.tasks.base import unit_frames
 from lgssm_ppl.tasks.corruptions import Corruption
 
@@ -27,17 +26,7 @@ def load_episodes(paths: Sequence, progress: bool = True) -> list:
     """
     from tqdm import tqdm
 
-    files = []
-    for p in map(Path, paths):
-        if p.is_dir():
-            found = sorted(p.glob("*.mcap"))
-            if not found:
-                raise FileNotFoundError(f"no *.mcap episode logs in {p}")
-            files += found
-        elif p.exists():
-            files.append(p)
-        else:
-            raise FileNotFoundError(f"no episode log or folder {p}")
+    files = episode_logs(paths)
     return [read_episode(f) for f in tqdm(files, desc="read logs", unit="ep", disable=not progress)]
 
 

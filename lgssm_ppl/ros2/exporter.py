@@ -35,10 +35,10 @@ import numpy as np
 
 from lgssm_ppl.mcap_log import (ACTION_TOPIC, ALPHA_TOPIC, CLEAN_IMAGE_TOPIC, CORRUPTION_TOPIC,
                                 IMAGE_TOPIC, LATENT_TOPIC, PLAN_TOPIC, REWARD_TOPIC, STATE_TOPIC,
-                                jsonable, read_episode)
+                                episode_logs, jsonable, read_episode)
 from lgssm_ppl.ros2.bag import require_ros2
 
-__all__ = ["export_ros2", "episode_files"]
+__all__ = ["export_ros2"]
 
 EPISODE_TOPIC = "/episode"
 EPISODE_GAP_S = 1.0
@@ -47,23 +47,6 @@ _TYPES = {IMAGE_TOPIC: "sensor_msgs/msg/Image", CLEAN_IMAGE_TOPIC: "sensor_msgs/
           ALPHA_TOPIC: "std_msgs/msg/Float64", PLAN_TOPIC: "std_msgs/msg/Float64MultiArray",
           LATENT_TOPIC: "std_msgs/msg/Float64MultiArray", REWARD_TOPIC: "std_msgs/msg/Float64",
           EPISODE_TOPIC: "std_msgs/msg/String", CORRUPTION_TOPIC: "std_msgs/msg/String"}
-
-
-def episode_files(sources: Sequence[str | os.PathLike]) -> list[Path]:
-    """The finished episode logs named: files, and every ``*.mcap`` of each folder, sorted."""
-    files: list[Path] = []
-    for source in sources:
-        path = Path(source)
-        if path.is_dir():
-            found = sorted(path.glob("*.mcap"))
-            if not found:
-                raise FileNotFoundError(f"{path} holds no episode logs (*.mcap)")
-            files += found
-        elif path.is_file():
-            files.append(path)
-        else:
-            raise FileNotFoundError(f"no episode log or folder at {str(path)!r}")
-    return files
 
 
 class _Messages:
@@ -149,7 +132,7 @@ def export_ros2(sources: Sequence[str | os.PathLike], out: str | os.PathLike) ->
     if out.exists():
         raise FileExistsError(f"--out {out} already exists; a bag is written to a new path "
                               "(remove it or choose another)")
-    files = episode_files(sources)
+    files = episode_logs(sources)
     staging = out.parent / f".{out.name}.part-{os.getpid()}"
     if staging.exists():
         shutil.rmtree(staging)
